@@ -13,6 +13,7 @@ V_g ≤ 0 (a headwind at least as fast as the airspeed).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -132,6 +133,19 @@ def eco_airspeed_m_s(
 
     def cost(va: float) -> float:
         vg = along + np.sqrt(max(va**2 - cross**2, 0.0))
-        return float(forward_power_w(va, params)) / max(vg, 1e-9)
+        return float(forward_power_w(va, params)) / max(float(vg), 1e-9)
 
     return golden_section_min(cost, min_va, max_airspeed_m_s, tol=1e-3)
+
+
+def track_ground_speed_m_s(
+    track_east: float, track_north: float, airspeed_m_s: float, wind_east_m_s: float, wind_north_m_s: float
+) -> float:
+    """Scalar `ground_speed_m_s` for the simulators' hot loops: 0.0 when the track cannot be held."""
+    along = track_east * wind_east_m_s + track_north * wind_north_m_s
+    cross = track_east * wind_north_m_s - track_north * wind_east_m_s
+    disc = airspeed_m_s * airspeed_m_s - cross * cross
+    if disc <= 0.0:
+        return 0.0
+    vg = along + math.sqrt(disc)
+    return vg if vg > MIN_GROUND_SPEED_M_S else 0.0

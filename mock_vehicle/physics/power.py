@@ -53,7 +53,7 @@ class RotorcraftParams:
     @cached_property
     def induced_power_w(self) -> float:
         """Pi = (1 + k) W^{3/2} / sqrt(2 ρ A) (≈ 88.6 W)."""
-        return (
+        return float(
             (1.0 + self.induced_power_correction)
             * self.weight_n**1.5
             / np.sqrt(2.0 * self.air_density_kg_m3 * self.rotor_disc_area_m2)

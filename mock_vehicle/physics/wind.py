@@ -59,9 +59,10 @@ def ou_mean_variance(duration_s: float, wind: WindParams) -> float:
         return 0.0
     if duration_s <= 0.0:
         return sigma2
-    theta = wind.gust_time_constant_s
-    r = theta / duration_s
-    return float(2.0 * sigma2 * r * (1.0 - r * (1.0 - np.exp(-1.0 / r))))
+    u = duration_s / wind.gust_time_constant_s
+    if u < 1e-4:  # the closed form cancels catastrophically here; its series is exact to ~u³
+        return float(sigma2 * (1.0 - u / 3.0 + u * u / 12.0))
+    return float(2.0 * sigma2 / u * (1.0 + np.expm1(-u) / u))
 
 
 def sample_mean_gust(duration_s: float, wind: WindParams, rng: np.random.Generator) -> FloatArray:

@@ -1,5 +1,15 @@
 """Scenarios: the data model, YAML/JSON files, built-in generators, E-VRPTW import."""
 
+from mock_vehicle.scenarios.evrptw import (
+    EvrptwInstance,
+    EvrptwNode,
+    EvrptwScaling,
+    evrptw_scaling,
+    import_evrptw,
+    parse_evrptw,
+    read_evrptw,
+    sample_instance_path,
+)
 from mock_vehicle.scenarios.generators import (
     MAX_FLEET_SIZE,
     MIN_FLEET_SIZE,
@@ -34,6 +44,9 @@ __all__ = [
     "PROFILES",
     "AirframeSpec",
     "Area",
+    "EvrptwInstance",
+    "EvrptwNode",
+    "EvrptwScaling",
     "Fleet",
     "Origin",
     "Scenario",
@@ -45,8 +58,13 @@ __all__ = [
     "VehicleSpec",
     "Wind",
     "builtin_scenario_names",
+    "evrptw_scaling",
     "generate",
+    "import_evrptw",
     "load_scenario",
+    "parse_evrptw",
+    "read_evrptw",
+    "sample_instance_path",
     "save_scenario",
     "scenario_from_text",
     "scenario_to_text",

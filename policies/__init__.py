@@ -1,0 +1,34 @@
+"""Decisions and the world they are trained in: the policy interface, the fleet
+simulators, the greedy dispatcher, and `load` for policies by name or path."""
+
+from policies.interface import (
+    Charge,
+    FleetSnapshot,
+    Hold,
+    MacroAction,
+    Policy,
+    Serve,
+    SpeedLevel,
+    StationView,
+    TaskView,
+    VehicleStatus,
+    VehicleView,
+)
+from policies.registry import HEURISTICS, UnknownPolicyError, load
+
+__all__ = [
+    "HEURISTICS",
+    "Charge",
+    "FleetSnapshot",
+    "Hold",
+    "MacroAction",
+    "Policy",
+    "Serve",
+    "SpeedLevel",
+    "StationView",
+    "TaskView",
+    "UnknownPolicyError",
+    "VehicleStatus",
+    "VehicleView",
+    "load",
+]

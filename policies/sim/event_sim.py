@@ -1,0 +1,193 @@
+"""The event-driven fleet simulator: time jumps from event to event.
+
+Each step of a plan is solved in closed form when it begins: a cruise leg's
+duration comes from the ground speed in the mean wind plus the gust averaged
+over the leg, drawn from its exact Gaussian law (physics.wind); the battery
+drains linearly at constant power, so the moment it would empty is known and
+scheduled as an event. Between events nothing is computed; positions and
+charge in the middle of a step are interpolated when a snapshot needs them.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mock_vehicle.physics.charging import soc_after_charge
+from mock_vehicle.physics.leg import J_PER_WH
+from mock_vehicle.physics.wind import sample_mean_gust
+from mock_vehicle.scenarios.model import Scenario
+from policies.interface import Policy, VehicleStatus
+from policies.sim.world import TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
+
+
+FloatArray = NDArray[np.float64]
+
+
+class _Ev(IntEnum):
+    RELEASE = 0
+    DEADLINE = 1
+    STEP_END = 2
+    CRASH = 3
+    WAKE = 4
+
+
+class EventSimulator(FleetWorld):
+    def __init__(self, scenario: Scenario, policy: Policy, seed: int) -> None:
+        super().__init__(scenario, policy, seed)
+        self._heap: list[tuple[float, int, _Ev, int, int]] = []
+        self._seq = itertools.count()
+        # Each vehicle's motion within its step, one row per vehicle, refreshed only
+        # for vehicles whose step changed: snapshots then project the whole fleet at once.
+        self._kin = np.zeros((len(self.vehicles), 9))
+        self._kin_stale: set[int] = set(range(len(self.vehicles)))
+
+    def _push(self, t: float, kind: _Ev, idx: int, epoch: int = 0) -> None:
+        heapq.heappush(self._heap, (t, next(self._seq), kind, idx, epoch))
+
+    def _run(self) -> float:
+        for task in self.tasks:
+            self._push(task.spec.release_s, _Ev.RELEASE, task.idx)
+        for task in sorted(self.tasks, key=lambda x: x.spec.deadline_s):
+            self._push(task.spec.deadline_s, _Ev.DEADLINE, task.idx)
+        t = 0.0
+        heap = self._heap
+        while heap:
+            t_next = heap[0][0]
+            if t_next > self.horizon_s:
+                t = self.horizon_s
+                break
+            t = max(t, t_next)
+            while heap and heap[0][0] <= t + TIME_EPS_S:
+                _, _, kind, idx, epoch = heapq.heappop(heap)
+                self._handle(kind, idx, epoch, t)
+            if self.epoch_needed:
+                self.decide(t)
+            if self.all_tasks_terminal:
+                break
+        return t
+
+    def _handle(self, kind: _Ev, idx: int, epoch: int, t: float) -> None:
+        if kind is _Ev.RELEASE:
+            self.release_task(self.tasks[idx])
+            return
+        if kind is _Ev.DEADLINE:
+            self.deadline_passed(self.tasks[idx], t)
+            return
+        v = self.vehicles[idx]
+        if epoch != v.epoch or v.status is VehicleStatus.LOST:
+            return  # superseded by a later decision
+        self._settle(v, t)
+        if kind is _Ev.CRASH:
+            self.vehicle_lost(v, t)
+        else:
+            self.finish_step(v, t)
+
+    # ---- the clock ----
+
+    def _begin(self, v: VehicleRT, step: Step, t: float) -> None:
+        kind = step.kind
+        if kind is StepKind.WAIT:
+            v.step_end = step.until_s
+            if math.isfinite(step.until_s):
+                self._push(max(t, step.until_s), _Ev.WAKE, v.idx, v.epoch)
+            return
+        if kind is StepKind.CHARGE:
+            v.step_end = math.inf
+            if v.status is VehicleStatus.CHARGING:
+                self._charging_started(v, t)
+            return
+        if kind is StepKind.CRUISE:
+            duration = self._cruise_duration(v, step)
+            end = t + duration
+            v.vel_e = (step.target_east_m - v.east) / duration
+            v.vel_n = (step.target_north_m - v.north) / duration
+        elif kind is StepKind.HOVER:
+            end = max(t, step.until_s)
+        else:
+            end = t + step.duration_s
+        v.step_end = end
+        rate = self.soc_rate_per_s(v, step.power_w)
+        t_empty = t + v.soc / rate if rate > 0.0 else math.inf
+        if t_empty < end:
+            self._push(t_empty, _Ev.CRASH, v.idx, v.epoch)
+        elif math.isfinite(end):
+            self._push(end, _Ev.WAKE if kind is StepKind.HOVER else _Ev.STEP_END, v.idx, v.epoch)
+
+    def _cruise_duration(self, v: VehicleRT, step: Step) -> float:
+        de = step.target_east_m - v.east
+        dn = step.target_north_m - v.north
+        dist = math.hypot(de, dn)
+        de, dn = de / dist, dn / dist
+        vg_mean = self.ground_speed(de, dn, step.airspeed_m_s, self.wind_e, self.wind_n)
+        gust = sample_mean_gust(dist / vg_mean, self.wind, self.rng)
+        vg = self.ground_speed(de, dn, step.airspeed_m_s, self.wind_e + gust[0], self.wind_n + gust[1])
+        return dist / (vg if vg > 0.0 else vg_mean)
+
+    def _charging_started(self, v: VehicleRT, t: float) -> None:
+        self._kin_stale.add(v.idx)
+        end = self.stations[v.station].busy[v.idx]
+        v.step_end = end
+        self._push(end, _Ev.STEP_END, v.idx, v.epoch)
+
+    def _project(self, v: VehicleRT, t: float) -> tuple[float, float, float, float, float]:
+        """(east, north, alt, soc, energy drawn in Wh) at t within the current step."""
+        step = v.step
+        dt = t - v.step_t0
+        if step is None or dt <= 0.0:
+            return v.east, v.north, v.alt, v.soc, 0.0
+        kind = step.kind
+        if kind is StepKind.WAIT:
+            return v.east, v.north, v.alt, v.soc, 0.0
+        if kind is StepKind.CHARGE:
+            if v.status is not VehicleStatus.CHARGING:
+                return v.east, v.north, v.alt, v.soc, 0.0
+            soc = soc_after_charge(v.step_soc0, dt, v.cap_wh, self.stations[v.station].charger)
+            return v.east, v.north, v.alt, min(soc, step.target_soc), 0.0
+        drain_w = self.drain_w(step.power_w)
+        soc = v.step_soc0 - drain_w * dt / (v.cap_wh * J_PER_WH)
+        east, north, alt = v.east, v.north, v.alt
+        if kind is StepKind.CRUISE:
+            span = v.step_end - v.step_t0
+            frac = 1.0 if span <= 0.0 else min(1.0, dt / span)
+            east = v.step_east0 + frac * (step.target_east_m - v.step_east0)
+            north = v.step_north0 + frac * (step.target_north_m - v.step_north0)
+        elif kind is StepKind.VERTICAL:
+            alt = v.step_alt0 + step.vertical_speed_m_s * dt
+            alt = min(alt, step.alt_to_m) if step.vertical_speed_m_s > 0 else max(alt, step.alt_to_m)
+        return east, north, alt, soc, drain_w * dt / J_PER_WH
+
+    def _settle(self, v: VehicleRT, t: float) -> None:
+        east, north, alt, soc, energy_wh = self._project(v, t)
+        v.east, v.north, v.alt, v.soc = east, north, alt, soc
+        v.energy_wh += energy_wh
+        v.step_t0, v.step_soc0 = t, soc
+        v.step_east0, v.step_north0, v.step_alt0 = east, north, alt
+        self._kin_stale.add(v.idx)
+
+    def _motion_changed(self, v: VehicleRT) -> None:
+        self._kin_stale.add(v.idx)
+
+    def _fleet_now(self, t: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        kin = self._kin
+        for i in self._kin_stale:
+            v = self.vehicles[i]
+            kin[i] = (
+                v.step_t0, v.step_east0, v.step_north0, v.step_alt0, v.step_soc0,
+                v.vel_e, v.vel_n, v.vel_up, v.soc_rate,
+            )
+        self._kin_stale.clear()
+        dt = np.maximum(t - kin[:, 0], 0.0)
+        east = kin[:, 1] + kin[:, 5] * dt
+        north = kin[:, 2] + kin[:, 6] * dt
+        alt = kin[:, 3] + kin[:, 7] * dt
+        soc = kin[:, 4] - kin[:, 8] * dt
+        for v in self.vehicles:
+            if v.status is VehicleStatus.CHARGING:
+                soc[v.idx] = self._project(v, t)[3]
+        return east, north, alt, soc

@@ -1,0 +1,59 @@
+"""Episode metrics (paper §4.1.2) and their aggregation over seeds."""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    """What one episode achieved.
+
+    - `makespan_s`: the latest time at which any vehicle finished its last
+      completed task (paper: M = max_i t_i^end); 0 when nothing was completed.
+    - `completion_rate`: tasks whose service ended by their deadline / all tasks.
+    - `energy_wh`: chemical energy drawn from all batteries in flight (losses included).
+    - `failure_rate`: tasks aborted by a constraint violation (battery
+      depletion, a deadline breached while assigned) / all tasks.
+    - `tasks_expired`: tasks nobody took before their deadline passed.
+    """
+
+    makespan_s: float
+    completion_rate: float
+    energy_wh: float
+    failure_rate: float
+    vehicles_lost: int
+    tasks_total: int
+    tasks_completed: int
+    tasks_failed: int
+    tasks_expired: int
+    decisions: int
+    decision_epochs: int
+    invalid_actions: int
+    charges: int
+    end_time_s: float
+    wall_s: float
+
+    def as_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class MeanStd:
+    mean: float
+    std: float
+
+
+def aggregate(runs: Sequence[EpisodeMetrics]) -> dict[str, MeanStd]:
+    """Mean and sample standard deviation of every metric over several episodes."""
+    if not runs:
+        raise ValueError("no episodes to aggregate")
+    out: dict[str, MeanStd] = {}
+    for f in fields(EpisodeMetrics):
+        values = [float(getattr(r, f.name)) for r in runs]
+        std = statistics.stdev(values) if len(values) > 1 else 0.0
+        out[f.name] = MeanStd(statistics.fmean(values), 0.0 if math.isnan(std) else std)
+    return out
