@@ -91,7 +91,13 @@ class _SpecCosts:
 
 
 def _legs(
-    from_e: FloatArray, from_n: FloatArray, to_e: FloatArray, to_n: FloatArray, airspeed: float, we: float, wn: float
+    from_e: FloatArray,
+    from_n: FloatArray,
+    to_e: FloatArray,
+    to_n: FloatArray,
+    airspeed: float,
+    we: float,
+    wn: float,
 ) -> tuple[FloatArray, FloatArray]:
     """Durations (s) of legs between broadcastable points, inf where unflyable."""
     de = to_e - from_e
@@ -142,15 +148,33 @@ class GreedyPolicy:
             deadline = np.array([t.deadline_s for t in tasks])
             service = np.array([t.service_s for t in tasks])
             priority = np.array([t.priority for t in tasks], dtype=np.float64)
-            home_s, _ = _legs(tk_e[:, None], tk_n[:, None], st_e[None, :], st_n[None, :], c.cruise_airspeed_m_s, we, wn)
+            home_s, _ = _legs(
+                tk_e[:, None],
+                tk_n[:, None],
+                st_e[None, :],
+                st_n[None, :],
+                c.cruise_airspeed_m_s,
+                we,
+                wn,
+            )
             exit_j = home_s.min(axis=1) * c.cruise_w + c.landing_j
             fe = fleet.east_m[free_idx]
             fn = fleet.north_m[free_idx]
             climb_s = np.maximum(0.0, c.cruise_alt_m - fleet.alt_m[free_idx]) / c.climb_rate_m_s
             avail_j = (
-                np.maximum(0.0, fleet.soc[free_idx] - cfg.reserve_soc) * fleet.usable_capacity_wh[free_idx] * J_PER_WH
+                np.maximum(0.0, fleet.soc[free_idx] - cfg.reserve_soc)
+                * fleet.usable_capacity_wh[free_idx]
+                * J_PER_WH
             )
-            leg_s, _ = _legs(fe[:, None], fn[:, None], tk_e[None, :], tk_n[None, :], c.cruise_airspeed_m_s, we, wn)
+            leg_s, _ = _legs(
+                fe[:, None],
+                fn[:, None],
+                tk_e[None, :],
+                tk_n[None, :],
+                c.cruise_airspeed_m_s,
+                we,
+                wn,
+            )
             arrival = now + climb_s[:, None] + leg_s * cfg.time_margin
             on_time = arrival + service[None, :] <= deadline[None, :]
             need_j = (
@@ -187,7 +211,12 @@ class GreedyPolicy:
         return actions
 
     def _idle_action(
-        self, snap: FleetSnapshot, v: VehicleView, energy_limited: bool, c: _SpecCosts, claims: dict[str, int]
+        self,
+        snap: FleetSnapshot,
+        v: VehicleView,
+        energy_limited: bool,
+        c: _SpecCosts,
+        claims: dict[str, int],
     ) -> MacroAction:
         cfg = self.config
         here = snap.station(v.station_id) if (v.station_id is not None and not v.airborne) else None
@@ -199,8 +228,8 @@ class GreedyPolicy:
                 return Charge(here.id, self._target(here))
             if not energy_limited:
                 return Hold()
-        if not (energy_limited or v.airborne):
-            return Hold()
+        if not (energy_limited or v.airborne) or (here is not None and v.soc >= cfg.charge_target_soc - 0.01):
+            return Hold()  # nothing to do, or energy-limited with a full pack: charging won't help
         station = self._best_station(snap, v, c, claims)
         return Charge(station.id, self._target(station))
 
@@ -214,8 +243,13 @@ class GreedyPolicy:
         st_e = np.array([s.east_m for s in stations])
         st_n = np.array([s.north_m for s in stations])
         leg_s, _ = _legs(
-            np.array(v.east_m), np.array(v.north_m), st_e, st_n, c.cruise_airspeed_m_s,
-            snap.wind_east_m_s, snap.wind_north_m_s,
+            np.array(v.east_m),
+            np.array(v.north_m),
+            st_e,
+            st_n,
+            c.cruise_airspeed_m_s,
+            snap.wind_east_m_s,
+            snap.wind_north_m_s,
         )
         climb_s = max(0.0, c.cruise_alt_m - v.alt_m) / c.climb_rate_m_s
         land_s = c.cruise_alt_m / c.descent_rate_m_s

@@ -11,6 +11,7 @@ import pytest
 from mock_vehicle.physics.battery import soc_after
 from mock_vehicle.physics.charging import charge_time_s
 from mock_vehicle.physics.leg import fly_leg
+from mock_vehicle.physics.vertical import landing, takeoff
 from mock_vehicle.scenarios import (
     EvrptwInstance,
     Scenario,
@@ -183,17 +184,20 @@ def test_battery_range_matches_q_over_r() -> None:
     scenario = import_evrptw(instance, metres_per_unit=30.0)
     spec = scenario.fleet.spec
     range_m = instance.tank_capacity / instance.consumption_rate * 30.0
-    leg = fly_leg((0.0, 0.0), (range_m, 0.0), spec.cruise_airspeed_m_s, (0.0, 0.0), spec.rotorcraft)
-    assert soc_after(1.0, leg.power_w, leg.duration_s, spec.battery, 1.0) == pytest.approx(
-        0.0, abs=1e-9
-    )
-    # Three quarters of the range leaves a quarter of the charge: linear in distance.
-    three_q = fly_leg(
-        (0.0, 0.0), (0.75 * range_m, 0.0), spec.cruise_airspeed_m_s, (0.0, 0.0), spec.rotorcraft
-    )
-    assert soc_after(1.0, three_q.power_w, three_q.duration_s, spec.battery, 1.0) == pytest.approx(
-        0.25
-    )
+    up = takeoff(spec.cruise_alt_m, spec.climb_rate_m_s, spec.rotorcraft)
+    down = landing(spec.cruise_alt_m, spec.descent_rate_m_s, spec.rotorcraft)
+
+    def after_trip(distance_m: float) -> float:
+        leg = fly_leg((0.0, 0.0), (distance_m, 0.0), spec.cruise_airspeed_m_s, (0.0, 0.0), spec.rotorcraft)
+        soc = soc_after(1.0, up.power_w, up.duration_s, spec.battery, 1.0)
+        soc = soc_after(soc, leg.power_w, leg.duration_s, spec.battery, 1.0)
+        return soc_after(soc, down.power_w, down.duration_s, spec.battery, 1.0)
+
+    # Take off, fly the whole range, land: the pack is exactly empty.
+    assert after_trip(range_m) == pytest.approx(0.0, abs=1e-9)
+    # A quarter of the range left unflown leaves its share of the charge: linear in distance.
+    cruise_share = after_trip(0.0)  # what the take-off and landing leave for cruise
+    assert after_trip(0.75 * range_m) == pytest.approx(0.25 * cruise_share)
 
 
 def test_battery_capacity_replaces_the_given_spec_only() -> None:

@@ -89,9 +89,7 @@ def test_crosswind_alone_costs_energy() -> None:
     epm = [_energy_per_ground_metre((0.0, c)) for c in crosswinds]
     assert np.all(np.diff(epm) > 0.0)
     # Symmetric in the side it blows from.
-    assert _energy_per_ground_metre((0.0, 7.0)) == pytest.approx(
-        _energy_per_ground_metre((0.0, -7.0))
-    )
+    assert _energy_per_ground_metre((0.0, 7.0)) == pytest.approx(_energy_per_ground_metre((0.0, -7.0)))
 
 
 @pytest.mark.parametrize("crosswind", [AIRSPEED, AIRSPEED + 0.01, 2.0 * AIRSPEED, -AIRSPEED - 3.0])
@@ -197,9 +195,7 @@ def test_eco_airspeed_rises_with_headwind() -> None:
 
 
 def test_eco_airspeed_falls_with_tailwind() -> None:
-    speeds = [
-        eco_airspeed_m_s([1.0, 0.0], [t, 0.0], MAX_AIRSPEED) for t in np.linspace(0.0, 10.0, 11)
-    ]
+    speeds = [eco_airspeed_m_s([1.0, 0.0], [t, 0.0], MAX_AIRSPEED) for t in np.linspace(0.0, 10.0, 11)]
     assert np.all(np.diff(speeds) < 0.0)
 
 
@@ -225,9 +221,7 @@ TICK_S = 0.1
 START = np.array([0.0, 0.0])
 END = np.array([1500.0, 1300.0])  # ≈ 1985 m, oblique to the wind
 GUST_FREE = WindParams(mean_east_m_s=3.0, mean_north_m_s=-2.0)
-GUSTY = WindParams(
-    mean_east_m_s=3.0, mean_north_m_s=-2.0, gust_std_m_s=1.0, gust_time_constant_s=15.0
-)
+GUSTY = WindParams(mean_east_m_s=3.0, mean_north_m_s=-2.0, gust_std_m_s=1.0, gust_time_constant_s=15.0)
 
 
 def _integrate_leg(

@@ -126,12 +126,15 @@ def test_climb_follows_axial_momentum_theory() -> None:
     assert vertical_power_w(vz) == pytest.approx(expected, rel=1e-12)
 
 
-def test_slow_descent_costs_slightly_less_than_hover() -> None:
+def test_slow_descent_costs_about_hover() -> None:
     # PX4 landing speeds (0.7–1 m/s) sit in the vortex-ring onset: close to hover power.
     for vz in (-0.7, -1.0):
-        p = vertical_power_w(vz)
-        assert p < P.hover_power_w
-        assert p > 0.95 * P.hover_power_w
+        assert vertical_power_w(vz) == pytest.approx(P.hover_power_w, rel=0.01)
+    # Faster descents cost less, down to the blade profile power, never below it.
+    assert vertical_power_w(-3.0) < vertical_power_w(-1.0)
+    powers = [vertical_power_w(float(vz)) for vz in np.linspace(-MAX_DESCENT_RATIO * V0, 0.0, 41)]
+    assert min(powers) >= P.blade_profile_power_w
+    assert vertical_power_w(-MAX_DESCENT_RATIO * V0) == pytest.approx(P.blade_profile_power_w)
 
 
 def test_descent_within_range_is_finite() -> None:

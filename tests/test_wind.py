@@ -13,9 +13,7 @@ from mock_vehicle.physics.wind import (
     sample_mean_gust,
 )
 
-GUSTY = WindParams(
-    mean_east_m_s=3.0, mean_north_m_s=-2.0, gust_std_m_s=1.5, gust_time_constant_s=15.0
-)
+GUSTY = WindParams(mean_east_m_s=3.0, mean_north_m_s=-2.0, gust_std_m_s=1.5, gust_time_constant_s=15.0)
 CALM = WindParams(mean_east_m_s=3.0, mean_north_m_s=-2.0)
 
 
@@ -111,9 +109,7 @@ def test_mean_variance_matches_the_autocovariance_double_integral(window_s: floa
     # Var = (1/T²) ∫∫ σ² e^{−|t−s|/θ} ds dt, evaluated by brute-force quadrature.
     n = 2000
     t = (np.arange(n) + 0.5) * window_s / n
-    cov = GUSTY.gust_std_m_s**2 * np.exp(
-        -np.abs(t[:, None] - t[None, :]) / GUSTY.gust_time_constant_s
-    )
+    cov = GUSTY.gust_std_m_s**2 * np.exp(-np.abs(t[:, None] - t[None, :]) / GUSTY.gust_time_constant_s)
     assert ou_mean_variance(window_s, GUSTY) == pytest.approx(cov.mean(), rel=1e-4)
 
 

@@ -16,7 +16,13 @@ from mock_vehicle.physics.battery import (
     usable_capacity_wh,
 )
 from mock_vehicle.physics.charging import ChargerParams, charge_time_s, soc_after_charge
-from mock_vehicle.physics.leg import J_PER_WH, LegResult, eco_airspeed_m_s, fly_leg, ground_speed_m_s
+from mock_vehicle.physics.leg import (
+    J_PER_WH,
+    LegResult,
+    eco_airspeed_m_s,
+    fly_leg,
+    ground_speed_m_s,
+)
 from mock_vehicle.physics.power import (
     REFERENCE_ROTORCRAFT,
     RotorcraftParams,

@@ -135,11 +135,15 @@ def eco_airspeed_m_s(
         vg = along + np.sqrt(max(va**2 - cross**2, 0.0))
         return float(forward_power_w(va, params)) / max(float(vg), 1e-9)
 
-    return golden_section_min(cost, min_va, max_airspeed_m_s, tol=1e-3)
+    return float(golden_section_min(cost, min_va, max_airspeed_m_s, tol=1e-3))
 
 
 def track_ground_speed_m_s(
-    track_east: float, track_north: float, airspeed_m_s: float, wind_east_m_s: float, wind_north_m_s: float
+    track_east: float,
+    track_north: float,
+    airspeed_m_s: float,
+    wind_east_m_s: float,
+    wind_north_m_s: float,
 ) -> float:
     """Scalar `ground_speed_m_s` for the simulators' hot loops: 0.0 when the track cannot be held."""
     along = track_east * wind_east_m_s + track_north * wind_north_m_s

@@ -96,7 +96,9 @@ def forward_power_w(airspeed_m_s: ArrayLike, params: RotorcraftParams = REFERENC
     return np.asarray(blade + induced + parasite, dtype=np.float64)
 
 
-def energy_per_metre_j_m(airspeed_m_s: ArrayLike, params: RotorcraftParams = REFERENCE_ROTORCRAFT) -> FloatArray:
+def energy_per_metre_j_m(
+    airspeed_m_s: ArrayLike, params: RotorcraftParams = REFERENCE_ROTORCRAFT
+) -> FloatArray:
     """Energy per metre of air travelled, P(V)/V (still air). Infinite at V = 0."""
     v = np.asarray(airspeed_m_s, dtype=np.float64)
     with np.errstate(divide="ignore"):
@@ -113,7 +115,7 @@ def vertical_power_w(vertical_speed_m_s: float, params: RotorcraftParams = REFER
     """Power in axial (vertical) flight; positive speed is climb.
 
     Climb: P = P0 + W·v_z + (1+k)·W·v_i with v_i = −v_z/2 + sqrt((v_z/2)² + v0²).
-    Descent (0 < −v_z ≤ 2 v0): P = P0 + (1+k)·W·(v_z + v_i), v_i from Johnson's fit.
+    Descent (0 < −v_z ≤ 2 v0): the same form with v_i from Johnson's fit, floored at P0.
     Both reduce to the hover power at v_z = 0.
     """
     vz = float(vertical_speed_m_s)
@@ -129,8 +131,9 @@ def vertical_power_w(vertical_speed_m_s: float, params: RotorcraftParams = REFER
         raise ValueError(
             f"descent at {-vz:.2f} m/s exceeds the modelled range (≤ {MAX_DESCENT_RATIO * v0:.2f} m/s)"
         )
-    ratio = sum(c * x**i for i, c in enumerate(_JOHNSON_DESCENT_COEFFS))
-    return float(p0 + (1.0 + k) * w * (vz + ratio * v0))
+    vi = v0 * sum(c * x**i for i, c in enumerate(_JOHNSON_DESCENT_COEFFS))
+    # Near 2·v0 the rotor windmills; motors recover nothing, the profile power stays.
+    return float(max(p0, p0 + w * vz + (1.0 + k) * w * vi))
 
 
 def golden_section_min(func: Callable[[float], float], lo: float, hi: float, tol: float = 1e-6) -> float:

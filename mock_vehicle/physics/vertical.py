@@ -5,9 +5,11 @@ from __future__ import annotations
 from mock_vehicle.physics.leg import LegResult
 from mock_vehicle.physics.power import REFERENCE_ROTORCRAFT, RotorcraftParams, vertical_power_w
 
-# PX4 defaults: MPC_TKO_SPEED 1.5 m/s, MPC_LAND_SPEED 0.7 m/s.
+# PX4 defaults: MPC_TKO_SPEED 1.5 m/s. PX4 descends at MPC_Z_V_AUTO_DN (1.5 m/s)
+# and slows to MPC_LAND_SPEED (0.7 m/s) near the ground; 1.0 m/s is the average
+# we use over a 30 m descent.
 DEFAULT_CLIMB_RATE_M_S = 1.5
-DEFAULT_DESCENT_RATE_M_S = 0.7
+DEFAULT_DESCENT_RATE_M_S = 1.0
 
 
 def vertical_leg(
@@ -30,11 +32,17 @@ def vertical_leg(
     return LegResult(True, abs(dz), 0.0, rate, duration, power, power * duration)
 
 
-def takeoff(alt_m: float, climb_rate_m_s: float = DEFAULT_CLIMB_RATE_M_S,
-            params: RotorcraftParams = REFERENCE_ROTORCRAFT) -> LegResult:
+def takeoff(
+    alt_m: float,
+    climb_rate_m_s: float = DEFAULT_CLIMB_RATE_M_S,
+    params: RotorcraftParams = REFERENCE_ROTORCRAFT,
+) -> LegResult:
     return vertical_leg(0.0, alt_m, climb_rate_m_s=climb_rate_m_s, params=params)
 
 
-def landing(alt_m: float, descent_rate_m_s: float = DEFAULT_DESCENT_RATE_M_S,
-            params: RotorcraftParams = REFERENCE_ROTORCRAFT) -> LegResult:
+def landing(
+    alt_m: float,
+    descent_rate_m_s: float = DEFAULT_DESCENT_RATE_M_S,
+    params: RotorcraftParams = REFERENCE_ROTORCRAFT,
+) -> LegResult:
     return vertical_leg(alt_m, 0.0, descent_rate_m_s=descent_rate_m_s, params=params)

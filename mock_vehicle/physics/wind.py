@@ -38,7 +38,9 @@ def ou_step(gust_m_s: FloatArray, dt_s: float, wind: WindParams, rng: np.random.
         return np.zeros_like(gust_m_s)
     decay = np.exp(-dt_s / wind.gust_time_constant_s)
     noise_std = wind.gust_std_m_s * np.sqrt(1.0 - decay**2)
-    return np.asarray(gust_m_s * decay + rng.normal(0.0, noise_std, size=np.shape(gust_m_s)), dtype=np.float64)
+    return np.asarray(
+        gust_m_s * decay + rng.normal(0.0, noise_std, size=np.shape(gust_m_s)), dtype=np.float64
+    )
 
 
 def ou_stationary_sample(wind: WindParams, rng: np.random.Generator, size: int | None = None) -> FloatArray:

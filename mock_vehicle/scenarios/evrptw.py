@@ -32,9 +32,11 @@ Mapping (docs/scenarios.md, "E-VRPTW instances", has the derivations):
   default fleet.
 - Battery. The instance's range Q/r units is Q/r·k metres; the capacity is the
   chemical energy our drone draws flying that far at cruise in still air,
-  E = battery_drain_rate_w(forward_power_w(V))·(Q/r·k/V), so the discharge
-  efficiency is included. It replaces `spec.battery_capacity_wh`; the rest of
-  `spec` (airframe, speeds, cells, resistance) is kept.
+  E = battery_drain_rate_w(forward_power_w(V))·(Q/r·k/V) + E_takeoff + E_landing,
+  so the discharge efficiency is included and one take-off and one landing
+  (which the instance does not have) do not eat into the range. It replaces
+  `spec.battery_capacity_wh`; the rest of `spec` (airframe, speeds, cells,
+  resistance) is kept.
 - Stations. The depot is a station with id ``"depot"``; each ``f`` node is a
   station with its StringID, except one at exactly the depot's coordinates,
   which merges into the depot. All get `pads` pads (default 2). A full
@@ -44,8 +46,9 @@ Mapping (docs/scenarios.md, "E-VRPTW instances", has the derivations):
   ``uav0``… start landed at the depot with soc 1.0 and state of health 1.0.
 - horizon_s = depot DueDate·s; calm wind.
 
-What the mapping does not carry over: take-off, landing and hovering in
-service cost time and energy here but none in the instance; charging above the
+What the mapping does not carry over: take-off and landing cost time here
+(their energy is added to the battery), hovering in service costs time and
+energy here but none in the instance; charging above the
 CC–CV knee (0.8) is slower than the instance's linear rate. An instance that
 is just feasible may therefore be infeasible as a scenario.
 """
@@ -66,6 +69,7 @@ from pydantic import ValidationError
 from mock_vehicle.physics.battery import battery_drain_rate_w
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.physics.power import forward_power_w
+from mock_vehicle.physics.vertical import landing, takeoff
 from mock_vehicle.scenarios.io import ScenarioError, format_validation_error
 from mock_vehicle.scenarios.model import (
     Area,
@@ -199,21 +203,15 @@ def _parse_node(tokens: list[str], source: str, line: int) -> EvrptwNode:
         )
     node_id, kind = tokens[0], tokens[1]
     if kind not in NODE_TYPES:
-        raise _fail(
-            source, line, f"unknown node type {kind!r} for {node_id!r} (expected d, f or c)"
-        )
+        raise _fail(source, line, f"unknown node type {kind!r} for {node_id!r} (expected d, f or c)")
     x, y, demand, ready, due, service = (
         _number(tok, col, source, line) for tok, col in zip(tokens[2:], COLUMNS[2:], strict=True)
     )
     for column, value in (("demand", demand), ("ReadyTime", ready), ("ServiceTime", service)):
         if value < 0.0:
-            raise _fail(
-                source, line, f"{column} of {node_id!r} must not be negative, got {value:g}"
-            )
+            raise _fail(source, line, f"{column} of {node_id!r} must not be negative, got {value:g}")
     if due < ready:
-        raise _fail(
-            source, line, f"DueDate {due:g} of {node_id!r} is before its ReadyTime {ready:g}"
-        )
+        raise _fail(source, line, f"DueDate {due:g} of {node_id!r} is before its ReadyTime {ready:g}")
     node_type: NodeType = "d" if kind == "d" else "f" if kind == "f" else "c"
     return EvrptwNode(node_id, node_type, x, y, demand, ready, due, service, line)
 
@@ -227,9 +225,7 @@ def parse_evrptw(text: str, source: str = "<text>") -> EvrptwInstance:
     header_line, header = numbered[0]
     header_tokens = header.split()
     if header_tokens[0].lower() != COLUMNS[0].lower() or len(header_tokens) != len(COLUMNS):
-        raise _fail(
-            source, header_line, f"expected the header {' '.join(COLUMNS)!r}, got {header!r}"
-        )
+        raise _fail(source, header_line, f"expected the header {' '.join(COLUMNS)!r}, got {header!r}")
 
     nodes: list[EvrptwNode] = []
     seen_ids: dict[str, int] = {}
@@ -251,9 +247,7 @@ def parse_evrptw(text: str, source: str = "<text>") -> EvrptwInstance:
                     f"unknown parameter {key!r} (expected one of {', '.join(PARAMETERS)})",
                 )
             if key in params:
-                raise _fail(
-                    source, line_no, f"parameter {key} given twice (first on line {params[key][1]})"
-                )
+                raise _fail(source, line_no, f"parameter {key} given twice (first on line {params[key][1]})")
             value = _number(match["value"].strip(), f"parameter {key}", source, line_no)
             if value <= 0.0:
                 raise _fail(
@@ -346,12 +340,21 @@ def evrptw_scaling(
 
     range_m = instance.range_units * metres_per_unit
     try:
-        drain_w = float(
-            battery_drain_rate_w(forward_power_w(cruise, spec.rotorcraft), spec.battery)
-        )
+        drain_w = float(battery_drain_rate_w(forward_power_w(cruise, spec.rotorcraft), spec.battery))
     except ValueError as err:
         raise ScenarioError(f"{instance.source}: the vehicle spec cannot cruise: {err}") from err
-    capacity_wh = drain_w * (range_m / cruise) / J_PER_WH
+    # The instance has no take-off or landing; we add one of each so the full
+    # range is still there in cruise between two stations.
+    vertical_j = float(
+        battery_drain_rate_w(
+            takeoff(spec.cruise_alt_m, spec.climb_rate_m_s, spec.rotorcraft).power_w, spec.battery
+        )
+    ) * (spec.cruise_alt_m / spec.climb_rate_m_s) + float(
+        battery_drain_rate_w(
+            landing(spec.cruise_alt_m, spec.descent_rate_m_s, spec.rotorcraft).power_w, spec.battery
+        )
+    ) * (spec.cruise_alt_m / spec.descent_rate_m_s)
+    capacity_wh = (drain_w * (range_m / cruise) + vertical_j) / J_PER_WH
     full_recharge_s = instance.tank_capacity * instance.inverse_recharge_rate * seconds_per_unit
     charge_power_w = capacity_wh * J_PER_WH / full_recharge_s
     return EvrptwScaling(
@@ -367,9 +370,7 @@ def evrptw_scaling(
 
 def _default_fleet_size(instance: EvrptwInstance) -> int:
     if instance.load_capacity is None:
-        raise ScenarioError(
-            f"{instance.source}: no load capacity C to size the fleet from; pass n_vehicles"
-        )
+        raise ScenarioError(f"{instance.source}: no load capacity C to size the fleet from; pass n_vehicles")
     # Rounded first so that a float sum a hair above a whole number of loads does not add a vehicle.
     return max(1, math.ceil(round(instance.total_demand / instance.load_capacity, 9)))
 
@@ -468,9 +469,7 @@ def import_evrptw(
                 )
             )
         vehicles = [
-            VehicleConfig(
-                id=f"uav{i}", east_m=depot_east, north_m=depot_north, soc=1.0, state_of_health=1.0
-            )
+            VehicleConfig(id=f"uav{i}", east_m=depot_east, north_m=depot_north, soc=1.0, state_of_health=1.0)
             for i in range(n_vehicles)
         ]
         xs = [n.x for n in instance.nodes]

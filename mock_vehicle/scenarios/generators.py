@@ -206,7 +206,13 @@ def generate(name: str, n_vehicles: int, seed: int) -> Scenario:
     tasks = []
     for j in range(n_tasks):
         trips = [
-            fly_leg((s.east_m, s.north_m), (xs[j], ys[j]), spec.cruise_airspeed_m_s, wind_vec, spec.rotorcraft)
+            fly_leg(
+                (s.east_m, s.north_m),
+                (xs[j], ys[j]),
+                spec.cruise_airspeed_m_s,
+                wind_vec,
+                spec.rotorcraft,
+            )
             for s in stations
         ]
         shortest = min((t.duration_s for t in trips if t.feasible), default=side / spec.cruise_airspeed_m_s)

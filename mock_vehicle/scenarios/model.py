@@ -179,7 +179,11 @@ class Scenario(_Model):
                 if i in seen:
                     raise ValueError(f"duplicate {kind} id {i!r}")
                 seen.add(i)
-        for label, items in (("vehicle", self.fleet.vehicles), ("station", self.stations), ("task", self.tasks)):
+        for label, items in (
+            ("vehicle", self.fleet.vehicles),
+            ("station", self.stations),
+            ("task", self.tasks),
+        ):
             for item in items:
                 if not self.area.contains(item.east_m, item.north_m):
                     raise ValueError(

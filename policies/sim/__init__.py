@@ -5,4 +5,11 @@ from policies.sim.metrics import EpisodeMetrics, MeanStd, aggregate
 from policies.sim.tick_sim import TickSimulator
 from policies.sim.world import FleetWorld
 
-__all__ = ["EpisodeMetrics", "EventSimulator", "FleetWorld", "MeanStd", "TickSimulator", "aggregate"]
+__all__ = [
+    "EpisodeMetrics",
+    "EventSimulator",
+    "FleetWorld",
+    "MeanStd",
+    "TickSimulator",
+    "aggregate",
+]

@@ -25,7 +25,6 @@ from mock_vehicle.scenarios.model import Scenario
 from policies.interface import Policy, VehicleStatus
 from policies.sim.world import TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
 
-
 FloatArray = NDArray[np.float64]
 
 
@@ -178,8 +177,15 @@ class EventSimulator(FleetWorld):
         for i in self._kin_stale:
             v = self.vehicles[i]
             kin[i] = (
-                v.step_t0, v.step_east0, v.step_north0, v.step_alt0, v.step_soc0,
-                v.vel_e, v.vel_n, v.vel_up, v.soc_rate,
+                v.step_t0,
+                v.step_east0,
+                v.step_north0,
+                v.step_alt0,
+                v.step_soc0,
+                v.vel_e,
+                v.vel_n,
+                v.vel_up,
+                v.soc_rate,
             )
         self._kin_stale.clear()
         dt = np.maximum(t - kin[:, 0], 0.0)

@@ -22,7 +22,6 @@ from mock_vehicle.scenarios.model import Scenario
 from policies.interface import Policy, VehicleStatus
 from policies.sim.world import TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
 
-
 FloatArray = NDArray[np.float64]
 
 
@@ -41,7 +40,9 @@ class TickSimulator(FleetWorld):
         k = 0
         t = 0.0
         while t <= self.horizon_s:
-            while next_release < len(self.tasks) and self.tasks[next_release].spec.release_s <= t + TIME_EPS_S:
+            while (
+                next_release < len(self.tasks) and self.tasks[next_release].spec.release_s <= t + TIME_EPS_S
+            ):
                 self.release_task(self.tasks[next_release])
                 next_release += 1
             while next_deadline < len(by_deadline) and by_deadline[next_deadline].spec.deadline_s <= t:
@@ -91,7 +92,11 @@ class TickSimulator(FleetWorld):
                 dn = step.target_north_m - v.north
                 dist = math.hypot(de, dn)
                 vg = self.ground_speed(
-                    de / dist, dn / dist, step.airspeed_m_s, self.wind_e + gust[0], self.wind_n + gust[1]
+                    de / dist,
+                    dn / dist,
+                    step.airspeed_m_s,
+                    self.wind_e + gust[0],
+                    self.wind_n + gust[1],
                 )
                 left = dist / vg if vg > 0.0 else math.inf
             elif kind is StepKind.HOVER:

@@ -109,7 +109,13 @@ class TaskRT:
         self.assigned = -1
         self.failure_reason: str | None = None
         self.view = TaskView(
-            spec.id, spec.east_m, spec.north_m, spec.release_s, spec.deadline_s, spec.service_s, spec.priority
+            spec.id,
+            spec.east_m,
+            spec.north_m,
+            spec.release_s,
+            spec.deadline_s,
+            spec.service_s,
+            spec.priority,
         )
 
 
@@ -195,7 +201,7 @@ class VehicleRT:
         return self.alt > 0.0
 
 
-class InvalidAction(Exception):
+class InvalidActionError(Exception):
     """An action the world refuses; the vehicle holds instead."""
 
 
@@ -301,7 +307,9 @@ class FleetWorld(abc.ABC):
         de, dn = de / dist, dn / dist
         airspeed = self.airspeed_for(level, de, dn)
         if self.ground_speed(de, dn, airspeed, self.wind_e, self.wind_n) <= 0.0:
-            raise InvalidAction(f"leg to ({east:.0f}, {north:.0f}) cannot be flown at {airspeed:.1f} m/s in this wind")
+            raise InvalidActionError(
+                f"leg to ({east:.0f}, {north:.0f}) cannot be flown at {airspeed:.1f} m/s in this wind"
+            )
         return Step(
             StepKind.CRUISE,
             power_w=self.forward_power(airspeed),
@@ -315,19 +323,19 @@ class FleetWorld(abc.ABC):
         if isinstance(action, Serve):
             ti = self.task_index.get(action.task_id)
             if ti is None:
-                raise InvalidAction(f"unknown task {action.task_id!r}")
+                raise InvalidActionError(f"unknown task {action.task_id!r}")
             task = self.tasks[ti]
             if task.state is not TaskState.OPEN:
-                raise InvalidAction(f"task {action.task_id!r} is {task.state.name.lower()}, not open")
+                raise InvalidActionError(f"task {action.task_id!r} is {task.state.name.lower()}, not open")
             steps.append(self._climb_step(v.alt))
             steps.append(self._cruise_step(v, task.spec.east_m, task.spec.north_m, action.speed))
             steps.append(Step(StepKind.SERVE, task.spec.service_s, self.hover_power_w))
         elif isinstance(action, Charge):
             si = self.station_index.get(action.station_id)
             if si is None:
-                raise InvalidAction(f"unknown station {action.station_id!r}")
+                raise InvalidActionError(f"unknown station {action.station_id!r}")
             if not 0.0 < action.target_soc <= 1.0:
-                raise InvalidAction(f"target_soc {action.target_soc} outside (0, 1]")
+                raise InvalidActionError(f"target_soc {action.target_soc} outside (0, 1]")
             station = self.stations[si]
             if not (v.station == si and not v.airborne):
                 steps.append(self._climb_step(v.alt))
@@ -336,7 +344,7 @@ class FleetWorld(abc.ABC):
             if v.soc < action.target_soc:
                 steps.append(Step(StepKind.CHARGE, station=si, target_soc=action.target_soc))
             if not any(step is not None for step in steps):
-                raise InvalidAction("already charged to the target at that station")
+                raise InvalidActionError("already charged to the target at that station")
         else:
             until = math.inf if action.until_s is None else action.until_s
             kind = StepKind.HOVER if v.airborne else StepKind.WAIT
@@ -372,7 +380,7 @@ class FleetWorld(abc.ABC):
                 action = Hold()
             try:
                 plan = self.build_plan(v, action)
-            except InvalidAction as err:
+            except InvalidActionError as err:
                 self.invalid_actions += 1
                 log.debug("t=%.1f %s: invalid action %s: %s", t, v.id, action, err)
                 action = Hold()

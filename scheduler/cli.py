@@ -1,0 +1,198 @@
+"""The `uavsched` command line.
+
+Errors in what the user typed or pointed at (an unknown scenario, a fleet size
+out of range, an unreadable or invalid file) exit with status 2 and one line
+on stderr naming the problem; nothing else calls `sys.exit`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from mock_vehicle.scenarios import (
+    MAX_FLEET_SIZE,
+    MIN_FLEET_SIZE,
+    Scenario,
+    ScenarioError,
+    UnknownScenarioError,
+    builtin_scenario_names,
+    generate,
+    import_evrptw,
+    load_scenario,
+    save_scenario,
+    scenario_to_text,
+)
+from policies.registry import UnknownPolicyError, load
+from policies.sim import EpisodeMetrics, EventSimulator, TickSimulator
+
+app = typer.Typer(
+    name="uavsched",
+    help="Fleet scheduler for PX4 drones: scenarios, simulation, (later) training and the daemon.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+scenario_app = typer.Typer(help="Built-in scenarios and scenario files.", no_args_is_help=True)
+app.add_typer(scenario_app, name="scenario")
+
+out = Console(soft_wrap=True)
+err = Console(stderr=True, soft_wrap=True)
+
+
+class OutputFormat(StrEnum):
+    yaml = "yaml"
+    json = "json"
+
+
+class Engine(StrEnum):
+    event = "event"
+    tick = "tick"
+
+
+def _fail(message: str) -> typer.Exit:
+    err.print(f"[bold red]error:[/] {message}", highlight=False)
+    return typer.Exit(code=2)
+
+
+def _resolve_scenario(name: str | None, n: int | None, seed: int, scenario_file: Path | None) -> Scenario:
+    """A built-in scenario by name and size, or a file (.yaml/.yml/.json, or .txt for E-VRPTW)."""
+    if (name is None) == (scenario_file is None):
+        raise _fail("give either --scenario NAME --n N or --scenario-file PATH")
+    try:
+        if scenario_file is not None:
+            if scenario_file.suffix.lower() == ".txt":
+                if not scenario_file.is_file():
+                    raise ScenarioError(f"{scenario_file}: no such file")
+                return import_evrptw(scenario_file, n_vehicles=n)
+            return load_scenario(scenario_file)
+        if name is None or n is None:
+            raise _fail("--n is required with --scenario")
+        return generate(name, n, seed)
+    except (UnknownScenarioError, ScenarioError, ValueError) as e:
+        raise _fail(str(e)) from e
+
+
+NOption = Annotated[
+    int | None,
+    typer.Option("--n", help=f"Fleet size ({MIN_FLEET_SIZE}–{MAX_FLEET_SIZE}; the paper runs 10–50)."),
+]
+SeedOption = Annotated[int, typer.Option("--seed", help="Seed of the scenario generator and of the episode.")]
+
+
+@scenario_app.command("list")
+def scenario_list() -> None:
+    """List the built-in scenarios."""
+    from mock_vehicle.scenarios import PROFILES
+
+    for name in builtin_scenario_names():
+        out.print(f"{name}: {PROFILES[name].description}", highlight=False)
+
+
+@scenario_app.command("show")
+def scenario_show(
+    name: Annotated[str, typer.Argument(help="Built-in scenario: baseline, temporal, multi_constraint.")],
+    n: NOption = 10,
+    seed: SeedOption = 0,
+    fmt: Annotated[OutputFormat, typer.Option("--format", help="Output format.")] = OutputFormat.yaml,
+) -> None:
+    """Print a built-in scenario as YAML or JSON (save it, edit it, run it with --scenario-file)."""
+    scenario = _resolve_scenario(name, n, seed, None)
+    typer.echo(scenario_to_text(scenario, fmt.value), nl=False)
+
+
+@scenario_app.command("import-evrptw")
+def scenario_import(
+    path: Annotated[Path, typer.Argument(help="E-VRPTW instance (Schneider et al. 2014 format).")],
+    output: Annotated[Path, typer.Option("--out", help="Where to write the scenario (.yaml or .json).")],
+    n: NOption = None,
+) -> None:
+    """Convert an E-VRPTW text instance into a scenario file (scaling in docs/scenarios.md)."""
+    scenario = _resolve_scenario(None, n, 0, path)
+    save_scenario(scenario, output)
+    out.print(
+        f"wrote {output}: {len(scenario.tasks)} tasks, {len(scenario.stations)} stations, "
+        f"{scenario.n_vehicles} vehicles",
+        highlight=False,
+    )
+
+
+def _summary_table(scenario: Scenario, policy: str, metrics: EpisodeMetrics) -> Table:
+    table = Table(title=f"{scenario.name} · N={scenario.n_vehicles} · {policy}", show_header=False)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    rows = [
+        ("makespan", f"{metrics.makespan_s / 60.0:.1f} min"),
+        ("completion rate", f"{metrics.completion_rate:.1%}"),
+        ("failure rate", f"{metrics.failure_rate:.1%}"),
+        ("energy", f"{metrics.energy_wh:.0f} Wh"),
+        ("tasks completed / total", f"{metrics.tasks_completed} / {metrics.tasks_total}"),
+        ("tasks expired / failed", f"{metrics.tasks_expired} / {metrics.tasks_failed}"),
+        ("vehicles lost", str(metrics.vehicles_lost)),
+        ("charges", str(metrics.charges)),
+        ("decisions (epochs)", f"{metrics.decisions} ({metrics.decision_epochs})"),
+        ("simulated time", f"{metrics.end_time_s / 60.0:.1f} min"),
+        ("wall time", f"{metrics.wall_s * 1000.0:.0f} ms"),
+    ]
+    for k, v in rows:
+        table.add_row(k, v)
+    return table
+
+
+@app.command()
+def simulate(
+    scenario_name: Annotated[str | None, typer.Option("--scenario", help="Built-in scenario name.")] = None,
+    n: NOption = None,
+    scenario_file: Annotated[
+        Path | None,
+        typer.Option("--scenario-file", help="Scenario file (.yaml/.json) or E-VRPTW instance (.txt)."),
+    ] = None,
+    policy: Annotated[str, typer.Option("--policy", help="Policy name or checkpoint path.")] = "greedy",
+    seed: SeedOption = 0,
+    engine: Annotated[
+        Engine, typer.Option("--engine", help="event (fast) or tick (1 s reference).")
+    ] = Engine.event,
+    as_json: Annotated[bool, typer.Option("--json", help="End with one JSON object of the metrics.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log every decision and failure.")] = False,
+) -> None:
+    """Run one episode in the fast fleet simulator and print its metrics."""
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.WARNING, format="%(levelname)s %(message)s"
+    )
+    scenario = _resolve_scenario(scenario_name, n, seed, scenario_file)
+    try:
+        pol = load(policy)
+    except UnknownPolicyError as e:
+        raise _fail(str(e)) from e
+    sim_cls = EventSimulator if engine is Engine.event else TickSimulator
+    started = time.perf_counter()
+    metrics = sim_cls(scenario, pol, seed).run()
+    wall = time.perf_counter() - started
+    if as_json:
+        payload = {
+            "scenario": scenario.name,
+            "n": scenario.n_vehicles,
+            "seed": seed,
+            "policy": pol.name,
+            "engine": engine.value,
+            **metrics.as_dict(),
+            "wall_s": wall,
+        }
+        typer.echo(json.dumps(payload))
+    else:
+        out.print(_summary_table(scenario, pol.name, metrics))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
