@@ -16,6 +16,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from mock_vehicle.scenarios import (
@@ -58,7 +59,7 @@ class Engine(StrEnum):
 
 
 def _fail(message: str) -> typer.Exit:
-    err.print(f"[bold red]error:[/] {message}", highlight=False)
+    err.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
     return typer.Exit(code=2)
 
 
@@ -118,14 +119,16 @@ def scenario_import(
     scenario = _resolve_scenario(None, n, 0, path)
     save_scenario(scenario, output)
     out.print(
-        f"wrote {output}: {len(scenario.tasks)} tasks, {len(scenario.stations)} stations, "
+        f"wrote {escape(str(output))}: {len(scenario.tasks)} tasks, {len(scenario.stations)} stations, "
         f"{scenario.n_vehicles} vehicles",
         highlight=False,
     )
 
 
 def _summary_table(scenario: Scenario, policy: str, metrics: EpisodeMetrics) -> Table:
-    table = Table(title=f"{scenario.name} · N={scenario.n_vehicles} · {policy}", show_header=False)
+    table = Table(
+        title=f"{escape(scenario.name)} · N={scenario.n_vehicles} · {escape(policy)}", show_header=False
+    )
     table.add_column("metric")
     table.add_column("value", justify="right")
     rows = [

@@ -56,7 +56,11 @@ class EventSimulator(FleetWorld):
             self._push(task.spec.deadline_s, _Ev.DEADLINE, task.idx)
         t = 0.0
         heap = self._heap
-        while heap:
+        while True:
+            if self.epoch_needed:
+                self.decide(t)
+            if self.all_tasks_terminal or not heap:
+                break
             t_next = heap[0][0]
             if t_next > self.horizon_s:
                 t = self.horizon_s
@@ -65,10 +69,6 @@ class EventSimulator(FleetWorld):
             while heap and heap[0][0] <= t + TIME_EPS_S:
                 _, _, kind, idx, epoch = heapq.heappop(heap)
                 self._handle(kind, idx, epoch, t)
-            if self.epoch_needed:
-                self.decide(t)
-            if self.all_tasks_terminal:
-                break
         return t
 
     def _handle(self, kind: _Ev, idx: int, epoch: int, t: float) -> None:
