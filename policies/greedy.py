@@ -50,8 +50,10 @@ class GreedyConfig:
     reserve_soc: float = 0.08
     energy_margin: float = 1.2
     time_margin: float = 1.08
-    charge_target_soc: float = 0.95
-    top_up_below_soc: float = 0.85
+    # Just past the CC–CV knee (0.8): the slow tail above it would hold a pad
+    # far longer than the charge it adds is worth when pads are scarce.
+    charge_target_soc: float = 0.85
+    top_up_below_soc: float = 0.75
 
 
 @dataclass(frozen=True)

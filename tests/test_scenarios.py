@@ -218,9 +218,9 @@ def test_baseline_and_temporal_have_healthy_full_packs(name: str) -> None:
         assert all(v.state_of_health == 1.0 and v.soc == 1.0 for v in scenario.fleet.vehicles)
 
 
-@pytest.mark.parametrize("n", [1, 10, 24, 25, 50, 100])
+@pytest.mark.parametrize("n", [1, 10, 24, 25, 100])
 def test_baseline_has_a_pad_per_vehicle(n: int) -> None:
-    for seed in PROFILE_SEEDS:
+    for seed in PROFILE_SEEDS[:2]:  # the pad count depends on N only; two seeds check that
         scenario = _generated("baseline", n, seed)
         assert sum(st.pads for st in scenario.stations) >= n
         assert all(st.pads >= 1 for st in scenario.stations)

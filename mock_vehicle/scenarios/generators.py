@@ -80,11 +80,11 @@ PROFILES: dict[str, GeneratorProfile] = {
         charge_power_w=500.0,
     ),
     "temporal": GeneratorProfile(
-        description="Tight deadlines: little slack beyond the shortest possible service.",
+        description="Tight deadlines: at most 3 minutes of slack beyond the shortest possible service.",
         area_side_m=4000.0,
         tasks_per_vehicle=4.0,
         release_window_s=1200.0,
-        slack_s=(60.0, 360.0),
+        slack_s=(0.0, 180.0),
         service_s=(30.0, 90.0),
         wind_speed_m_s=(1.0, 3.0),
         gust_std_m_s=0.5,
