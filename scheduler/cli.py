@@ -117,7 +117,10 @@ def scenario_import(
 ) -> None:
     """Convert an E-VRPTW text instance into a scenario file (scaling in docs/scenarios.md)."""
     scenario = _resolve_scenario(None, n, 0, path)
-    save_scenario(scenario, output)
+    try:
+        save_scenario(scenario, output)
+    except OSError as e:
+        raise _fail(f"{output}: cannot write scenario file: {e.strerror or e}") from e
     out.print(
         f"wrote {escape(str(output))}: {len(scenario.tasks)} tasks, {len(scenario.stations)} stations, "
         f"{scenario.n_vehicles} vehicles",

@@ -277,3 +277,21 @@ def test_messages_are_not_read_as_markup(tmp_path: Path) -> None:
     named = save_scenario(generate("baseline", 2, 0).model_copy(update={"name": "[/x]"}), tmp_path / "n.yaml")
     result = _ok(["simulate", "--scenario-file", str(named)])
     assert "[/x]" in result.stdout
+
+
+def test_import_evrptw_to_a_missing_folder_is_a_clean_error(tmp_path: Path) -> None:
+    target = tmp_path / "no" / "such" / "dir" / "out.yaml"
+    result = CliRunner().invoke(
+        app, ["scenario", "import-evrptw", str(sample_instance_path()), "--out", str(target)]
+    )
+    assert result.exit_code == 2
+    assert "cannot write scenario file" in result.stderr
+
+
+def test_yaml_syntax_errors_are_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: [unclosed\n  tasks: {\n", encoding="utf-8")
+    result = CliRunner().invoke(app, ["simulate", "--scenario-file", str(bad)])
+    assert result.exit_code == 2
+    assert "not valid YAML" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1

@@ -44,7 +44,8 @@ def scenario_from_text(text: str, fmt: ScenarioFormat = "yaml", source: str = "<
     try:
         data = json.loads(text) if fmt == "json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as err:
-        raise ScenarioError(f"{source}: not valid {fmt.upper()}: {err}") from err
+        detail = " ".join(str(err).split())  # one line: YAML errors span several
+        raise ScenarioError(f"{source}: not valid {fmt.upper()}: {detail}") from err
     if not isinstance(data, dict):
         raise ScenarioError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
     return scenario_from_data(data, source)
