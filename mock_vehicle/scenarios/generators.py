@@ -18,7 +18,7 @@ wind, serve), so every task is feasible in principle.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -60,42 +60,34 @@ class GeneratorProfile:
     horizon_tail_s: float = 600.0
 
 
+_BASELINE = GeneratorProfile(
+    description="Ample battery, loose deadlines, calm wind, a pad per vehicle.",
+    area_side_m=4000.0,
+    tasks_per_vehicle=4.0,
+    release_window_s=1200.0,
+    slack_s=(1200.0, 2400.0),
+    service_s=(30.0, 90.0),
+    wind_speed_m_s=(0.0, 2.0),
+    gust_std_m_s=0.3,
+    gust_time_constant_s=20.0,
+    state_of_health=(1.0, 1.0),
+    initial_soc=(1.0, 1.0),
+    battery_capacity_wh=100.0,
+    extra_stations=3,
+    vehicles_per_added_station=25,
+    pads_per_vehicle=1.0,
+    charge_power_w=500.0,
+)
+
 PROFILES: dict[str, GeneratorProfile] = {
-    "baseline": GeneratorProfile(
-        description="Ample battery, loose deadlines, calm wind, a pad per vehicle.",
-        area_side_m=4000.0,
-        tasks_per_vehicle=4.0,
-        release_window_s=1200.0,
-        slack_s=(1200.0, 2400.0),
-        service_s=(30.0, 90.0),
-        wind_speed_m_s=(0.0, 2.0),
-        gust_std_m_s=0.3,
-        gust_time_constant_s=20.0,
-        state_of_health=(1.0, 1.0),
-        initial_soc=(1.0, 1.0),
-        battery_capacity_wh=100.0,
-        extra_stations=3,
-        vehicles_per_added_station=25,
-        pads_per_vehicle=1.0,
-        charge_power_w=500.0,
-    ),
-    "temporal": GeneratorProfile(
+    "baseline": _BASELINE,
+    # The baseline world with deadlines that bind.
+    "temporal": replace(
+        _BASELINE,
         description="Tight deadlines: at most 3 minutes of slack beyond the shortest possible service.",
-        area_side_m=4000.0,
-        tasks_per_vehicle=4.0,
-        release_window_s=1200.0,
         slack_s=(0.0, 180.0),
-        service_s=(30.0, 90.0),
         wind_speed_m_s=(1.0, 3.0),
         gust_std_m_s=0.5,
-        gust_time_constant_s=20.0,
-        state_of_health=(1.0, 1.0),
-        initial_soc=(1.0, 1.0),
-        battery_capacity_wh=100.0,
-        extra_stations=3,
-        vehicles_per_added_station=25,
-        pads_per_vehicle=1.0,
-        charge_power_w=500.0,
     ),
     "multi_constraint": GeneratorProfile(
         description=(
