@@ -6,8 +6,8 @@ with the same greedy policy. Reported per N:
 - speed: the median over seeds of the per-episode wall-time ratio tick/event,
   end to end and for the engine alone (the time spent inside the policy is
   measured in both and taken out: both engines pay it at the same epochs);
-- agreement: the relative difference of the seed-averaged metrics
-  (completion rate, energy, makespan, failure rate).
+- agreement: the difference of the seed-averaged metrics (relative for energy
+  and makespan, in percentage points for completion and failure rates).
 
 Run:  .venv/bin/python benchmarks/bench_simulator.py [--n 10 50] [--seeds 5] [--tick-s 1.0 0.1]
           [--scenario multi_constraint]
@@ -104,11 +104,13 @@ def compare(scenario: str, n: int, seeds: int, tick_s: float) -> None:
     )
     print(f"  speed ratio tick/event, end to end (median): {statistics.median(ratio_total):.1f}x")
     print(f"  speed ratio tick/event, engine only (median): {statistics.median(ratio_engine):.1f}x")
-    print("  metric              event      tick   rel.diff")
-    for name in ("completion_rate", "energy_wh", "makespan_s", "failure_rate", "vehicles_lost"):
+    print("  metric              event      tick   difference")
+    for name in ("completion_rate", "failure_rate", "energy_wh", "makespan_s", "vehicles_lost"):
         a = statistics.fmean(float(getattr(r, name)) for r in ev_runs)
         b = statistics.fmean(float(getattr(r, name)) for r in tk_runs)
-        print(f"  {name:<16} {a:>9.3f} {b:>9.3f}   {rel_diff(a, b):>7.2%}")
+        # Rates near zero make relative differences meaningless: give percentage points.
+        diff = f"{abs(a - b) * 100:.2f} pp" if name.endswith("_rate") else f"{rel_diff(a, b):.2%}"
+        print(f"  {name:<16} {a:>9.3f} {b:>9.3f}   {diff:>9}")
 
 
 if __name__ == "__main__":
