@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from mock_vehicle.px4.faults import FaultConfig
 from mock_vehicle.scenarios import (
     MAX_FLEET_SIZE,
     MIN_FLEET_SIZE,
@@ -194,6 +195,93 @@ def simulate(
         typer.echo(json.dumps(payload))
     else:
         out.print(_summary_table(scenario, pol.name, metrics))
+
+
+@app.command()
+def mock(
+    count: Annotated[
+        int | None, typer.Option("--count", help="Vehicles to start (default: the scenario's fleet).")
+    ] = None,
+    gcs: Annotated[
+        str, typer.Option("--gcs", help="Where the vehicles send first: udp://HOST:PORT.")
+    ] = "udp://127.0.0.1:14550",
+    scenario_name: Annotated[str | None, typer.Option("--scenario", help="Built-in scenario name.")] = None,
+    n: NOption = None,
+    scenario_file: Annotated[Path | None, typer.Option("--scenario-file", help="Scenario file.")] = None,
+    seed: SeedOption = 0,
+    speedup: Annotated[float, typer.Option("--speedup", help="Simulated seconds per wall second.")] = 1.0,
+    base_sysid: Annotated[int, typer.Option("--base-sysid", help="System id of the first vehicle.")] = 1,
+    signing_key_file: Annotated[
+        Path | None,
+        typer.Option("--signing-key-file", help="MAVLink 2 signing key (32 bytes, 64 hex, or a passphrase)."),
+    ] = None,
+    faults_file: Annotated[
+        Path | None,
+        typer.Option("--faults-file", help="YAML: fault settings for all vehicles, or per system id."),
+    ] = None,
+) -> None:
+    """Run PX4-like mock vehicles on MAVLink until Ctrl-C (SITL without SITL)."""
+    import asyncio
+    import signal
+
+    from mavlink_bridge.transport import TransportError, UdpAddress
+    from mock_vehicle.px4.fleet import MockFleet, load_signing_key
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    if scenario_name is None and scenario_file is None:
+        scenario_name, n = "baseline", n or (count or 1)
+    scenario = _resolve_scenario(scenario_name, n, seed, scenario_file)
+    try:
+        gcs_addr = UdpAddress.parse(gcs).pair
+        key = load_signing_key(signing_key_file) if signing_key_file is not None else None
+        faults = _load_faults(faults_file) if faults_file is not None else None
+        fleet = MockFleet(
+            scenario,
+            gcs_addr,
+            count=count,
+            speedup=speedup,
+            base_sysid=base_sysid,
+            seed=seed,
+            signing_key=key,
+            faults=faults,
+            on_event=lambda name, text: out.print(f"{name}: {escape(text)}", highlight=False),
+        )
+    except (TransportError, ValueError, OSError) as e:
+        raise _fail(str(e)) from e
+
+    async def run() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        async with fleet:
+            for v in fleet.vehicles:
+                host, port = v.local_address
+                out.print(
+                    f"{v.setup.name}: system id {v.sysid} on udp://{host}:{port} -> {gcs}", highlight=False
+                )
+            await stop.wait()
+        out.print("stopped", highlight=False)
+
+    asyncio.run(run())
+
+
+def _load_faults(path: Path) -> FaultConfig | dict[int, FaultConfig]:
+    import yaml
+    from pydantic import ValidationError
+
+    from mock_vehicle.scenarios.io import format_validation_error
+
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise ValueError(f"{path}: cannot read faults: {' '.join(str(e).split())}") from e
+    try:
+        if isinstance(data, dict) and data and all(isinstance(k, int) for k in data):
+            return {int(k): FaultConfig.model_validate(v) for k, v in data.items()}
+        return FaultConfig.model_validate(data)
+    except ValidationError as e:
+        raise ValueError(f"{path}: invalid faults: {format_validation_error(e)}") from e
 
 
 def main() -> None:

@@ -1,0 +1,1 @@
+"""The PX4-like MAVLink vehicle: modes, parameters, missions, faults, the vehicle, fleets."""

@@ -1,0 +1,1144 @@
+"""A PX4-like quadrotor on MAVLink 2, flying the same physics as the fleet simulator.
+
+It speaks as PX4 does (MAVLINK.md): autopilot 12, quadrotor, component 1,
+PX4 custom modes, COMMAND_ACK results, the mission protocol, parameters,
+telemetry at PX4-like rates. It flies at a fixed physics step in simulated
+time, `speedup` times faster than the wall clock, with the wind and gusts of
+its scenario; telemetry rates are wall-clock (they model the radio link),
+everything the vehicle reports about time (SYSTEM_TIME, time_boot_ms) is
+simulated. Altitude changes are flown before horizontal legs, as in the fleet
+simulator, so the two agree on durations and energy.
+
+Behaviour the mock does not have: no preflight auto-disarm, no geofence, no
+orbit, no offboard, no RC; MANUAL/ALTCTL/POSCTL hold position.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavlink_bridge.codec import MavlinkCodec, MavMessage, SigningConfig
+from mavlink_bridge.transport import Address, UdpTransport
+from mock_vehicle.geo import GeoOrigin, deg_to_e7
+from mock_vehicle.physics.battery import (
+    battery_drain_rate_w,
+    discharge_current_a,
+    open_circuit_voltage_v,
+    terminal_voltage_v,
+    usable_capacity_wh,
+)
+from mock_vehicle.physics.charging import soc_after_charge
+from mock_vehicle.physics.leg import J_PER_WH, track_ground_speed_m_s
+from mock_vehicle.physics.power import forward_power_w, vertical_power_w
+from mock_vehicle.physics.wind import ou_stationary_sample, ou_step
+from mock_vehicle.px4.faults import FaultConfig, FaultState
+from mock_vehicle.px4.mission import RELATIVE_FRAMES, MissionServer, StoredItem
+from mock_vehicle.px4.modes import Px4Mode
+from mock_vehicle.px4.params import ParamTable, default_params
+from mock_vehicle.px4.stations import PadStation, StationRegistry
+from mock_vehicle.scenarios.model import VehicleSpec, Wind
+
+log = logging.getLogger(__name__)
+
+M = mavlink2
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
+UINT16_MAX = 65535
+FULL_SOC = 0.99
+
+SENSORS = (
+    M.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_GPS
+    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | M.MAV_SYS_STATUS_SENSOR_BATTERY
+)
+CAPABILITIES = (
+    M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+)
+
+# Telemetry stream defaults (Hz, wall clock), close to PX4's on a UDP link.
+DEFAULT_RATES_HZ: dict[int, float] = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: 4.0,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+    M.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    M.MAVLINK_MSG_ID_VFR_HUD: 2.0,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+}
+
+
+class LandedState:
+    ON_GROUND = M.MAV_LANDED_STATE_ON_GROUND
+    IN_AIR = M.MAV_LANDED_STATE_IN_AIR
+    TAKEOFF = M.MAV_LANDED_STATE_TAKEOFF
+    LANDING = M.MAV_LANDED_STATE_LANDING
+
+
+@dataclass(frozen=True)
+class VehicleSetup:
+    """Everything one mock vehicle needs; `gcs` is where it sends first."""
+
+    system_id: int
+    name: str
+    spec: VehicleSpec
+    origin: GeoOrigin
+    start_east_m: float = 0.0
+    start_north_m: float = 0.0
+    soc: float = 1.0
+    state_of_health: float = 1.0
+    wind: Wind = field(default_factory=Wind)
+    speedup: float = 1.0
+    physics_dt_s: float = 0.1
+    seed: int = 0
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    signing: SigningConfig | None = None
+    gcs: Address = ("127.0.0.1", 14550)
+    local: Address = ("127.0.0.1", 0)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.system_id <= 254:
+            raise ValueError(f"system id must be 1–254, got {self.system_id}")
+        if self.speedup <= 0.0:
+            raise ValueError("speedup must be positive")
+        if self.physics_dt_s <= 0.0:
+            raise ValueError("physics_dt_s must be positive")
+
+
+@dataclass
+class VehicleCounters:
+    commands: int = 0
+    commands_denied: int = 0
+    commands_unsupported: int = 0
+    telemetry_sent: dict[int, int] = field(default_factory=dict)
+
+
+EventSink = Callable[[str, str], None]
+
+
+class MockVehicle:
+    """One emulated PX4 vehicle. `async with MockVehicle(setup) as v:` starts and stops it."""
+
+    def __init__(
+        self, setup: VehicleSetup, stations: StationRegistry | None = None, on_event: EventSink | None = None
+    ) -> None:
+        self.setup = setup
+        self.sysid = setup.system_id
+        self.spec = setup.spec
+        self.geo = setup.origin
+        self._on_event = on_event
+        self._stations = stations
+        self.rng = np.random.default_rng([setup.seed, setup.system_id])
+        self.codec = MavlinkCodec(setup.system_id, M.MAV_COMP_ID_AUTOPILOT1, setup.signing)
+        self.mav = self.codec.mav
+        self.faults = FaultState.from_config(setup.faults)
+        self.counters = VehicleCounters()
+        spec = setup.spec
+        self.params = ParamTable(
+            default_params(
+                spec.cruise_airspeed_m_s, spec.max_airspeed_m_s, spec.climb_rate_m_s, spec.descent_rate_m_s
+            )
+        )
+        self.rotor = spec.rotorcraft
+        self.battery = spec.battery
+        self.capacity_wh = usable_capacity_wh(self.battery, setup.state_of_health)
+        # state
+        self.sim_time_s = 0.0
+        self.east_m = setup.start_east_m
+        self.north_m = setup.start_north_m
+        self.up_m = 0.0
+        self.vel_east_m_s = self.vel_north_m_s = self.vel_up_m_s = 0.0
+        self.heading_deg = 0.0
+        self.soc = setup.soc
+        self.power_w = 0.0
+        self.energy_wh = 0.0
+        self.charge_consumed_mah = 0.0
+        self.armed = False
+        self.mode = Px4Mode.HOLD
+        self.landed_state = LandedState.ON_GROUND
+        self.crashed = False
+        self.home = (setup.start_east_m, setup.start_north_m)
+        self.speed_m_s = spec.cruise_airspeed_m_s
+        self.takeoff_alt_m = self.params["MIS_TAKEOFF_ALT"]
+        self.hold_target: tuple[float, float, float] | None = None
+        self.mission_seq = 0
+        self.mission_state = M.MISSION_STATE_NO_MISSION
+        self._item_timer_s: float | None = None
+        self._landed_at_s: float | None = None
+        self._battery_level = 0  # 0 ok, 1 low, 2 critical, 3 emergency
+        self._pad: PadStation | None = None
+        self._charging = False
+        self._gust = ou_stationary_sample(setup.wind.params, self.rng)
+        self._wind_e = setup.wind.mean_east_m_s
+        self._wind_n = setup.wind.mean_north_m_s
+        self._rates_hz = dict(DEFAULT_RATES_HZ)
+        self._next_due: dict[int, float] = {}
+        self._boot_unix_s = time.time()
+        self._transport: UdpTransport | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self.missions = MissionServer(
+            self.mav,
+            self._send,
+            time.monotonic,
+            spec.max_airspeed_m_s,
+            self._mission_replaced,
+            lambda: self.faults.nack_code if self.faults.take_nack() else None,
+        )
+
+    # ---- lifecycle ----
+
+    async def start(self) -> None:
+        self._transport = await UdpTransport.open(
+            self.codec, self._on_message, local=self.setup.local, remote=self.setup.gcs
+        )
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        self._next_due = {mid: now for mid in self._rates_hz}
+        self._tasks = [
+            asyncio.create_task(self._physics_loop(), name=f"mock{self.sysid}-physics"),
+            asyncio.create_task(self._telemetry_loop(), name=f"mock{self.sysid}-telemetry"),
+        ]
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks = []
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        if self._stations is not None:
+            self._stations.leave(self.sysid)
+
+    async def __aenter__(self) -> MockVehicle:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    @property
+    def local_address(self) -> Address:
+        if self._transport is None:
+            raise RuntimeError("vehicle is not running")
+        return self._transport.local_address
+
+    @property
+    def airborne(self) -> bool:
+        return self.landed_state != LandedState.ON_GROUND
+
+    def set_soc(self, soc: float) -> None:
+        """Force the state of charge (tests: battery failsafes, crashes)."""
+        self.soc = soc
+
+    def _event(self, text: str) -> None:
+        log.info("%s: %s", self.setup.name, text)
+        if self._on_event is not None:
+            self._on_event(self.setup.name, text)
+
+    # ---- link ----
+
+    def _send(self, msg: MavMessage) -> None:
+        if self.crashed or self._transport is None:
+            return
+        if self.faults.link_is_down(self.sim_time_s) or (
+            self.faults.packet_loss > 0.0 and self.rng.random() < self.faults.packet_loss
+        ):
+            self.faults.dropped_out += 1
+            return
+        target = self._transport.remote
+        if target is None:
+            return
+        data = self.codec.encode(msg)
+        if self.faults.latency_s > 0.0:
+            asyncio.get_running_loop().call_later(
+                self.faults.latency_s, self._transport.send_bytes, data, target
+            )
+        else:
+            self._transport.send_bytes(data, target)
+
+    def _on_message(self, msg: MavMessage, addr: Address) -> None:
+        if self.crashed:
+            return
+        if self.faults.link_is_down(self.sim_time_s) or (
+            self.faults.packet_loss > 0.0 and self.rng.random() < self.faults.packet_loss
+        ):
+            self.faults.dropped_in += 1
+            return
+        if self.faults.latency_s > 0.0:
+            asyncio.get_running_loop().call_later(self.faults.latency_s, self._dispatch, msg)
+        else:
+            self._dispatch(msg)
+
+    def _dispatch(self, msg: MavMessage) -> None:
+        if self.crashed:
+            return
+        kind = msg.get_type()
+        target = getattr(msg, "target_system", None)
+        if target not in (None, 0, self.sysid):
+            return  # for another vehicle on a shared link
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self._command(msg)
+        elif kind.startswith("MISSION_") and kind != "MISSION_SET_CURRENT":
+            self.missions.handle(msg)
+        elif kind == "MISSION_SET_CURRENT":
+            self._set_current(msg.seq)
+        elif kind.startswith("PARAM_"):
+            self._param(msg)
+        elif kind == "SET_MODE":
+            mode = Px4Mode.from_custom_mode(msg.custom_mode)
+            if mode is not None:
+                self._set_mode(mode)
+        elif kind == "PING" and msg.target_system == 0:
+            self._send(
+                self.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())
+            )
+        elif kind == "TIMESYNC" and msg.tc1 == 0:
+            self._send(self.mav.timesync_encode(int(time.monotonic() * 1e9), msg.ts1))
+
+    # ---- commands ----
+
+    def _command(self, msg: MavMessage) -> None:
+        cmd = msg.command
+        self.counters.commands += 1
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        if msg.get_type() == "COMMAND_INT":
+            lat = msg.x / 1e7 if msg.x != 0 else math.nan
+            lon = msg.y / 1e7 if msg.y != 0 else math.nan
+            z, frame = msg.z, msg.frame
+        else:
+            lat, lon, z, frame = msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL
+        follow_up: list[MavMessage] = []
+        if self.faults.take_deny():
+            result = M.MAV_RESULT_DENIED
+        else:
+            result = self._run_command(cmd, p, lat, lon, z, frame, follow_up)
+        if result == M.MAV_RESULT_DENIED:
+            self.counters.commands_denied += 1
+        elif result == M.MAV_RESULT_UNSUPPORTED:
+            self.counters.commands_unsupported += 1
+        self._send(
+            self.mav.command_ack_encode(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        )
+        for m in follow_up:
+            self._send(m)
+
+    def _run_command(
+        self,
+        cmd: int,
+        p: list[float],
+        lat: float,
+        lon: float,
+        z: float,
+        frame: int,
+        follow_up: list[MavMessage],
+    ) -> int:
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            return self._arm(p[0] >= 0.5, int(p[1]) == FORCE_MAGIC)
+        if cmd == M.MAV_CMD_DO_SET_MODE:
+            mode = Px4Mode.from_main_sub(int(p[1]), int(p[2]))
+            if mode is None:
+                return M.MAV_RESULT_UNSUPPORTED
+            return self._set_mode(mode)
+        if cmd == M.MAV_CMD_NAV_TAKEOFF:
+            if not self.armed:
+                self.statustext(M.MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed")
+                return M.MAV_RESULT_DENIED
+            if math.isfinite(z):
+                self.takeoff_alt_m = max(1.0, z - self.geo.alt_m)
+            else:
+                self.takeoff_alt_m = self.params["MIS_TAKEOFF_ALT"]
+            return self._set_mode(Px4Mode.TAKEOFF)
+        if cmd == M.MAV_CMD_NAV_LAND:
+            return self._set_mode(Px4Mode.LAND)
+        if cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self._set_mode(Px4Mode.RTL)
+        if cmd == M.MAV_CMD_NAV_LOITER_UNLIM:
+            return self._set_mode(Px4Mode.HOLD)
+        if cmd == M.MAV_CMD_DO_REPOSITION:
+            if not (self.armed and self.airborne):
+                return M.MAV_RESULT_DENIED
+            east, north = self.east_m, self.north_m
+            if math.isfinite(lat) and math.isfinite(lon):
+                east, north, _ = self.geo.to_local(lat, lon)
+            up = self.up_m
+            if math.isfinite(z):
+                up = z if frame in RELATIVE_FRAMES else z - self.geo.alt_m
+            if math.isfinite(p[0]) and p[0] > 0.0:
+                self.speed_m_s = min(p[0], self.params["MPC_XY_VEL_MAX"])
+            self._set_mode(Px4Mode.HOLD)
+            self.hold_target = (east, north, max(1.0, up))
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_DO_CHANGE_SPEED:
+            speed = p[1]
+            if speed == -1.0 or (math.isnan(speed)):
+                return M.MAV_RESULT_ACCEPTED
+            if speed == -2.0:
+                self.speed_m_s = self.params["MPC_XY_CRUISE"]
+                return M.MAV_RESULT_ACCEPTED
+            if not 0.0 < speed <= self.params["MPC_XY_VEL_MAX"]:
+                return M.MAV_RESULT_DENIED
+            self.speed_m_s = speed
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_MISSION_START:
+            if not self.missions.mission:
+                return M.MAV_RESULT_DENIED
+            first = int(p[0]) if math.isfinite(p[0]) else 0
+            if 0 <= first < len(self.missions.mission):
+                self._set_current(first)
+            return self._set_mode(Px4Mode.MISSION)
+        if cmd == M.MAV_CMD_DO_SET_MISSION_CURRENT:
+            return M.MAV_RESULT_ACCEPTED if self._set_current(int(p[0])) else M.MAV_RESULT_DENIED
+        if cmd in (
+            M.MAV_CMD_REQUEST_MESSAGE,
+            M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+            M.MAV_CMD_GET_HOME_POSITION,
+        ):
+            msg_id = {
+                M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                M.MAV_CMD_GET_HOME_POSITION: M.MAVLINK_MSG_ID_HOME_POSITION,
+            }.get(cmd, int(p[0]) if math.isfinite(p[0]) else -1)
+            built = self._build(msg_id)
+            if built is None:
+                return M.MAV_RESULT_DENIED
+            follow_up.append(built)
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id = int(p[0])
+            if self._build(msg_id) is None:
+                return M.MAV_RESULT_DENIED
+            interval_us = p[1]
+            if interval_us < 0:
+                self._rates_hz.pop(msg_id, None)
+            elif interval_us == 0:
+                if msg_id in DEFAULT_RATES_HZ:
+                    self._rates_hz[msg_id] = DEFAULT_RATES_HZ[msg_id]
+                else:
+                    self._rates_hz.pop(msg_id, None)
+            else:
+                self._rates_hz[msg_id] = 1e6 / interval_us
+                self._next_due[msg_id] = asyncio.get_running_loop().time()
+            return M.MAV_RESULT_ACCEPTED
+        return M.MAV_RESULT_UNSUPPORTED
+
+    def _arm(self, arm: bool, force: bool) -> int:
+        if not arm:
+            if self.airborne and not force:
+                self.statustext(M.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
+                return M.MAV_RESULT_DENIED
+            self._disarm("commanded")
+            return M.MAV_RESULT_ACCEPTED
+        if self.armed:
+            return M.MAV_RESULT_ACCEPTED
+        if self.crashed:
+            return M.MAV_RESULT_DENIED
+        if not force:
+            if self.soc < self.params["BAT_LOW_THR"]:
+                self.statustext(M.MAV_SEVERITY_CRITICAL, "Arming denied: low battery")
+                return M.MAV_RESULT_DENIED
+            if self.faults.gps_lost(self.sim_time_s):
+                self.statustext(M.MAV_SEVERITY_CRITICAL, "Arming denied: no GPS fix, no home position")
+                return M.MAV_RESULT_DENIED
+        self.armed = True
+        self._landed_at_s = None
+        self._leave_pad()
+        self._event("armed")
+        return M.MAV_RESULT_ACCEPTED
+
+    def _disarm(self, why: str) -> None:
+        if self.armed:
+            self.armed = False
+            self._event(f"disarmed ({why})")
+
+    def _set_mode(self, mode: Px4Mode) -> int:
+        if mode is Px4Mode.OFFBOARD:
+            return M.MAV_RESULT_DENIED  # no setpoint stream in the mock
+        if mode is Px4Mode.MISSION and not self.missions.mission:
+            self.statustext(M.MAV_SEVERITY_CRITICAL, "Mission rejected: no mission")
+            return M.MAV_RESULT_DENIED
+        if mode is Px4Mode.HOLD:
+            self.hold_target = None
+        if mode is Px4Mode.MISSION and self.mission_state in (
+            M.MISSION_STATE_NOT_STARTED,
+            M.MISSION_STATE_PAUSED,
+        ):
+            self.mission_state = M.MISSION_STATE_ACTIVE
+        if (
+            self.mode is Px4Mode.MISSION
+            and mode is not Px4Mode.MISSION
+            and self.mission_state == M.MISSION_STATE_ACTIVE
+        ):
+            self.mission_state = M.MISSION_STATE_PAUSED
+        if mode is not self.mode:
+            self.mode = mode
+            self._event(f"mode {mode.label}")
+        return M.MAV_RESULT_ACCEPTED
+
+    # ---- missions ----
+
+    def _mission_replaced(self) -> None:
+        self.mission_seq = 0
+        self._item_timer_s = None
+        self.mission_state = (
+            M.MISSION_STATE_NOT_STARTED if self.missions.mission else M.MISSION_STATE_NO_MISSION
+        )
+        if self.mode is Px4Mode.MISSION and self.missions.mission:
+            self.mission_state = M.MISSION_STATE_ACTIVE
+        self._send_mission_current()
+
+    def _set_current(self, seq: int) -> bool:
+        if not 0 <= seq < len(self.missions.mission):
+            return False
+        self.mission_seq = seq
+        self._item_timer_s = None
+        if self.mission_state == M.MISSION_STATE_COMPLETE:
+            self.mission_state = (
+                M.MISSION_STATE_ACTIVE if self.mode is Px4Mode.MISSION else M.MISSION_STATE_NOT_STARTED
+            )
+        self._send_mission_current()
+        return True
+
+    def _send_mission_current(self) -> None:
+        built = self._build(M.MAVLINK_MSG_ID_MISSION_CURRENT)
+        if built is not None:
+            self._send(built)
+
+    def _item_reached(self) -> None:
+        seq = self.mission_seq
+        self._send(self.mav.mission_item_reached_encode(seq))
+        self._event(f"mission item {seq} reached")
+        self._item_timer_s = None
+        self.mission_seq += 1
+        if self.mission_seq >= len(self.missions.mission):
+            self.mission_seq = len(self.missions.mission) - 1
+            self.mission_state = M.MISSION_STATE_COMPLETE
+            self._event("mission complete")
+        self._send_mission_current()
+
+    def _item_target(self, item: StoredItem) -> tuple[float, float, float]:
+        east, north = self.east_m, self.north_m
+        if item.has_position:
+            east, north, _ = self.geo.to_local(item.lat_deg, item.lon_deg)
+        up = item.z if item.frame in RELATIVE_FRAMES else item.z - self.geo.alt_m
+        if item.z == 0.0 and item.frame in RELATIVE_FRAMES:
+            up = self.up_m
+        return east, north, up
+
+    # ---- parameters ----
+
+    def _param_value(self, name: str) -> MavMessage | None:
+        p = self.params.get(name)
+        if p is None:
+            return None
+        return self.mav.param_value_encode(
+            name.encode(), p.value, p.param_type, len(self.params), self.params.index_of(name)
+        )
+
+    def _param(self, msg: MavMessage) -> None:
+        kind = msg.get_type()
+        if kind == "PARAM_REQUEST_LIST":
+            for p in self.params:
+                reply = self._param_value(p.name)
+                if reply is not None:
+                    self._send(reply)
+        elif kind == "PARAM_REQUEST_READ":
+            name = _param_name(msg.param_id)
+            if msg.param_index >= 0:
+                by_index = self.params.by_index(msg.param_index)
+                name = by_index.name if by_index is not None else ""
+            reply = self._param_value(name)
+            if reply is not None:
+                self._send(reply)
+        elif kind == "PARAM_SET":
+            name = _param_name(msg.param_id)
+            if self.params.set(name, msg.param_value) is None:
+                return  # unknown: PX4 stays silent
+            self._param_changed(name)
+            reply = self._param_value(name)
+            if reply is not None:
+                self._send(reply)
+
+    def _param_changed(self, name: str) -> None:
+        if name == "MPC_XY_CRUISE":
+            self.speed_m_s = min(self.params["MPC_XY_CRUISE"], self.params["MPC_XY_VEL_MAX"])
+        elif name == "MIS_TAKEOFF_ALT":
+            self.takeoff_alt_m = self.params["MIS_TAKEOFF_ALT"]
+
+    # ---- flight ----
+
+    async def _physics_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        dt_sim = self.setup.physics_dt_s
+        # Not faster than 500 Hz wall: at high speedups each step covers more sim time.
+        period = max(dt_sim / self.setup.speedup, 0.002)
+        last = loop.time()
+        while True:
+            await asyncio.sleep(period)
+            now = loop.time()
+            todo = (now - last) * self.setup.speedup
+            last = now
+            while todo > 1e-9:
+                step = min(todo, max(dt_sim, period * self.setup.speedup))
+                self.step(step)
+                todo -= step
+            self.missions.poll()
+
+    def step(self, dt_s: float) -> None:
+        """Advance the world of this vehicle by dt_s simulated seconds."""
+        if self.crashed:
+            return
+        self.sim_time_s += dt_s
+        sag = self.faults.sag_due(self.sim_time_s)
+        if sag > 0.0:
+            self.soc = max(0.0, self.soc - sag)
+            self.statustext(M.MAV_SEVERITY_WARNING, f"Battery voltage sag: {sag * 100:.0f} %")
+        self._gust = ou_step(self._gust, dt_s, self.setup.wind.params, self.rng)
+        self.vel_east_m_s = self.vel_north_m_s = self.vel_up_m_s = 0.0
+        self.power_w = 0.0
+        if self.armed:
+            self._fly(dt_s)
+        elif self.airborne:
+            self._crash("disarmed in the air")
+            return
+        else:
+            self._on_ground(dt_s)
+        if self.power_w > 0.0:
+            drain_w = float(battery_drain_rate_w(self.power_w, self.battery))
+            self.soc -= drain_w * dt_s / (self.capacity_wh * J_PER_WH)
+            self.energy_wh += drain_w * dt_s / J_PER_WH
+            current = float(
+                discharge_current_a(
+                    self.power_w, open_circuit_voltage_v(max(self.soc, 0.0), self.battery), self.battery
+                )
+            )
+            self.charge_consumed_mah += current * dt_s / 3.6
+        if self.airborne and self.soc <= 0.0:
+            self._crash("battery depleted in the air")
+            return
+        self._battery_failsafe()
+
+    def _fly(self, dt: float) -> None:
+        mode = self.mode
+        if mode is Px4Mode.TAKEOFF:
+            if self._climb_to(self.takeoff_alt_m, dt):
+                self.landed_state = LandedState.IN_AIR
+                self._event(f"took off to {self.takeoff_alt_m:.0f} m")
+                self._set_mode(Px4Mode.HOLD)
+        elif mode is Px4Mode.LAND:
+            self._descend_and_land(dt)
+        elif mode is Px4Mode.RTL:
+            self._return(dt)
+        elif mode is Px4Mode.MISSION:
+            self._mission_step(dt)
+        elif not self.airborne:
+            pass  # armed on the ground, waiting
+        elif self.hold_target is not None:
+            self._go_to(self.hold_target, dt, 1.0)
+        else:
+            self._hover()
+        if not self.airborne and self.armed:
+            self._auto_disarm(dt)
+
+    def _auto_disarm(self, dt: float) -> None:
+        if self._landed_at_s is None:
+            return
+        if self.sim_time_s - self._landed_at_s >= self.params["COM_DISARM_LAND"]:
+            self._disarm("landed")
+            self._landed_at_s = None
+
+    def _hover(self) -> None:
+        self.power_w = self.rotor.hover_power_w
+
+    def _climb_to(self, alt_m: float, dt: float) -> bool:
+        """Climb or descend toward alt_m at the configured rates; True once there."""
+        err = alt_m - self.up_m
+        if abs(err) < 0.05:
+            self.up_m = alt_m
+            self._hover()
+            return True
+        rate = self.params["MPC_Z_VEL_MAX_UP"] if err > 0 else self.params["MPC_Z_VEL_MAX_DN"]
+        if err > 0 and not self.airborne:
+            rate = self.params["MPC_TKO_SPEED"]
+            self.landed_state = LandedState.TAKEOFF
+            self._landed_at_s = None
+        move = min(abs(err), rate * dt)
+        vz = math.copysign(move / dt, err)
+        self.up_m += math.copysign(move, err)
+        self.vel_up_m_s = vz
+        self.power_w = vertical_power_w(
+            max(-2.0 * self.rotor.mean_induced_velocity_hover_m_s, vz), self.rotor
+        )
+        return abs(alt_m - self.up_m) < 0.05
+
+    def _fly_horizontal(self, east: float, north: float, dt: float, acceptance_m: float) -> bool:
+        de, dn = east - self.east_m, north - self.north_m
+        dist = math.hypot(de, dn)
+        if dist <= max(acceptance_m, 0.01):
+            self._hover()
+            return True
+        ue, un = de / dist, dn / dist
+        airspeed = self.speed_m_s
+        vg = track_ground_speed_m_s(
+            ue, un, airspeed, self._wind_e + self._gust[0], self._wind_n + self._gust[1]
+        )
+        if vg <= 0.0:
+            airspeed = self.params["MPC_XY_VEL_MAX"]  # hold the track at full speed if cruise cannot
+            vg = track_ground_speed_m_s(
+                ue, un, airspeed, self._wind_e + self._gust[0], self._wind_n + self._gust[1]
+            )
+        move = min(dist, vg * dt)
+        self.east_m += ue * move
+        self.north_m += un * move
+        self.vel_east_m_s, self.vel_north_m_s = ue * move / dt, un * move / dt
+        self.heading_deg = math.degrees(math.atan2(ue, un)) % 360.0
+        self.power_w = float(forward_power_w(airspeed, self.rotor))
+        return dist - move <= max(acceptance_m, 0.01)
+
+    def _go_to(self, target: tuple[float, float, float], dt: float, acceptance_m: float) -> bool:
+        east, north, up = target
+        if not self._climb_to(up, dt):
+            return False
+        if self.landed_state == LandedState.TAKEOFF:
+            self.landed_state = LandedState.IN_AIR
+        return self._fly_horizontal(east, north, dt, acceptance_m)
+
+    def _descend_and_land(self, dt: float) -> bool:
+        if not self.airborne:
+            return True
+        self.landed_state = LandedState.LANDING
+        rate = self.params["MPC_LAND_SPEED"]
+        move = min(self.up_m, rate * dt)
+        self.up_m -= move
+        self.vel_up_m_s = -move / dt
+        self.power_w = vertical_power_w(-rate, self.rotor)
+        if self.up_m <= 1e-6:
+            self.up_m = 0.0
+            self.landed_state = LandedState.ON_GROUND
+            self._landed_at_s = self.sim_time_s
+            self._event("landed")
+            return True
+        return False
+
+    def _return(self, dt: float) -> bool:
+        if not self.airborne:
+            return True
+        home_e, home_n = self.home
+        if math.hypot(home_e - self.east_m, home_n - self.north_m) > 1.0:
+            rtl_alt = max(self.up_m, self.params["RTL_RETURN_ALT"])
+            self._go_to((home_e, home_n, rtl_alt), dt, 0.0)
+            return False
+        return self._descend_and_land(dt)
+
+    def _mission_step(self, dt: float) -> None:
+        items = self.missions.mission
+        if not items or self.mission_state == M.MISSION_STATE_COMPLETE:
+            if self.airborne:
+                self._hover()
+            return
+        self.mission_state = M.MISSION_STATE_ACTIVE
+        item = items[self.mission_seq]
+        cmd = item.command
+        if not self.airborne and cmd not in (M.MAV_CMD_NAV_TAKEOFF,) and _is_nav(cmd):
+            # PX4 takes off on its own before the first position item.
+            if not self._climb_to(self.params["MIS_TAKEOFF_ALT"], dt):
+                return
+            self.landed_state = LandedState.IN_AIR
+            return
+        if cmd == M.MAV_CMD_NAV_TAKEOFF:
+            _, _, up = self._item_target(item)
+            if self._climb_to(max(up, 1.0), dt):
+                self.landed_state = LandedState.IN_AIR
+                self._item_reached()
+        elif cmd in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_UNLIM):
+            radius = (
+                item.param2
+                if (cmd == M.MAV_CMD_NAV_WAYPOINT and item.param2 > 0)
+                else self.params["NAV_ACC_RAD"]
+            )
+            if self._item_timer_s is None:
+                if not self._go_to(self._item_target(item), dt, radius):
+                    return
+                self._item_timer_s = self.sim_time_s
+            self._hover()
+            if cmd == M.MAV_CMD_NAV_LOITER_UNLIM:
+                return
+            hold = item.param1 if math.isfinite(item.param1) else 0.0
+            if self.sim_time_s - self._item_timer_s >= hold:
+                self._item_reached()
+        elif cmd == M.MAV_CMD_NAV_LAND:
+            if self.airborne and item.has_position:
+                east, north, _ = self._item_target(item)
+                if not self._fly_horizontal(east, north, dt, 0.5):
+                    return
+            if self._descend_and_land(dt):
+                self._item_reached()
+        elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            if self._return(dt):
+                self._item_reached()
+        elif cmd == M.MAV_CMD_NAV_DELAY:
+            if self._item_timer_s is None:
+                self._item_timer_s = self.sim_time_s
+            self._hover()
+            delay = item.param1 if item.param1 >= 0 else 0.0
+            if self.sim_time_s - self._item_timer_s >= delay:
+                self._item_reached()
+        else:
+            if cmd == M.MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0:
+                self.speed_m_s = min(item.param2, self.params["MPC_XY_VEL_MAX"])
+            if self.airborne:
+                self._hover()
+            self._item_reached()  # items it cannot act on (gimbal, camera…) are stepped through
+
+    def _on_ground(self, dt: float) -> None:
+        if self._stations is None:
+            return
+        if self._pad is None:
+            station = self._stations.station_at(self.east_m, self.north_m)
+            if station is None or self.soc >= FULL_SOC:
+                return
+            self._pad = station
+            self._event(f"at station {station.spec.id}")
+        on_pad = self._stations.request_pad(self._pad, self.sysid)
+        if not on_pad:
+            return  # waiting its turn
+        if not self._charging:
+            self._charging = True
+            self._event(f"charging on {self._pad.spec.id}")
+        self.soc = min(FULL_SOC, soc_after_charge(self.soc, dt, self.capacity_wh, self._pad.charger))
+        if self.soc >= FULL_SOC:
+            self._event(f"charged on {self._pad.spec.id}")
+            self._leave_pad()
+            self._battery_level = 0
+
+    def _leave_pad(self) -> None:
+        if self._stations is not None:
+            self._stations.leave(self.sysid)
+        self._pad = None
+        self._charging = False
+
+    @property
+    def charging(self) -> bool:
+        return self._charging
+
+    @property
+    def queued(self) -> bool:
+        return self._pad is not None and not self._charging
+
+    def _battery_failsafe(self) -> None:
+        low, crit, emerg = (
+            self.params["BAT_LOW_THR"],
+            self.params["BAT_CRIT_THR"],
+            self.params["BAT_EMERGEN_THR"],
+        )
+        level = 3 if self.soc <= emerg else 2 if self.soc <= crit else 1 if self.soc <= low else 0
+        if level <= self._battery_level:
+            if level < self._battery_level and level == 0:
+                self._battery_level = 0
+            return
+        self._battery_level = level
+        action = int(self.params["COM_LOW_BAT_ACT"])
+        if level == 1:
+            self.statustext(M.MAV_SEVERITY_WARNING, "Low battery level! Return advised")
+            self._event("battery low")
+            return
+        if level == 2:
+            self.statustext(M.MAV_SEVERITY_CRITICAL, "Critical battery level!")
+            self._event("battery critical")
+        else:
+            self.statustext(M.MAV_SEVERITY_EMERGENCY, "Emergency battery level! Landing")
+            self._event("battery emergency")
+        if not self.airborne or not self.armed:
+            return
+        if action == 2 or (action == 3 and level == 3):
+            self._set_mode(Px4Mode.LAND)
+        elif action == 3 and level == 2 and self.mode is not Px4Mode.LAND:
+            self._set_mode(Px4Mode.RTL)
+
+    def _crash(self, why: str) -> None:
+        self.statustext(M.MAV_SEVERITY_EMERGENCY, f"Vehicle crashed: {why}")
+        self._event(f"crashed: {why}")
+        self.soc = max(0.0, self.soc)
+        self.armed = False
+        self.crashed = True  # silent from now on
+        self._leave_pad()
+
+    # ---- telemetry ----
+
+    def statustext(self, severity: int, text: str) -> None:
+        self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
+
+    async def _telemetry_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            now = loop.time()
+            wake = now + 0.2
+            for msg_id, hz in list(self._rates_hz.items()):
+                if hz <= 0.0:
+                    continue
+                due = self._next_due.get(msg_id, now)
+                if due <= now:
+                    built = self._build(msg_id)
+                    if built is not None:
+                        self._send(built)
+                        self.counters.telemetry_sent[msg_id] = self.counters.telemetry_sent.get(msg_id, 0) + 1
+                    # Keep the schedule (no drift); skip ahead if we fell far behind.
+                    due = due + 1.0 / hz
+                    if due < now:
+                        due = now + 1.0 / hz
+                    self._next_due[msg_id] = due
+                wake = min(wake, due)
+            if self.crashed:
+                return
+            await asyncio.sleep(max(0.0, wake - loop.time()))
+
+    def _build(self, msg_id: int) -> MavMessage | None:
+        builder = _BUILDERS.get(msg_id)
+        return None if builder is None else builder(self)
+
+    def _time_boot_ms(self) -> int:
+        return int(self.sim_time_s * 1000.0) & 0xFFFFFFFF
+
+    def _geodetic(self) -> tuple[float, float, float]:
+        return self.geo.to_geodetic(self.east_m, self.north_m, self.up_m)
+
+    def _base_mode(self) -> int:
+        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= M.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.mode.is_auto:
+            base |= (
+                M.MAV_MODE_FLAG_AUTO_ENABLED
+                | M.MAV_MODE_FLAG_GUIDED_ENABLED
+                | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+            )
+        else:
+            base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+        return base
+
+    def _system_status(self) -> int:
+        if self._battery_level >= 3:
+            return M.MAV_STATE_EMERGENCY
+        if self._battery_level == 2:
+            return M.MAV_STATE_CRITICAL
+        return M.MAV_STATE_ACTIVE if self.airborne else M.MAV_STATE_STANDBY
+
+    def _heartbeat(self) -> MavMessage:
+        return self.mav.heartbeat_encode(
+            M.MAV_TYPE_QUADROTOR,
+            M.MAV_AUTOPILOT_PX4,
+            self._base_mode(),
+            self.mode.custom_mode,
+            self._system_status(),
+        )
+
+    def _sys_status(self) -> MavMessage:
+        health = SENSORS
+        if self.faults.gps_lost(self.sim_time_s):
+            health &= ~M.MAV_SYS_STATUS_SENSOR_GPS
+        armable = (
+            not self.crashed
+            and self.soc >= self.params["BAT_LOW_THR"]
+            and not self.faults.gps_lost(self.sim_time_s)
+        )
+        if armable:
+            health |= M.MAV_SYS_STATUS_PREARM_CHECK
+        volts, amps = self._battery_now()
+        return self.mav.sys_status_encode(
+            SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK,
+            SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK,
+            health,
+            100,
+            int(volts * 1000),
+            int(amps * 100),
+            max(0, min(100, round(self.soc * 100))),
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+
+    def _battery_now(self) -> tuple[float, float]:
+        soc = max(self.soc, 0.0)
+        if self.power_w <= 0.0:
+            return float(open_circuit_voltage_v(soc, self.battery)), 0.0
+        v_oc = float(open_circuit_voltage_v(soc, self.battery))
+        return terminal_voltage_v(soc, self.power_w, self.battery), float(
+            discharge_current_a(self.power_w, v_oc, self.battery)
+        )
+
+    def _battery_status(self) -> MavMessage:
+        volts, amps = self._battery_now()
+        cells = self.battery.cells_in_series
+        cell_mv = int(volts * 1000 / cells)
+        voltages = [cell_mv] * min(cells, 10) + [UINT16_MAX] * (10 - min(cells, 10))
+        drain = float(battery_drain_rate_w(self.power_w, self.battery)) if self.power_w > 0 else 0.0
+        remaining_s = int(max(self.soc, 0.0) * self.capacity_wh * J_PER_WH / drain) if drain > 0 else 0
+        if self._charging:
+            state = M.MAV_BATTERY_CHARGE_STATE_CHARGING
+        else:
+            state = {
+                0: M.MAV_BATTERY_CHARGE_STATE_OK,
+                1: M.MAV_BATTERY_CHARGE_STATE_LOW,
+                2: M.MAV_BATTERY_CHARGE_STATE_CRITICAL,
+                3: M.MAV_BATTERY_CHARGE_STATE_EMERGENCY,
+            }[self._battery_level]
+        return self.mav.battery_status_encode(
+            0,
+            M.MAV_BATTERY_FUNCTION_ALL,
+            M.MAV_BATTERY_TYPE_LIPO,
+            32767,
+            voltages,
+            int(amps * 100),
+            int(self.charge_consumed_mah),
+            int(self.energy_wh * J_PER_WH / 100.0),
+            max(0, min(100, round(self.soc * 100))),
+            remaining_s,
+            state,
+        )
+
+    def _global_position(self) -> MavMessage | None:
+        if self.faults.gps_lost(self.sim_time_s):
+            return None
+        lat, lon, alt = self._geodetic()
+        hdg = int(self.heading_deg * 100) % 36000 if (self.vel_east_m_s or self.vel_north_m_s) else UINT16_MAX
+        return self.mav.global_position_int_encode(
+            self._time_boot_ms(),
+            deg_to_e7(lat),
+            deg_to_e7(lon),
+            int(alt * 1000),
+            int(self.up_m * 1000),
+            int(self.vel_north_m_s * 100),
+            int(self.vel_east_m_s * 100),
+            int(-self.vel_up_m_s * 100),
+            hdg,
+        )
+
+    def _gps_raw(self) -> MavMessage:
+        lost = self.faults.gps_lost(self.sim_time_s)
+        lat, lon, alt = self._geodetic()
+        speed = math.hypot(self.vel_east_m_s, self.vel_north_m_s)
+        return self.mav.gps_raw_int_encode(
+            int(self.sim_time_s * 1e6),
+            M.GPS_FIX_TYPE_NO_FIX if lost else M.GPS_FIX_TYPE_3D_FIX,
+            0 if lost else deg_to_e7(lat),
+            0 if lost else deg_to_e7(lon),
+            0 if lost else int(alt * 1000),
+            UINT16_MAX if lost else 80,
+            UINT16_MAX if lost else 120,
+            int(speed * 100),
+            int(self.heading_deg * 100) % 36000,
+            0 if lost else 14,
+        )
+
+    def _home_position(self) -> MavMessage | None:
+        if self.faults.gps_lost(self.sim_time_s):
+            return None
+        lat, lon, alt = self.geo.to_geodetic(self.home[0], self.home[1], 0.0)
+        return self.mav.home_position_encode(
+            deg_to_e7(lat),
+            deg_to_e7(lon),
+            int(alt * 1000),
+            0.0,
+            0.0,
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+        )
+
+    def _mission_current(self) -> MavMessage:
+        total = len(self.missions.mission)
+        return self.mav.mission_current_encode(
+            self.mission_seq if total else 0,
+            total,
+            self.mission_state,
+            1 if self.mode is Px4Mode.MISSION else 2,
+        )
+
+    def _autopilot_version(self) -> MavMessage:
+        return self.mav.autopilot_version_encode(
+            CAPABILITIES,
+            (1 << 24) | (15 << 16) | (0 << 8) | 255,  # 1.15.0 release
+            0,
+            0,
+            0,
+            [0] * 8,
+            [0] * 8,
+            [0] * 8,
+            0,
+            0,
+            0x55AF_0000_0000_0000 | self.sysid,
+        )
+
+    def _extended_sys_state(self) -> MavMessage:
+        return self.mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
+
+    def _system_time(self) -> MavMessage:
+        return self.mav.system_time_encode(
+            int((self._boot_unix_s + self.sim_time_s) * 1e6), self._time_boot_ms()
+        )
+
+    def _attitude(self) -> MavMessage:
+        yaw = math.radians(self.heading_deg)
+        yaw = yaw - 2 * math.pi if yaw > math.pi else yaw
+        return self.mav.attitude_encode(self._time_boot_ms(), 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
+
+    def _vfr_hud(self) -> MavMessage:
+        ground = math.hypot(self.vel_east_m_s, self.vel_north_m_s)
+        airspeed = self.speed_m_s if ground > 0.0 else 0.0
+        throttle = int(min(100.0, self.power_w / (2.0 * self.rotor.hover_power_w) * 100.0))
+        _, _, alt = self._geodetic()
+        return self.mav.vfr_hud_encode(
+            airspeed, ground, int(self.heading_deg), throttle, alt, self.vel_up_m_s
+        )
+
+
+def _param_name(raw: str | bytes) -> str:
+    text = raw.decode(errors="replace") if isinstance(raw, bytes) else raw
+    return text.rstrip("\x00")
+
+
+def _is_nav(cmd: int) -> bool:
+    return cmd < M.MAV_CMD_NAV_LAST
+
+
+_BUILDERS: dict[int, Callable[[MockVehicle], MavMessage | None]] = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: MockVehicle._heartbeat,
+    M.MAVLINK_MSG_ID_SYS_STATUS: MockVehicle._sys_status,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: MockVehicle._system_time,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: MockVehicle._gps_raw,
+    M.MAVLINK_MSG_ID_ATTITUDE: MockVehicle._attitude,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: MockVehicle._global_position,
+    M.MAVLINK_MSG_ID_MISSION_CURRENT: MockVehicle._mission_current,
+    M.MAVLINK_MSG_ID_VFR_HUD: MockVehicle._vfr_hud,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: MockVehicle._battery_status,
+    M.MAVLINK_MSG_ID_HOME_POSITION: MockVehicle._home_position,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: MockVehicle._extended_sys_state,
+    M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: MockVehicle._autopilot_version,
+}
