@@ -20,7 +20,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -335,7 +335,11 @@ class MockVehicle:
         if self.faults.take_deny():
             result = M.MAV_RESULT_DENIED
         else:
-            result = self._run_command(cmd, p, lat, lon, z, frame, follow_up)
+            try:
+                result = self._run_command(cmd, p, lat, lon, z, frame, follow_up)
+            except (ValueError, ArithmeticError) as err:  # a malformed parameter: answer, don't die
+                log.warning("%s: command %d failed: %s", self.setup.name, cmd, err)
+                result = M.MAV_RESULT_FAILED
         if result == M.MAV_RESULT_DENIED:
             self.counters.commands_denied += 1
         elif result == M.MAV_RESULT_UNSUPPORTED:
@@ -345,6 +349,27 @@ class MockVehicle:
         )
         for m in follow_up:
             self._send(m)
+
+    def run_command(
+        self,
+        cmd: int,
+        params: Sequence[float] = (),
+        *,
+        lat_deg: float = math.nan,
+        lon_deg: float = math.nan,
+        z_m: float = math.nan,
+        frame: int = M.MAV_FRAME_GLOBAL,
+    ) -> int:
+        """Run a MAV_CMD in-process, as if it had arrived over MAVLink; returns the MAV_RESULT.
+
+        For tests and embedding; no COMMAND_ACK is sent. Missing params are NaN.
+        """
+        p = [*params, *([math.nan] * 4)][:4]
+        follow_up: list[MavMessage] = []
+        result = self._run_command(cmd, p, lat_deg, lon_deg, z_m, frame, follow_up)
+        for m in follow_up:
+            self._send(m)
+        return result
 
     def _run_command(
         self,
@@ -357,9 +382,9 @@ class MockVehicle:
         follow_up: list[MavMessage],
     ) -> int:
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            return self._arm(p[0] >= 0.5, int(p[1]) == FORCE_MAGIC)
+            return self._arm(p[0] >= 0.5, _as_int(p[1]) == FORCE_MAGIC)
         if cmd == M.MAV_CMD_DO_SET_MODE:
-            mode = Px4Mode.from_main_sub(int(p[1]), int(p[2]))
+            mode = Px4Mode.from_main_sub(_as_int(p[1]), _as_int(p[2]))
             if mode is None:
                 return M.MAV_RESULT_UNSUPPORTED
             return self._set_mode(mode)
@@ -406,12 +431,12 @@ class MockVehicle:
         if cmd == M.MAV_CMD_MISSION_START:
             if not self.missions.mission:
                 return M.MAV_RESULT_DENIED
-            first = int(p[0]) if math.isfinite(p[0]) else 0
+            first = _as_int(p[0], 0)
             if 0 <= first < len(self.missions.mission):
                 self._set_current(first)
             return self._set_mode(Px4Mode.MISSION)
         if cmd == M.MAV_CMD_DO_SET_MISSION_CURRENT:
-            return M.MAV_RESULT_ACCEPTED if self._set_current(int(p[0])) else M.MAV_RESULT_DENIED
+            return M.MAV_RESULT_ACCEPTED if self._set_current(_as_int(p[0], -1)) else M.MAV_RESULT_DENIED
         if cmd in (
             M.MAV_CMD_REQUEST_MESSAGE,
             M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
@@ -420,14 +445,14 @@ class MockVehicle:
             msg_id = {
                 M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
                 M.MAV_CMD_GET_HOME_POSITION: M.MAVLINK_MSG_ID_HOME_POSITION,
-            }.get(cmd, int(p[0]) if math.isfinite(p[0]) else -1)
+            }.get(cmd, _as_int(p[0], -1))
             built = self._build(msg_id)
             if built is None:
                 return M.MAV_RESULT_DENIED
             follow_up.append(built)
             return M.MAV_RESULT_ACCEPTED
         if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            msg_id = int(p[0])
+            msg_id = _as_int(p[0], -1)
             if self._build(msg_id) is None:
                 return M.MAV_RESULT_DENIED
             interval_us = p[1]
@@ -1117,6 +1142,11 @@ class MockVehicle:
         return self.mav.vfr_hud_encode(
             airspeed, ground, int(self.heading_deg), throttle, alt, self.vel_up_m_s
         )
+
+
+def _as_int(value: float, default: int = 0) -> int:
+    """A command parameter as an integer; NaN (unset, as clients send it) gives the default."""
+    return int(value) if math.isfinite(value) else default
 
 
 def _param_name(raw: str | bytes) -> str:
