@@ -25,6 +25,7 @@ from mock_vehicle.physics.power import (
     forward_power_w,
     golden_section_min,
 )
+from mock_vehicle.physics.wind import WindParams, ou_mean_variance, sample_mean_gust
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -153,3 +154,36 @@ def track_ground_speed_m_s(
         return 0.0
     vg = along + math.sqrt(disc)
     return vg if vg > MIN_GROUND_SPEED_M_S else 0.0
+
+
+def sample_leg_duration_s(
+    distance_m: float,
+    track_east: float,
+    track_north: float,
+    airspeed_m_s: float,
+    wind: WindParams,
+    rng: np.random.Generator,
+) -> float:
+    """One draw of a leg's duration in gusty wind, as the event-driven simulator flies it.
+
+    The gust averaged over the leg, ḡ, is drawn from its exact law for the
+    leg's mean-wind duration (`wind.sample_mean_gust`). The leg is flown at the
+    ground speed of the wind plus ḡ, with one second-order correction: the
+    crosswind's fluctuation about ḡ (variance σ² − Var ḡ) costs ground speed
+    on average, since V_g = w_∥ + sqrt(V_a² − w_⊥²) is concave in w_⊥. If the
+    draw would stop the drone, the mean wind's ground speed is used. Returns
+    inf for a leg the mean wind makes unflyable.
+    """
+    we, wn = wind.mean_east_m_s, wind.mean_north_m_s
+    vg_mean = track_ground_speed_m_s(track_east, track_north, airspeed_m_s, we, wn)
+    if vg_mean <= 0.0:
+        return math.inf
+    duration_mean = distance_m / vg_mean
+    gust = sample_mean_gust(duration_mean, wind, rng)
+    residual_var = max(0.0, wind.gust_std_m_s**2 - ou_mean_variance(duration_mean, wind))
+    ge, gn = we + gust[0], wn + gust[1]
+    along = track_east * ge + track_north * gn
+    cross = track_east * gn - track_north * ge
+    disc = airspeed_m_s * airspeed_m_s - cross * cross - residual_var
+    vg = along + math.sqrt(disc) if disc > 0.0 else 0.0
+    return distance_m / (vg if vg > MIN_GROUND_SPEED_M_S else vg_mean)

@@ -19,8 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mock_vehicle.physics.charging import soc_after_charge
-from mock_vehicle.physics.leg import J_PER_WH
-from mock_vehicle.physics.wind import sample_mean_gust
+from mock_vehicle.physics.leg import J_PER_WH, sample_leg_duration_s
 from mock_vehicle.scenarios.model import Scenario
 from policies.interface import Policy, VehicleStatus
 from policies.sim.world import TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
@@ -122,11 +121,7 @@ class EventSimulator(FleetWorld):
         de = step.target_east_m - v.east
         dn = step.target_north_m - v.north
         dist = math.hypot(de, dn)
-        de, dn = de / dist, dn / dist
-        vg_mean = self.ground_speed(de, dn, step.airspeed_m_s, self.wind_e, self.wind_n)
-        gust = sample_mean_gust(dist / vg_mean, self.wind, self.rng)
-        vg = self.ground_speed(de, dn, step.airspeed_m_s, self.wind_e + gust[0], self.wind_n + gust[1])
-        return dist / (vg if vg > 0.0 else vg_mean)
+        return sample_leg_duration_s(dist, de / dist, dn / dist, step.airspeed_m_s, self.wind, self.rng)
 
     def _charging_started(self, v: VehicleRT, t: float) -> None:
         self._kin_stale.add(v.idx)
