@@ -16,8 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavlink_bridge.codec import MavlinkCodec
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.physics import battery_drain_rate_w, fly_leg, forward_power_w, soc_after_charge
-from mock_vehicle.physics.leg import sample_leg_duration_s
-from mock_vehicle.physics.leg import J_PER_WH
+from mock_vehicle.physics.leg import J_PER_WH, sample_leg_duration_s
 from mock_vehicle.px4.modes import Px4Mode
 from mock_vehicle.px4.stations import StationRegistry
 from mock_vehicle.px4.vehicle import LandedState, MockVehicle, VehicleSetup
@@ -211,7 +210,8 @@ def test_landing_on_the_home_station_starts_a_charge() -> None:
 @pytest.mark.parametrize(("action", "expected"), [(3, Px4Mode.RTL), (2, Px4Mode.LAND)])
 def test_critical_battery_triggers_the_configured_failsafe(action: int, expected: Px4Mode) -> None:
     v = make()
-    v._transport = CaptureTransport()  # type: ignore[assignment]
+    capture = CaptureTransport()
+    v._transport = capture  # type: ignore[assignment]
     v.params.set("COM_LOW_BAT_ACT", action)
     take_off(v, 20.0)
     assert goto(v, 300.0, 0.0, 20.0) == M.MAV_RESULT_ACCEPTED
@@ -219,20 +219,20 @@ def test_critical_battery_triggers_the_configured_failsafe(action: int, expected
     v.set_soc(v.params["BAT_CRIT_THR"] - 0.005)
     v.step(DT)
     assert v.mode is expected
-    texts = v._transport.statustexts()  # type: ignore[attr-defined]
-    assert any("Critical battery" in t for t in texts)
+    assert any("Critical battery" in t for t in capture.statustexts())
     run_until(v, lambda: not v.airborne)
     assert not v.crashed
 
 
 def test_low_battery_only_warns() -> None:
     v = make()
-    v._transport = CaptureTransport()  # type: ignore[assignment]
+    capture = CaptureTransport()
+    v._transport = capture  # type: ignore[assignment]
     take_off(v, 10.0)
     v.set_soc(v.params["BAT_LOW_THR"] - 0.01)
     v.step(DT)
     assert v.mode is Px4Mode.HOLD
-    assert any("Low battery" in t for t in v._transport.statustexts())  # type: ignore[attr-defined]
+    assert any("Low battery" in t for t in capture.statustexts())
 
 
 def test_zero_charge_in_the_air_is_a_crash_and_the_vehicle_goes_silent() -> None:
@@ -247,8 +247,7 @@ def test_zero_charge_in_the_air_is_a_crash_and_the_vehicle_goes_silent() -> None
     assert any("crashed" in t for t in capture.statustexts())
     sent = len(capture.sent)
     v.step(DT)
-    for builder in ("_heartbeat",):
-        getattr(v, builder)()
+    v.statustext(M.MAV_SEVERITY_INFO, "anyone there?")
     v._send(v._heartbeat())
     assert len(capture.sent) == sent  # silent
 
