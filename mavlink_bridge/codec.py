@@ -3,8 +3,13 @@
 pymavlink parses a byte stream; over UDP every datagram is a whole unit, so a
 frame cut short is dropped with its datagram instead of swallowing the next
 one. Anything the parser rejects (bad CRC, bad magic, a truncated frame, an
-unsigned or badly signed frame when signing is required) is counted in
+unsigned or badly signed frame when signing is required, a message id outside
+the dialect, whose CRC and signature cannot be checked) is counted in
 `CodecStats` and never raised: `decode` returns only good messages.
+
+Signing timestamps follow the wall clock both ways: outgoing frames never lag
+it (a client that joins late accepts them), and a new incoming stream more than
+a minute older than it is refused (a replay), as the MAVLink 2 signing spec says.
 """
 
 from __future__ import annotations
@@ -23,6 +28,11 @@ MavMessage: TypeAlias = Any
 
 # MAVLink 2 signing timestamps count 10 µs units since 2015-01-01T00:00:00Z.
 _SIGNING_EPOCH_UNIX_S = 1420070400
+
+
+def _signing_now() -> int:
+    """The current MAVLink 2 signing timestamp (10 µs units since 2015)."""
+    return int((time.time() - _SIGNING_EPOCH_UNIX_S) * 1e5)
 
 
 @dataclass
@@ -55,6 +65,7 @@ class MavlinkCodec:
         self.system_id = system_id
         self.component_id = component_id
         self.stats = CodecStats()
+        self._signing = signing
         self._tx = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._rx = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._rx.robust_parsing = True
@@ -62,8 +73,9 @@ class MavlinkCodec:
             self._tx.signing.secret_key = signing.secret_key
             self._tx.signing.link_id = signing.link_id
             self._tx.signing.sign_outgoing = True
-            self._tx.signing.timestamp = int((time.time() - _SIGNING_EPOCH_UNIX_S) * 1e5)
+            self._tx.signing.timestamp = _signing_now()
             self._rx.signing.secret_key = signing.secret_key
+            self._rx.signing.timestamp = _signing_now()
             if signing.require_signed:
                 self._rx.signing.allow_unsigned_callback = lambda _mav, _msg_id: False
             else:
@@ -75,6 +87,10 @@ class MavlinkCodec:
         return self._tx
 
     def encode(self, msg: MavMessage) -> bytes:
+        if self._signing is not None:
+            # pymavlink only adds 1 per frame: keep up with the clock, or after a minute of
+            # uptime a client that connects anew refuses our frames as a stale stream.
+            self._tx.signing.timestamp = max(self._tx.signing.timestamp, _signing_now())
         data: bytes = msg.pack(self._tx)
         self.stats.frames_out += 1
         self.stats.bytes_out += len(data)
@@ -83,6 +99,10 @@ class MavlinkCodec:
     def decode(self, datagram: bytes) -> list[MavMessage]:
         self.stats.bytes_in += len(datagram)
         rx = self._rx
+        if self._signing is not None:
+            # pymavlink judges a new stream against this timestamp: without the clock it
+            # would take a recorded frame of any age as the start of a stream.
+            rx.signing.timestamp = max(rx.signing.timestamp, _signing_now())
         rejected_before = rx.signing.reject_count
         out: list[MavMessage] = []
         try:
@@ -92,7 +112,9 @@ class MavlinkCodec:
             msgs = []
             self.stats.bad_frames += 1
         for m in msgs:
-            if m.get_type() == "BAD_DATA":
+            # pymavlink hands back an id it does not know as MAVLink_unknown before checking
+            # its CRC or its signature: it is neither verified nor usable, so drop it.
+            if m.get_type() == "BAD_DATA" or isinstance(m, mavlink2.MAVLink_unknown):
                 self.stats.bad_frames += 1
             else:
                 out.append(m)

@@ -1,8 +1,10 @@
 """MAVLink over asyncio UDP: one socket, datagrams in and out through a `MavlinkCodec`.
 
 The socket sends to a configured remote until it hears from someone, then
-answers whoever spoke last on the same socket — the way PX4 SITL talks to a
-ground station on 14540+i. Receiving never raises into the event loop: bad
+answers whoever last sent it a good MAVLink message on the same socket — the
+way PX4 SITL talks to a ground station on 14540+i. A datagram the codec
+rejects (garbage, a bad CRC, an unsigned frame when signing is required)
+does not redirect the link. Receiving never raises into the event loop: bad
 frames are counted by the codec, and a failing handler is logged.
 """
 
@@ -110,8 +112,11 @@ class UdpTransport:
             self._transport.sendto(data, addr)
 
     def _received(self, data: bytes, addr: Address) -> None:
+        msgs = self.codec.decode(data)
+        if not msgs:
+            return  # nothing good in it: not a peer to answer
         self.remote = addr
-        for msg in self.codec.decode(data):
+        for msg in msgs:
             try:
                 self.on_message(msg, addr)
             except Exception:

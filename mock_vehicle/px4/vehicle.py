@@ -193,6 +193,8 @@ class MockVehicle:
         self._wind_e = setup.wind.mean_east_m_s
         self._wind_n = setup.wind.mean_north_m_s
         self._rates_hz = dict(DEFAULT_RATES_HZ)
+        self._power_cache: dict[float, float] = {}
+        self._drain_cache: dict[float, float] = {}
         self._next_due: dict[int, float] = {}
         self._boot_unix_s = time.time()
         self._transport: UdpTransport | None = None
@@ -651,15 +653,11 @@ class MockVehicle:
         else:
             self._on_ground(dt_s)
         if self.power_w > 0.0:
-            drain_w = float(battery_drain_rate_w(self.power_w, self.battery))
+            drain_w = self._drain_w(self.power_w)
             self.soc -= drain_w * dt_s / (self.capacity_wh * J_PER_WH)
             self.energy_wh += drain_w * dt_s / J_PER_WH
-            current = float(
-                discharge_current_a(
-                    self.power_w, open_circuit_voltage_v(max(self.soc, 0.0), self.battery), self.battery
-                )
-            )
-            self.charge_consumed_mah += current * dt_s / 3.6
+            # Charge drawn at the pack's nominal voltage (what BATTERY_STATUS reports as consumed).
+            self.charge_consumed_mah += drain_w * dt_s / self.battery.nominal_voltage_v / 3.6
         if self.airborne and self.soc <= 0.0:
             self._crash("battery depleted in the air")
             return
@@ -686,6 +684,21 @@ class MockVehicle:
             self._hover()
         if not self.airborne and self.armed:
             self._auto_disarm(dt)
+
+    def _forward_power_w(self, airspeed_m_s: float) -> float:
+        # A handful of distinct airspeeds per flight: cache, the physics step is hot.
+        p = self._power_cache.get(airspeed_m_s)
+        if p is None:
+            p = self._power_cache[airspeed_m_s] = float(forward_power_w(airspeed_m_s, self.rotor))
+        return p
+
+    def _drain_w(self, power_w: float) -> float:
+        d = self._drain_cache.get(power_w)
+        if d is None:
+            if len(self._drain_cache) > 256:
+                self._drain_cache.clear()
+            d = self._drain_cache[power_w] = float(battery_drain_rate_w(power_w, self.battery))
+        return d
 
     def _auto_disarm(self, dt: float) -> None:
         if self._landed_at_s is None:
@@ -739,7 +752,7 @@ class MockVehicle:
         self.north_m += un * move
         self.vel_east_m_s, self.vel_north_m_s = ue * move / dt, un * move / dt
         self.heading_deg = math.degrees(math.atan2(ue, un)) % 360.0
-        self.power_w = float(forward_power_w(airspeed, self.rotor))
+        self.power_w = self._forward_power_w(airspeed)
         return dist - move <= max(acceptance_m, 0.01)
 
     def _go_to(self, target: tuple[float, float, float], dt: float, acceptance_m: float) -> bool:
@@ -1021,7 +1034,7 @@ class MockVehicle:
         cells = self.battery.cells_in_series
         cell_mv = int(volts * 1000 / cells)
         voltages = [cell_mv] * min(cells, 10) + [UINT16_MAX] * (10 - min(cells, 10))
-        drain = float(battery_drain_rate_w(self.power_w, self.battery)) if self.power_w > 0 else 0.0
+        drain = self._drain_w(self.power_w) if self.power_w > 0 else 0.0
         remaining_s = int(max(self.soc, 0.0) * self.capacity_wh * J_PER_WH / drain) if drain > 0 else 0
         if self._charging:
             state = M.MAV_BATTERY_CHARGE_STATE_CHARGING

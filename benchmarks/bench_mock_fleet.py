@@ -1,0 +1,158 @@
+"""50 mock vehicles in one process: achieved telemetry rates against the configured ones, and CPU.
+
+The fleet runs as `uavsched mock` in a child process (so its CPU is its own);
+this process is the ground station: it listens on one UDP port, counts the
+frames of each vehicle by message id from their MAVLink 2 headers, and reads
+the child's CPU time from /proc over the same window. Reported: for each
+stream, the median over vehicles of achieved/configured rate, the worst
+vehicle, and the child's CPU as a share of one core.
+
+Run:  .venv/bin/python benchmarks/bench_mock_fleet.py [--count 50] [--speedup 10] [--seconds 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from collections import defaultdict
+
+from mavlink_bridge.codec import MavlinkCodec
+from mock_vehicle.px4.vehicle import DEFAULT_RATES_HZ
+
+NAMES = {
+    0: "HEARTBEAT",
+    1: "SYS_STATUS",
+    2: "SYSTEM_TIME",
+    24: "GPS_RAW_INT",
+    30: "ATTITUDE",
+    33: "GLOBAL_POSITION_INT",
+    42: "MISSION_CURRENT",
+    74: "VFR_HUD",
+    147: "BATTERY_STATUS",
+    245: "EXTENDED_SYS_STATE",
+}
+
+
+def cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    ticks = os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / ticks  # utime + stime
+
+
+def header(frame: bytes) -> tuple[int, int] | None:
+    """(system id, message id) of a MAVLink 2 frame, or None."""
+    if len(frame) < 12 or frame[0] != 0xFD:
+        return None
+    return frame[5], frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
+def take_off_all(sock: socket.socket, addresses: dict[int, tuple[str, int]], count: int) -> None:
+    """Arm every vehicle and send it up to MIS_TAKEOFF_ALT, so the window measures flying vehicles."""
+    codec = MavlinkCodec(255, 190)
+    nan = float("nan")
+    for sysid, addr in sorted(addresses.items()):
+        for cmd, p1 in ((400, 1.0), (22, nan)):  # ARM_DISARM, NAV_TAKEOFF
+            msg = codec.mav.command_long_encode(sysid, 1, cmd, 0, p1, nan, nan, nan, nan, nan, nan)
+            sock.sendto(codec.encode(msg), addr)
+    time.sleep(0.5)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--count", type=int, default=50)
+    parser.add_argument("--speedup", type=float, default=10.0)
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--warmup", type=float, default=3.0)
+    parser.add_argument(
+        "--on-ground", action="store_true", help="leave the vehicles landed (default: all fly)"
+    )
+    args = parser.parse_args()
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "scheduler.cli",
+            "mock",
+            "--count",
+            str(args.count),
+            "--gcs",
+            f"udp://127.0.0.1:{port}",
+            "--scenario",
+            "multi_constraint",
+            "--n",
+            str(min(args.count, 100)),
+            "--speedup",
+            str(args.speedup),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        sock.settimeout(0.2)
+        deadline = time.monotonic() + args.warmup
+        addresses: dict[int, tuple[str, int]] = {}
+        while time.monotonic() < deadline:  # drain while the fleet starts; learn where each vehicle is
+            try:
+                frame, addr = sock.recvfrom(4096)
+            except TimeoutError:
+                continue
+            h = header(frame)
+            if h is not None:
+                addresses[h[0]] = addr
+        if not args.on_ground:
+            take_off_all(sock, addresses, args.count)
+        counts: dict[tuple[int, int], int] = defaultdict(int)
+        cpu0, t0 = cpu_seconds(child.pid), time.monotonic()
+        end = t0 + args.seconds
+        while time.monotonic() < end:
+            try:
+                frame = sock.recv(4096)
+            except TimeoutError:
+                continue
+            h = header(frame)
+            if h is not None:
+                counts[h] += 1
+        wall = time.monotonic() - t0
+        cpu = cpu_seconds(child.pid) - cpu0
+    finally:
+        child.send_signal(signal.SIGINT)
+        try:
+            child.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+    sysids = sorted({s for s, _ in counts})
+    state = "on the ground" if args.on_ground else "flying (armed, took off)"
+    print(
+        f"{args.count} vehicles {state}, speedup {args.speedup:g}, {wall:.1f} s window; heard: {len(sysids)}"
+    )
+    print(f"mock process CPU: {cpu / wall:.1%} of one core ({cpu:.2f} s CPU in {wall:.1f} s)")
+    print("stream                 configured  achieved (median)  worst vehicle")
+    ratios_all: list[float] = []
+    for msg_id, hz in sorted(DEFAULT_RATES_HZ.items()):
+        per_vehicle = [counts.get((s, msg_id), 0) / wall / hz for s in range(1, args.count + 1)]
+        ratios_all.extend(per_vehicle)
+        print(
+            f"{NAMES.get(msg_id, str(msg_id)):<22} {hz:>6.1f} Hz  {statistics.median(per_vehicle):>12.1%}"
+            f"  {min(per_vehicle):>13.1%}"
+        )
+    print(
+        f"all streams, all vehicles: median {statistics.median(ratios_all):.1%}, worst {min(ratios_all):.1%}"
+    )
+
+
+if __name__ == "__main__":
+    main()
