@@ -20,7 +20,7 @@ from typing import Any, TypeVar
 
 import pytest
 from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as M
+from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.codec import SigningConfig
 from mock_vehicle.geo import GeoOrigin, deg_to_e7
@@ -33,6 +33,7 @@ from mock_vehicle.scenarios.model import VehicleSpec
 os.environ["MAVLINK20"] = "1"
 mavutil.set_dialect("common")
 
+M = mavlink2
 T = TypeVar("T")
 Msg = Any  # pymavlink messages are untyped
 
@@ -137,13 +138,13 @@ class Gcs:
         return self.recv("COMMAND_ACK", lambda m: m.command == command, timeout_s)
 
 
-def open_gcs(key: bytes | None = None, initial_timestamp: int | None = None) -> Gcs:
+def open_gcs(key: bytes | None = None) -> Gcs:
     conn = mavutil.mavlink_connection(
         f"udpin:{HOST}:0", source_system=GCS_SYSID, source_component=GCS_COMPID
     )  # port 0: the kernel picks a free one, read back below
     assert conn.WIRE_PROTOCOL_VERSION == "2.0"
     if key is not None:
-        conn.setup_signing(key, sign_outgoing=True, initial_timestamp=initial_timestamp)
+        conn.setup_signing(key, sign_outgoing=True)
     return Gcs(conn)
 
 
@@ -249,7 +250,11 @@ def test_param_set_echoes_param_value_and_read_by_name_and_index(link: tuple[Veh
 
     gcs.mav.param_request_read_send(SYSID, AUTOPILOT, b"MIS_TAKEOFF_ALT", -1)
     by_name = gcs.recv("PARAM_VALUE")
-    assert (_name(by_name.param_id), by_name.param_value, by_name.param_index) == ("MIS_TAKEOFF_ALT", 15.5, index)
+    assert (_name(by_name.param_id), by_name.param_value, by_name.param_index) == (
+        "MIS_TAKEOFF_ALT",
+        15.5,
+        index,
+    )
 
     last = count - 1
     last_name = vt.call(lambda: vt.vehicle.params.by_index(last).name)  # type: ignore[union-attr]
@@ -272,11 +277,6 @@ def _float_bytewise(value: int) -> float:
     return f
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="vehicle.py _param_value/_param send and read INT32 params C-cast (3 -> 3.0f); PX4, MAVSDK "
-    "(non-ArduPilot) and QGC use byte-wise encoding, so MAVSDK reads COM_LOW_BAT_ACT=3 as 1077936128",
-)
 def test_int32_params_are_encoded_bytewise_as_px4_does(link: tuple[VehicleThread, Gcs]) -> None:
     vt, gcs = link
     gcs.mav.param_request_read_send(SYSID, AUTOPILOT, b"COM_LOW_BAT_ACT", -1)
@@ -372,7 +372,9 @@ def upload(
     times: list[float] = []
     deadline = time.monotonic() + timeout_s
     while True:
-        m = gcs.recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], timeout_s=deadline - time.monotonic())
+        m = gcs.recv(
+            ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], timeout_s=deadline - time.monotonic()
+        )
         assert (m.target_system, m.target_component) == (GCS_SYSID, GCS_COMPID)
         assert m.mission_type == M.MAV_MISSION_TYPE_MISSION
         if m.get_type() == "MISSION_ACK":
@@ -389,6 +391,10 @@ def upload(
             gcs.mav.send(items[m.seq].encode(gcs.mav))
 
 
+def seq_is(seq: int) -> Callable[[Msg], bool]:
+    return lambda m: bool(m.seq == seq)
+
+
 def download(gcs: Gcs) -> list[Item]:
     gcs.drain()
     gcs.mav.mission_request_list_send(SYSID, AUTOPILOT, M.MAV_MISSION_TYPE_MISSION)
@@ -397,7 +403,7 @@ def download(gcs: Gcs) -> list[Item]:
     items = []
     for seq in range(count.count):
         gcs.mav.mission_request_int_send(SYSID, AUTOPILOT, seq, M.MAV_MISSION_TYPE_MISSION)
-        items.append(Item.of(gcs.recv("MISSION_ITEM_INT", lambda m, s=seq: m.seq == s)))
+        items.append(Item.of(gcs.recv("MISSION_ITEM_INT", seq_is(seq))))
     gcs.mav.mission_ack_send(SYSID, AUTOPILOT, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION)
     return items
 
@@ -468,7 +474,7 @@ def test_mission_set_current_is_confirmed_by_mission_current(link: tuple[Vehicle
     assert upload(gcs, PLAN).ack.type == M.MAV_MISSION_ACCEPTED
     gcs.drain()
     gcs.mav.mission_set_current_send(SYSID, AUTOPILOT, 2)
-    current = gcs.recv("MISSION_CURRENT", lambda m: m.seq == 2, timeout_s=1.0)
+    current = gcs.recv("MISSION_CURRENT", seq_is(2), timeout_s=1.0)
     assert current.total == len(PLAN)
     assert vt.call(lambda: vt.vehicle.mission_seq) == 2
 
@@ -571,7 +577,9 @@ def test_takeoff_reaches_mis_takeoff_alt_then_lands_and_disarms() -> None:
             (M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 20.0),
             (M.MAVLINK_MSG_ID_HEARTBEAT, 10.0),
         ):
-            assert gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz).result == M.MAV_RESULT_ACCEPTED
+            assert (
+                gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz).result == M.MAV_RESULT_ACCEPTED
+            )
         gcs.mav.param_set_send(SYSID, AUTOPILOT, b"MIS_TAKEOFF_ALT", 8.0, M.MAV_PARAM_TYPE_REAL32)
         assert gcs.recv("PARAM_VALUE", lambda m: _name(m.param_id) == "MIS_TAKEOFF_ALT").param_value == 8.0
         assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
@@ -589,8 +597,12 @@ def test_takeoff_reaches_mis_takeoff_alt_then_lands_and_disarms() -> None:
         assert max(m.relative_alt for m in gcs.collect("GLOBAL_POSITION_INT", 0.3)) <= 8050  # no overshoot
 
         assert gcs.command(M.MAV_CMD_NAV_LAND, *[nan] * 7).result == M.MAV_RESULT_ACCEPTED
-        gcs.recv("EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_ON_GROUND, timeout_s=5.0)
-        disarmed = gcs.recv("HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, timeout_s=3.0)
+        gcs.recv(
+            "EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_ON_GROUND, timeout_s=5.0
+        )
+        disarmed = gcs.recv(
+            "HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, timeout_s=3.0
+        )
         assert mavutil.mode_string_v10(disarmed) == "LAND"
         assert gcs.recv("GLOBAL_POSITION_INT").relative_alt == 0
         assert not vt.call(lambda: vt.vehicle.crashed)
@@ -618,11 +630,25 @@ def test_signed_client_is_answered_and_unsigned_commands_are_ignored() -> None:
                 if key is not None:
                     intruder.setup_signing(key, sign_outgoing=True)
                 rejected = vt.call(lambda: v.codec.stats.rejected_signature)
-                intruder.mav.command_long_send(SYSID, AUTOPILOT, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
                 intruder.mav.command_long_send(
-                    SYSID, AUTOPILOT, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0
+                    SYSID, AUTOPILOT, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
                 )
-                intruder.mav.param_set_send(SYSID, AUTOPILOT, b"MIS_TAKEOFF_ALT", 99.0, M.MAV_PARAM_TYPE_REAL32)
+                intruder.mav.command_long_send(
+                    SYSID,
+                    AUTOPILOT,
+                    M.MAV_CMD_REQUEST_MESSAGE,
+                    0,
+                    M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                )
+                intruder.mav.param_set_send(
+                    SYSID, AUTOPILOT, b"MIS_TAKEOFF_ALT", 99.0, M.MAV_PARAM_TYPE_REAL32
+                )
                 # The vehicle neither answers the intruder nor turns its telemetry to it ...
                 assert intruder.recv_match(blocking=True, timeout=0.5) is None
                 # ... and the signed ground station still hears it.
@@ -646,30 +672,42 @@ def test_a_replayed_stale_signed_stream_is_refused() -> None:
         now = int((time.time() - 1420070400) * SIGNING_UNITS_PER_S)
         stale = mavutil.mavlink_connection(f"udpout:{HOST}:{vport}", source_system=250, source_component=190)
         try:
-            stale.setup_signing(KEY, sign_outgoing=True, initial_timestamp=now - 10 * 60 * SIGNING_UNITS_PER_S)
+            stale.setup_signing(
+                KEY, sign_outgoing=True, initial_timestamp=now - 10 * 60 * SIGNING_UNITS_PER_S
+            )
             rejected = vt.call(lambda: v.codec.stats.rejected_signature)
-            stale.mav.command_long_send(SYSID, AUTOPILOT, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            stale.mav.command_long_send(
+                SYSID, AUTOPILOT, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+            )
             assert stale.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5) is None
         finally:
             stale.close()
         assert vt.call(lambda: v.codec.stats.rejected_signature) - rejected == 1
         assert not vt.call(lambda: v.armed)
-        assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, 0).result == M.MAV_RESULT_ACCEPTED  # the live one is fine
+        assert (
+            gcs.command(M.MAV_CMD_REQUEST_MESSAGE, 0).result == M.MAV_RESULT_ACCEPTED
+        )  # the live one is fine
 
 
 def test_a_client_that_joins_late_accepts_the_vehicles_signatures() -> None:
-    """Signing timestamps follow the clock: one that counted only frames would lag it by
-    minutes after a while of uptime, and a freshly started client refuses a stream more
-    than a minute old."""
+    """Signing timestamps follow the clock: had they only counted frames, they would lag
+    it by minutes after a while of uptime, and a client that connects then refuses a new
+    stream more than a minute old."""
     with connected(signing=SigningConfig(KEY), client_key=KEY) as (vt, gcs):
         v = vt.vehicle
         # Where a frame counter would be after a few minutes of uptime.
-        vt.call(lambda: setattr(v.mav.signing, "timestamp", v.mav.signing.timestamp - 5 * 60 * SIGNING_UNITS_PER_S))
-        late = open_gcs(KEY)
+        rewind = 5 * 60 * SIGNING_UNITS_PER_S
+        vt.call(lambda: setattr(v.mav.signing, "timestamp", v.mav.signing.timestamp - rewind))
+        late = Gcs(
+            mavutil.mavlink_connection(
+                f"udpout:{HOST}:{v.local_address[1]}", source_system=GCS_SYSID, source_component=191
+            )
+        )
         try:
-            vt.call(lambda: setattr(v._transport, "remote", (HOST, gcs_port(late))))
-            hb = late.recv("HEARTBEAT", timeout_s=2.0)
-            assert hb.get_signed()
-            assert late.command(M.MAV_CMD_REQUEST_MESSAGE, 0).result == M.MAV_RESULT_ACCEPTED
+            late.conn.setup_signing(KEY, sign_outgoing=True)
+            ack = late.command(M.MAV_CMD_REQUEST_MESSAGE, 0)
+            assert ack.result == M.MAV_RESULT_ACCEPTED
+            assert ack.get_signed()
+            assert late.recv("HEARTBEAT").get_signed()
         finally:
             late.conn.close()

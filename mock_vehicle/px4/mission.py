@@ -75,6 +75,14 @@ class StoredItem:
         return self.frame in POSITION_FRAMES and not (self.x == 0 and self.y == 0)
 
 
+class BadItemError(ValueError):
+    """An item that cannot even be stored; carries its MAV_MISSION_RESULT."""
+
+    def __init__(self, result: int) -> None:
+        super().__init__(f"bad mission item (MAV_MISSION_RESULT {result})")
+        self.result = result
+
+
 def _from_message(msg: MavMessage) -> StoredItem:
     if msg.get_type() == "MISSION_ITEM_INT":
         return StoredItem(
@@ -93,6 +101,10 @@ def _from_message(msg: MavMessage) -> StoredItem:
             getattr(msg, "mission_type", 0),
         )
     # MISSION_ITEM: float degrees in global frames.
+    if not math.isfinite(msg.x):
+        raise BadItemError(M.MAV_MISSION_INVALID_PARAM5_X)
+    if not math.isfinite(msg.y):
+        raise BadItemError(M.MAV_MISSION_INVALID_PARAM6_Y)
     is_global = msg.frame in POSITION_FRAMES
     x = int(round(msg.x * 1e7)) if is_global else int(msg.x)
     y = int(round(msg.y * 1e7)) if is_global else int(msg.y)
@@ -266,7 +278,12 @@ class MissionServer:
         if msg.seq != expected:
             self._request(up, expected)  # duplicate or out of order: ask again for the missing one
             return
-        item = _from_message(msg)
+        try:
+            item = _from_message(msg)
+        except BadItemError as err:
+            self._upload = None
+            self._ack(partner, err.result, mtype)
+            return
         result = (
             validate_item(item, self.max_speed_m_s)
             if mtype == M.MAV_MISSION_TYPE_MISSION

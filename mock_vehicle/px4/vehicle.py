@@ -43,7 +43,7 @@ from mock_vehicle.physics.wind import ou_stationary_sample, ou_step
 from mock_vehicle.px4.faults import FaultConfig, FaultState
 from mock_vehicle.px4.mission import RELATIVE_FRAMES, MissionServer, StoredItem
 from mock_vehicle.px4.modes import Px4Mode
-from mock_vehicle.px4.params import ParamTable, default_params
+from mock_vehicle.px4.params import ParamTable, decode_param_value, default_params, encode_param_value
 from mock_vehicle.px4.stations import PadStation, StationRegistry
 from mock_vehicle.scenarios.model import VehicleSpec, Wind
 
@@ -73,6 +73,9 @@ CAPABILITIES = (
     | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
     | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
 )
+
+# The fastest a stream may be asked for (Hz): PX4 also caps rates to what the link carries.
+MAX_STREAM_HZ = 50.0
 
 # Telemetry stream defaults (Hz, wall clock), close to PX4's on a UDP link.
 DEFAULT_RATES_HZ: dict[int, float] = {
@@ -457,7 +460,7 @@ class MockVehicle:
             msg_id = _as_int(p[0], -1)
             if self._build(msg_id) is None:
                 return M.MAV_RESULT_DENIED
-            interval_us = p[1]
+            interval_us = p[1] if math.isfinite(p[1]) else 0.0  # NaN/unset: the default rate
             if interval_us < 0:
                 self._rates_hz.pop(msg_id, None)
             elif interval_us == 0:
@@ -466,7 +469,7 @@ class MockVehicle:
                 else:
                     self._rates_hz.pop(msg_id, None)
             else:
-                self._rates_hz[msg_id] = 1e6 / interval_us
+                self._rates_hz[msg_id] = min(MAX_STREAM_HZ, 1e6 / interval_us)
                 self._next_due[msg_id] = asyncio.get_running_loop().time()
             return M.MAV_RESULT_ACCEPTED
         return M.MAV_RESULT_UNSUPPORTED
@@ -581,8 +584,9 @@ class MockVehicle:
         if p is None:
             return None
         return self.mav.param_value_encode(
-            name.encode(), p.value, p.param_type, len(self.params), self.params.index_of(name)
-        )
+            name.encode(), encode_param_value(p.value, p.param_type), p.param_type, len(self.params),
+            self.params.index_of(name),
+        )  # fmt: skip
 
     def _param(self, msg: MavMessage) -> None:
         kind = msg.get_type()
@@ -601,9 +605,14 @@ class MockVehicle:
                 self._send(reply)
         elif kind == "PARAM_SET":
             name = _param_name(msg.param_id)
-            if self.params.set(name, msg.param_value) is None:
+            known = self.params.get(name)
+            if known is None:
                 return  # unknown: PX4 stays silent
-            self._param_changed(name)
+            value = decode_param_value(msg.param_value, known.param_type)
+            if math.isfinite(value):
+                self.params.set(name, value)
+                self._param_changed(name)
+            # a NaN or infinite value is refused: the echo carries the value kept
             reply = self._param_value(name)
             if reply is not None:
                 self._send(reply)
