@@ -97,6 +97,15 @@ class MavlinkCodec:
         return data
 
     def decode(self, datagram: bytes) -> list[MavMessage]:
+        """The good messages of one UDP datagram; a frame cut short is dropped with it."""
+        return self._decode(datagram, whole=True)
+
+    def decode_stream(self, chunk: bytes) -> list[MavMessage]:
+        """The good messages completed by this chunk of a byte stream (TCP, serial): a
+        partial frame at the end waits for the next chunk."""
+        return self._decode(chunk, whole=False)
+
+    def _decode(self, datagram: bytes, whole: bool) -> list[MavMessage]:
         self.stats.bytes_in += len(datagram)
         rx = self._rx
         if self._signing is not None:
@@ -118,9 +127,10 @@ class MavlinkCodec:
                 self.stats.bad_frames += 1
             else:
                 out.append(m)
-        if rx.buf_len() > 0:
-            self.stats.bad_frames += 1  # a truncated frame: drop it with its datagram
-        self._reset_parser()
+        if whole:
+            if rx.buf_len() > 0:
+                self.stats.bad_frames += 1  # a truncated frame: drop it with its datagram
+            self._reset_parser()
         self.stats.rejected_signature += rx.signing.reject_count - rejected_before
         self.stats.frames_in += len(out)
         return out

@@ -496,12 +496,14 @@ class MockVehicle:
         self._landed_at_s = None
         self._leave_pad()
         self._event("armed")
+        self._send(self._heartbeat())  # say it now: a take-off report may follow before the next 1 Hz one
         return M.MAV_RESULT_ACCEPTED
 
     def _disarm(self, why: str) -> None:
         if self.armed:
             self.armed = False
             self._event(f"disarmed ({why})")
+            self._send(self._heartbeat())
 
     def _set_mode(self, mode: Px4Mode) -> int:
         if mode is Px4Mode.OFFBOARD:
@@ -525,6 +527,7 @@ class MockVehicle:
         if mode is not self.mode:
             self.mode = mode
             self._event(f"mode {mode.label}")
+            self._send(self._heartbeat())
         return M.MAV_RESULT_ACCEPTED
 
     # ---- missions ----
@@ -646,6 +649,14 @@ class MockVehicle:
         """Advance the world of this vehicle by dt_s simulated seconds."""
         if self.crashed:
             return
+        landed_before = self.landed_state
+        self._step(dt_s)
+        if self.landed_state != landed_before and not self.crashed:
+            # Report take-off and touch-down at once, not at the next 1 Hz report, so
+            # clients see them in the order they happened (before an auto-disarm).
+            self._send(self._extended_sys_state())
+
+    def _step(self, dt_s: float) -> None:
         self.sim_time_s += dt_s
         sag = self.faults.sag_due(self.sim_time_s)
         if sag > 0.0:

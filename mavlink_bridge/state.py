@@ -1,0 +1,132 @@
+"""What the bridge knows of a vehicle: a current-state record and a stream of events."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+
+class LandedState(StrEnum):
+    UNKNOWN = "unknown"
+    ON_GROUND = "on_ground"
+    IN_AIR = "in_air"
+    TAKING_OFF = "taking_off"
+    LANDING = "landing"
+
+
+LANDED_FROM_MAVLINK = {
+    0: LandedState.UNKNOWN,
+    1: LandedState.ON_GROUND,
+    2: LandedState.IN_AIR,
+    3: LandedState.TAKING_OFF,
+    4: LandedState.LANDING,
+}
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """The newest state of one vehicle, replaced whole on every update (safe to keep a reference).
+    `nan` means not reported yet."""
+
+    system_id: int
+    lat_deg: float = math.nan
+    lon_deg: float = math.nan
+    alt_amsl_m: float = math.nan
+    rel_alt_m: float = math.nan
+    vel_north_m_s: float = math.nan
+    vel_east_m_s: float = math.nan
+    vel_down_m_s: float = math.nan
+    heading_deg: float = math.nan
+    armed: bool = False
+    mode: str = "UNKNOWN"  # PX4 mode name, e.g. AUTO.MISSION
+    custom_mode: int = 0
+    system_status: int = 0
+    landed_state: LandedState = LandedState.UNKNOWN
+    battery_remaining_pct: float = math.nan
+    battery_voltage_v: float = math.nan
+    battery_current_a: float = math.nan
+    battery_charge_state: int = 0
+    gps_fix_type: int = 0
+    mission_seq: int = -1
+    mission_total: int = 0
+    mission_state: int = 0
+    healthy: bool = False  # sensors present are healthy
+    armable: bool = False  # PREARM_CHECK healthy
+    home_lat_deg: float = math.nan
+    home_lon_deg: float = math.nan
+    home_alt_amsl_m: float = math.nan
+    last_heard_s: float = 0.0  # monotonic clock
+    link_up: bool = True
+
+    @property
+    def in_air(self) -> bool:
+        return self.landed_state in (LandedState.IN_AIR, LandedState.TAKING_OFF, LandedState.LANDING)
+
+
+class EventKind(StrEnum):
+    ARMED = "armed"
+    DISARMED = "disarmed"
+    MODE_CHANGED = "mode_changed"
+    IN_AIR = "in_air"
+    LANDED = "landed"
+    MISSION_ITEM_REACHED = "mission_item_reached"
+    MISSION_COMPLETE = "mission_complete"
+    BATTERY_LOW = "battery_low"
+    BATTERY_CRITICAL = "battery_critical"
+    LINK_LOST = "link_lost"
+    LINK_REGAINED = "link_regained"
+    STATUSTEXT = "statustext"
+
+
+@dataclass(frozen=True)
+class VehicleEvent:
+    kind: EventKind
+    system_id: int
+    time_s: float  # monotonic clock
+    seq: int | None = None  # mission item
+    mode: str | None = None
+    text: str | None = None
+    severity: int | None = None
+
+
+@dataclass
+class Subscription:
+    """One consumer's bounded queue: when it is full the oldest event goes, and is counted."""
+
+    queue: asyncio.Queue[VehicleEvent] = field(default_factory=lambda: asyncio.Queue(maxsize=256))
+    dropped: int = 0
+
+    def offer(self, event: VehicleEvent) -> None:
+        if self.queue.full():
+            self.queue.get_nowait()
+            self.dropped += 1
+        self.queue.put_nowait(event)
+
+
+class EventHub:
+    def __init__(self) -> None:
+        self._subs: list[Subscription] = []
+
+    def publish(self, event: VehicleEvent) -> None:
+        for sub in self._subs:
+            sub.offer(event)
+
+    async def stream(self, maxsize: int = 256) -> AsyncIterator[VehicleEvent]:
+        sub = Subscription(asyncio.Queue(maxsize=maxsize))
+        self._subs.append(sub)
+        try:
+            while True:
+                yield await sub.queue.get()
+        finally:
+            self._subs.remove(sub)
+
+    @property
+    def subscribers(self) -> int:
+        return len(self._subs)
+
+    @property
+    def dropped(self) -> int:
+        return sum(s.dropped for s in self._subs)
