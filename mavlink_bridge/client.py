@@ -573,17 +573,15 @@ class Vehicle:
                 return
 
     def _item_message(self, raw: RawItem, seq: int, mission_type: int, as_int: bool) -> MavMessage:
+        current = 1 if seq == 0 else 0
+        head = (self.system_id, self.component_id, seq, raw.frame, raw.command, current, raw.autocontinue)
+        params = (raw.param1, raw.param2, raw.param3, raw.param4)
         if as_int:
-            return self._mav.mission_item_int_encode(
-                self.system_id, self.component_id, seq, raw.frame, raw.command, 1 if seq == 0 else 0, raw.autocontinue,
-                raw.param1, raw.param2, raw.param3, raw.param4, raw.x, raw.y, raw.z, mission_type,
-            )  # fmt: skip
-        is_global = raw.frame not in (M.MAV_FRAME_MISSION,)
+            return self._mav.mission_item_int_encode(*head, *params, raw.x, raw.y, raw.z, mission_type)
+        scale = 1e-7 if raw.frame != M.MAV_FRAME_MISSION else 1.0  # MISSION_ITEM: float degrees
         return self._mav.mission_item_encode(
-            self.system_id, self.component_id, seq, raw.frame, raw.command, 1 if seq == 0 else 0, raw.autocontinue,
-            raw.param1, raw.param2, raw.param3, raw.param4,
-            raw.x / 1e7 if is_global else float(raw.x), raw.y / 1e7 if is_global else float(raw.y), raw.z, mission_type,
-        )  # fmt: skip
+            *head, *params, raw.x * scale, raw.y * scale, raw.z, mission_type
+        )
 
     async def _download(self, inbox: asyncio.Queue[MavMessage], mission_type: int) -> list[RawItem]:
         mav = self._mav

@@ -34,9 +34,8 @@ class CommandError(BridgeError):
     """A command the vehicle answered with something other than ACCEPTED."""
 
     def __init__(self, command: int, result: int) -> None:
-        super().__init__(
-            f"{_enum_name('MAV_CMD', command)} ({command}) failed: {_enum_name('MAV_RESULT', result)} ({result})"
-        )
+        name, outcome = _enum_name("MAV_CMD", command), _enum_name("MAV_RESULT", result)
+        super().__init__(f"{name} ({command}) failed: {outcome} ({result})")
         self.command = command
         self.result = result
 

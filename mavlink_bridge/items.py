@@ -114,10 +114,10 @@ def to_raw(item: MissionItem) -> RawItem:
                 -1.0,
             )
         case LoiterTime():
+            lat, lon = _e7(item.lat_deg), _e7(item.lon_deg)
             return RawItem(
-                M.MAV_CMD_NAV_LOITER_TIME, FRAME_REL, item.time_s, 0.0, 0.0, NAN, _e7(item.lat_deg), _e7(item.lon_deg),
-                item.rel_alt_m,
-            )  # fmt: skip
+                M.MAV_CMD_NAV_LOITER_TIME, FRAME_REL, item.time_s, 0.0, 0.0, NAN, lat, lon, item.rel_alt_m
+            )
         case RawItem():
             return item
     raise TypeError(f"not a mission item: {item!r}")

@@ -26,7 +26,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 from urllib.parse import parse_qs, urlparse
 
@@ -51,9 +51,9 @@ class LinkConfig:
     signing_key: bytes | None = None
     heartbeat_timeout_s: float = 3.0
     heartbeat_rate_hz: float = 1.0
-    command: CommandPolicy = CommandPolicy()
-    mission: MissionPolicy = MissionPolicy()
-    battery: BatteryThresholds = BatteryThresholds()
+    command: CommandPolicy = field(default_factory=CommandPolicy)
+    mission: MissionPolicy = field(default_factory=MissionPolicy)
+    battery: BatteryThresholds = field(default_factory=BatteryThresholds)
 
 
 class _Wire(Protocol):
