@@ -171,7 +171,8 @@ async def test_commands_and_telemetry_round_trip() -> None:
         start = await ready(v)
         await v.set_message_interval(33, 10.0)  # GLOBAL_POSITION_INT at 10 Hz
         version = await v.request_message(148)  # AUTOPILOT_VERSION
-        assert version.capabilities & 4 and version.capabilities & 8192
+        assert version.capabilities & 4  # MISSION_INT
+        assert version.capabilities & 8192  # MAVLINK2
         assert await v.get_param("MIS_TAKEOFF_ALT") == pytest.approx(10.0)
         await v.arm()
         await v.takeoff(15.0)
