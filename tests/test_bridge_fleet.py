@@ -189,3 +189,39 @@ async def test_commands_and_telemetry_round_trip() -> None:
         await v.return_to_launch()
         await v.wait_until(lambda s: not s.armed, 60.0)
         assert v.state.mode == "AUTO.RTL"
+
+
+async def test_signed_link_flies_and_an_unsigned_one_is_refused() -> None:
+    key = bytes(range(32))
+    port, other = free_udp_port(), free_udp_port()
+    scenario = generate("baseline", 1, 0)
+    async with (
+        mb.connect(f"udpin://127.0.0.1:{port}", signing_key=key) as link,
+        MockFleet(scenario, ("127.0.0.1", port), speedup=SPEEDUP, signing_key=key) as fleet,
+    ):
+        v = await link.vehicle(1, timeout_s=5.0)
+        await ready(v)
+        await v.arm()
+        await v.disarm()
+    quick = mb.CommandPolicy(ack_timeout_s=0.2, retries=1)
+    async with (
+        mb.connect(f"udpin://127.0.0.1:{other}", command=quick) as unsigned_link,
+        MockFleet(scenario, ("127.0.0.1", other), speedup=SPEEDUP, signing_key=key) as fleet,
+    ):
+        v = await unsigned_link.vehicle(1, timeout_s=5.0)  # it hears the signed vehicle…
+        with pytest.raises(mb.CommandTimeout):
+            await v.arm()  # …but the vehicle ignores its unsigned commands
+        assert fleet.vehicles[0].codec.stats.rejected_signature >= 2
+        assert not fleet.vehicles[0].armed
+
+
+async def test_leaving_the_link_stops_every_background_task() -> None:
+    port = free_udp_port()
+    async with MockFleet(generate("baseline", 1, 0), ("127.0.0.1", port), speedup=SPEEDUP):
+        async with mb.connect(f"udpin://127.0.0.1:{port}") as link:
+            await link.vehicle(1, timeout_s=5.0)
+            names = {t.get_name() for t in asyncio.all_tasks()}
+            assert {"mavlink-gcs-heartbeat", "mavlink-watchdog"} <= names
+        await asyncio.sleep(0)
+        left = {t.get_name() for t in asyncio.all_tasks() if t.get_name().startswith("mavlink-")}
+        assert left == set()
