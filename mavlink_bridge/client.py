@@ -539,9 +539,15 @@ class Vehicle:
         highest_sent = -1
         tries = 0
         self._send(last)
+        # A deadline per step, not a timeout per inbox read: unrelated messages in the inbox
+        # (MISSION_CURRENT streams, other mission types) must not postpone the resend.
+        deadline = time.monotonic() + policy.step_timeout_s
         while True:
             try:
-                reply = await asyncio.wait_for(inbox.get(), policy.step_timeout_s)
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError
+                reply = await asyncio.wait_for(inbox.get(), left)
             except TimeoutError:
                 tries += 1
                 if tries > policy.retries:
@@ -549,6 +555,7 @@ class Vehicle:
                         "upload", mission_type, f"no answer after item {highest_sent}"
                     ) from None
                 self._send(last)
+                deadline = time.monotonic() + policy.step_timeout_s
                 continue
             kind = reply.get_type()
             if _mtype(reply) != mission_type:
@@ -563,6 +570,7 @@ class Vehicle:
                 highest_sent = max(highest_sent, seq)
                 tries = 0
                 self._send(last)
+                deadline = time.monotonic() + policy.step_timeout_s
             elif kind == "MISSION_ACK":
                 if reply.type != M.MAV_MISSION_ACCEPTED:
                     raise MissionTransferError("upload", reply.type, mission_type)

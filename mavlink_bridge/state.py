@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import weakref
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -114,14 +115,25 @@ class EventHub:
         for sub in self._subs:
             sub.offer(event)
 
-    async def stream(self, maxsize: int = 256) -> AsyncIterator[VehicleEvent]:
+    def stream(self, maxsize: int = 256) -> AsyncIterator[VehicleEvent]:
+        """Subscribe now (not at the first `__anext__`), so that events published between
+        this call and the first read are kept; unsubscribed when the iterator is closed or
+        garbage-collected, even if it was never started."""
         sub = Subscription(asyncio.Queue(maxsize=maxsize))
         self._subs.append(sub)
+        events = self._drain(sub)
+        weakref.finalize(events, self._unsubscribe, sub)
+        return events
+
+    async def _drain(self, sub: Subscription) -> AsyncIterator[VehicleEvent]:
         try:
             while True:
                 yield await sub.queue.get()
         finally:
-            self._subs.remove(sub)
+            self._unsubscribe(sub)
+
+    def _unsubscribe(self, sub: Subscription) -> None:
+        self._subs = [s for s in self._subs if s is not sub]
 
     @property
     def subscribers(self) -> int:

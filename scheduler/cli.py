@@ -266,6 +266,143 @@ def mock(
     asyncio.run(run())
 
 
+@app.command()
+def run(
+    config_path: Annotated[
+        Path, typer.Option("--config", help="The daemon's YAML config (env UAVSCHED_… overrides).")
+    ],
+) -> None:
+    """Run the daemon beside a fleet: MQTT intake, durable store, dispatch over MAVLink."""
+    import asyncio
+    import signal
+
+    from scheduler.config import ConfigError, load_config
+    from scheduler.daemon import Daemon
+
+    try:
+        config = load_config(config_path)
+    except ConfigError as e:
+        raise _fail(str(e)) from e
+    logging.basicConfig(level=config.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    async def main() -> None:
+        async with Daemon(config) as daemon:
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, daemon.stop)
+            await daemon.wait_stopped()
+
+    try:
+        asyncio.run(main())
+    except UnknownPolicyError as e:
+        raise _fail(str(e)) from e
+
+
+@app.command()
+def submit(
+    task_id: Annotated[str, typer.Option("--id", help="Task id (letters, digits, _ . -).")],
+    lat: Annotated[float, typer.Option("--lat", help="Latitude (deg).")],
+    lon: Annotated[float, typer.Option("--lon", help="Longitude (deg).")],
+    deadline_in_s: Annotated[
+        float, typer.Option("--deadline-in", help="Deadline, mission seconds from now.")
+    ],
+    service_s: Annotated[float, typer.Option("--service", help="Hover time on site (s).")] = 0.0,
+    alt: Annotated[float, typer.Option("--alt", help="Altitude above home (m).")] = 30.0,
+    priority: Annotated[int, typer.Option("--priority", help="1 (low) to 5.")] = 1,
+    config_path: Annotated[
+        Path | None, typer.Option("--config", help="Read fleet id and broker from it.")
+    ] = None,
+    fleet_id: Annotated[str | None, typer.Option("--fleet", help="Fleet id (without --config).")] = None,
+    mqtt_url: Annotated[
+        str, typer.Option("--mqtt", help="Broker (without --config).")
+    ] = "mqtt://127.0.0.1:1883",
+    timeout_s: Annotated[float, typer.Option("--timeout", help="How long to wait for an answer (s).")] = 10.0,
+) -> None:
+    """Submit one task over MQTT and print the daemon's answer (accepted, or rejected with the reason)."""
+    import asyncio
+    from urllib.parse import urlparse
+
+    from pydantic import ValidationError
+
+    from scheduler.bus import BusError
+    from scheduler.mqtt_api import TaskSubmit
+    from scheduler.submit import submit_task
+
+    username = password = None
+    if config_path is not None:
+        from scheduler.config import ConfigError, load_config
+
+        try:
+            cfg = load_config(config_path)
+        except ConfigError as e:
+            raise _fail(str(e)) from e
+        host, port, fleet = cfg.mqtt.host, cfg.mqtt.port, cfg.fleet_id
+        username, password = cfg.mqtt.username, cfg.mqtt.password_value()
+    else:
+        if fleet_id is None:
+            raise _fail("give --config or --fleet")
+        parsed = urlparse(mqtt_url)
+        if parsed.hostname is None:
+            raise _fail(f"{mqtt_url!r}: expected mqtt://HOST:PORT")
+        host, port, fleet = parsed.hostname, parsed.port or 1883, fleet_id
+    try:
+        task = TaskSubmit(
+            id=task_id,
+            lat=lat,
+            lon=lon,
+            alt=alt,
+            deadline_in_s=deadline_in_s,
+            service_s=service_s,
+            priority=priority,
+        )
+    except ValidationError as e:
+        from mock_vehicle.scenarios.io import format_validation_error
+
+        raise _fail(format_validation_error(e)) from e
+    try:
+        status = asyncio.run(
+            submit_task(host, port, fleet, task, username=username, password=password, timeout_s=timeout_s)
+        )
+    except BusError as e:
+        raise _fail(str(e)) from e
+    typer.echo(status.model_dump_json())
+    if status.state == "rejected":
+        raise typer.Exit(code=1)
+
+
+@app.command()
+def status(
+    config_path: Annotated[Path, typer.Option("--config", help="The daemon's config (for the store path).")],
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object instead of tables.")] = False,
+) -> None:
+    """The task table from the daemon's store (safe while the daemon runs)."""
+    from scheduler.config import ConfigError, load_config
+    from scheduler.store import TaskStore
+
+    try:
+        cfg = load_config(config_path)
+    except ConfigError as e:
+        raise _fail(str(e)) from e
+    if not Path(cfg.store_path).exists():
+        raise _fail(f"{cfg.store_path}: no store yet (has the daemon run?)")
+    with TaskStore.open(cfg.store_path) as store:
+        tasks = store.tasks()
+        counts = store.counts()
+    if as_json:
+        typer.echo(json.dumps({
+            "counts": {str(k): v for k, v in counts.items()},
+            "tasks": [{"id": t.id, "state": str(t.state), "vehicle": t.vehicle_id, "reason": t.reason} for t in tasks],
+        }))  # fmt: skip
+        return
+    table = Table(title=f"fleet {escape(cfg.fleet_id)}: {len(tasks)} tasks")
+    for col in ("task", "state", "vehicle", "reason"):
+        table.add_column(col)
+    for t in tasks:
+        table.add_row(escape(t.id), str(t.state), escape(t.vehicle_id or ""), escape(t.reason or ""))
+    out.print(table)
+    out.print(", ".join(f"{k}: {v}" for k, v in counts.items() if v), highlight=False)
+
+
 def _load_faults(path: Path) -> FaultConfig | dict[int, FaultConfig]:
     import yaml
     from pydantic import ValidationError

@@ -1,0 +1,583 @@
+"""The daemon's configuration: a YAML file plus `UAVSCHED_…` environment overrides.
+
+    config = load_config("fleet.yaml")            # env from os.environ
+    config = load_config("fleet.yaml", env={...})  # or from a given mapping (tests)
+
+The environment wins over the file. Nested fields take `__`:
+`UAVSCHED_MQTT__PASSWORD=s3cret`, `UAVSCHED_TIME_SCALE=20`,
+`UAVSCHED_THRESHOLDS__BATTERY_CRITICAL_PCT=20`; a nested override merges into
+what the file says (the rest of `mqtt:` stays). A list (`vehicles`, `stations`)
+is replaced whole, as JSON: `UAVSCHED_VEHICLES='[{"id": "a", "url": "…"}]'`.
+
+Relative paths (`store_path`, `signing_key_file`, `password_file`, `ca_file`)
+are taken from the config file's directory, whichever source set them; with
+no file, from the working directory. Files named in the config must exist;
+`load_config` also reads every secret file once, so a bad key or an empty
+password file fails at load and not at the first connection.
+
+Every problem raises `ConfigError`, one message naming the file and each
+failing field with its reason. Secrets are `SecretStr`: they show as
+`'**********'` in `str`/`repr`, and validation errors never carry input values.
+
+Geography: `origin` is the south-west corner of the operating area; local
+ENU east/north are metres from it, and the area is the rectangle
+[0, width_m] × [0, height_m].
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal, Self
+from urllib.parse import urlsplit
+
+import yaml
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_settings import (
+    BaseSettings,
+    EnvSettingsSource,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    SettingsError,
+)
+
+from mock_vehicle.geo import GeoOrigin
+from mock_vehicle.scenarios.io import format_validation_error
+from mock_vehicle.scenarios.model import Station, VehicleSpec
+
+ENV_PREFIX = "UAVSCHED_"
+ENV_NESTED_DELIMITER = "__"
+MAVLINK_SCHEMES = ("udpin", "udp", "udpout", "tcp", "serial")
+MQTT_DEFAULT_PORTS = {"mqtt": 1883, "mqtts": 8883}
+LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"]
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be read or used; the message names the file and the fields."""
+
+
+# ---- load context: where relative paths start, which environment to read ----
+
+
+@dataclass(frozen=True)
+class _LoadContext:
+    base_dir: Path | None
+    environ: Mapping[str, str] | None
+
+
+_CONTEXT: ContextVar[_LoadContext | None] = ContextVar("uavsched_config_context", default=None)
+
+
+@contextmanager
+def _loading(ctx: _LoadContext) -> Iterator[None]:
+    token = _CONTEXT.set(ctx)
+    try:
+        yield
+    finally:
+        _CONTEXT.reset(token)
+
+
+def _resolve(path: Path) -> Path:
+    path = path.expanduser()
+    ctx = _CONTEXT.get()
+    if path.is_absolute() or ctx is None or ctx.base_dir is None:
+        return path
+    return ctx.base_dir / path
+
+
+def _existing_file(path: Path) -> Path:
+    path = _resolve(path)
+    if not path.is_file():
+        raise ValueError(f"no such file: {path}")
+    return path
+
+
+ConfigPath = Annotated[Path, AfterValidator(_resolve)]
+ExistingFile = Annotated[Path, AfterValidator(_existing_file)]
+
+
+# ---- field types ----
+
+_HEX_KEY_RE = re.compile(r"[0-9A-Fa-f]{64}")
+
+Identifier = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+PositiveFloat = Annotated[float, Field(gt=0.0)]
+Percent = Annotated[float, Field(gt=0.0, le=100.0)]
+
+
+def _upper(value: Any) -> Any:
+    return value.upper() if isinstance(value, str) else value
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, hide_input_in_errors=True)
+
+
+class OriginConfig(_Model):
+    """Geodetic position (WGS84) of the area's south-west corner, the ENU origin."""
+
+    lat_deg: Annotated[float, Field(ge=-90.0, le=90.0)]
+    lon_deg: Annotated[float, Field(ge=-180.0, le=180.0)]
+    alt_m: float
+
+
+class AreaConfig(_Model):
+    """The operating area: [0, width_m] east × [0, height_m] north of the origin."""
+
+    width_m: PositiveFloat
+    height_m: PositiveFloat
+
+    def contains_local(self, east_m: float, north_m: float) -> bool:
+        return 0.0 <= east_m <= self.width_m and 0.0 <= north_m <= self.height_m
+
+
+class VehicleEntry(_Model):
+    """One vehicle: where its MAVLink link is and which system id it flies as.
+
+    Several vehicles may share a `url` (one link carries them all); a link signs
+    for all its vehicles, so those must share one signing key (checked by `load_config`).
+    """
+
+    id: Identifier
+    url: str
+    system_id: Annotated[int, Field(ge=1, le=254)] = 1
+    state_of_health: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0
+    signing_key_file: ExistingFile | None = None
+    signing_key: SecretStr | None = None
+
+    @field_validator("url")
+    @classmethod
+    def _mavlink_url(cls, url: str) -> str:
+        expected = (
+            "expected udpin://HOST:PORT, udpout://HOST:PORT, udp://HOST:PORT, tcp://HOST:PORT "
+            "or serial:///DEVICE[?baud=N]"
+        )
+        parts = urlsplit(url)
+        if parts.scheme not in MAVLINK_SCHEMES:
+            raise ValueError(f"unsupported scheme {parts.scheme!r}; {expected}")
+        if parts.scheme == "serial":
+            if not parts.path:
+                raise ValueError(f"no serial device; {expected}")
+            return url
+        try:
+            port = parts.port
+        except ValueError:
+            raise ValueError(f"bad port; {expected}") from None
+        if not parts.hostname or port is None or port == 0:
+            raise ValueError(expected)
+        return url
+
+    @field_validator("signing_key")
+    @classmethod
+    def _hex_key(cls, key: SecretStr | None) -> SecretStr | None:
+        if key is not None and not _HEX_KEY_RE.fullmatch(key.get_secret_value()):
+            raise ValueError("signing_key must be 64 hex digits (a 32-byte key)")
+        return key
+
+    @model_validator(mode="after")
+    def _one_key_source(self) -> Self:
+        if self.signing_key is not None and self.signing_key_file is not None:
+            raise ValueError("give signing_key or signing_key_file, not both")
+        return self
+
+    def signing_key_bytes(self) -> bytes | None:
+        """The 32-byte MAVLink signing key, or None for an unsigned link.
+
+        A key file holds 32 raw bytes, 64 hex digits, or a passphrase (hashed with
+        SHA-256); raises `ConfigError` when it cannot be read or is empty.
+        """
+        if self.signing_key is not None:
+            return bytes.fromhex(self.signing_key.get_secret_value())
+        if self.signing_key_file is None:
+            return None
+        from mock_vehicle.px4.fleet import load_signing_key  # heavy import: only when needed
+
+        path = self.signing_key_file
+        try:
+            return load_signing_key(path)
+        except OSError as err:
+            raise ConfigError(f"{path}: cannot read signing key file: {err.strerror or err}") from err
+        except UnicodeDecodeError:
+            raise ConfigError(
+                f"{path}: signing key file is neither 32 raw bytes, 64 hex digits nor a UTF-8 passphrase"
+            ) from None
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
+
+
+class StationEntry(_Model):
+    """A charging station: `pads` pads charging at `charge_power_w`, or swapping packs in `swap_time_s`."""
+
+    id: Identifier
+    lat_deg: Annotated[float, Field(ge=-90.0, le=90.0)]
+    lon_deg: Annotated[float, Field(ge=-180.0, le=180.0)]
+    pads: Annotated[int, Field(ge=1)] = 1
+    charge_power_w: PositiveFloat = 400.0
+    swap_time_s: PositiveFloat | None = None
+
+
+class MqttConfig(_Model):
+    """The broker: `mqtt://HOST[:PORT]` (1883) or `mqtts://HOST[:PORT]` (8883, TLS).
+
+    Credentials go in `username` and `password` (or `password_file`), never in the url.
+    `client_id` not given: `DaemonConfig` makes it `uavsched-<fleet_id>`.
+    """
+
+    url: str = "mqtt://127.0.0.1:1883"
+    username: str | None = None
+    password: SecretStr | None = None
+    password_file: ExistingFile | None = None
+    tls: bool = False  # filled from the scheme when not given: True iff mqtts
+    ca_file: ExistingFile | None = None
+    client_id: Annotated[str, Field(min_length=1, max_length=128)] | None = None
+    keepalive_s: Annotated[int, Field(ge=1, le=65535)] = 10
+
+    @model_validator(mode="before")
+    @classmethod
+    def _tls_from_scheme(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("tls") is None:
+            url = data.get("url", cls.model_fields["url"].default)
+            data = {**data, "tls": isinstance(url, str) and url.lower().startswith("mqtts://")}
+        return data
+
+    @field_validator("url")
+    @classmethod
+    def _mqtt_url(cls, url: str) -> str:
+        expected = "expected mqtt://HOST[:PORT] or mqtts://HOST[:PORT]"
+        parts = urlsplit(url)
+        if parts.scheme not in MQTT_DEFAULT_PORTS:
+            raise ValueError(f"unsupported scheme {parts.scheme!r}; {expected}")
+        if parts.username is not None or parts.password is not None:
+            raise ValueError("put credentials in mqtt.username and mqtt.password, not in the url")
+        try:
+            port = parts.port
+        except ValueError:
+            raise ValueError(f"bad port; {expected}") from None
+        if not parts.hostname or port == 0 or parts.path not in ("", "/") or parts.query or parts.fragment:
+            raise ValueError(expected)
+        return url
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        if self.password is not None and self.password_file is not None:
+            raise ValueError("give password or password_file, not both")
+        if (self.password is not None or self.password_file is not None) and self.username is None:
+            raise ValueError("a password needs a username")
+        if self.scheme == "mqtts" and not self.tls:
+            raise ValueError("mqtts:// means TLS: use mqtt:// for a plain connection")
+        if self.ca_file is not None and not self.tls:
+            raise ValueError("ca_file is given but TLS is off")
+        return self
+
+    @property
+    def scheme(self) -> str:
+        return urlsplit(self.url).scheme
+
+    @property
+    def host(self) -> str:
+        hostname = urlsplit(self.url).hostname
+        if hostname is None:  # unreachable: the url was validated
+            raise ConfigError(f"mqtt.url {self.url!r} has no host")
+        return hostname
+
+    @property
+    def port(self) -> int:
+        parts = urlsplit(self.url)
+        return parts.port or MQTT_DEFAULT_PORTS[parts.scheme]
+
+    def password_value(self) -> str | None:
+        """The password (from `password`, or `password_file` read and stripped), or None."""
+        if self.password is not None:
+            return self.password.get_secret_value()
+        if self.password_file is None:
+            return None
+        path = self.password_file
+        try:
+            text = path.read_text(encoding="utf-8").strip()
+        except OSError as err:
+            raise ConfigError(f"{path}: cannot read password file: {err.strerror or err}") from err
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: password file is not UTF-8 text") from None
+        if not text:
+            raise ConfigError(f"{path}: empty password file")
+        return text
+
+
+class ThresholdsConfig(_Model):
+    """Safety thresholds the supervisor applies whatever the policy says."""
+
+    battery_critical_pct: Percent = 15.0  # at or below: go to charge now
+    battery_reserve_pct: Annotated[float, Field(ge=0.0, lt=100.0)] = 8.0  # kept on arrival
+    command_failures_out_of_service: Annotated[int, Field(ge=1)] = 3
+    heartbeat_timeout_s: PositiveFloat = 3.0
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        if self.battery_reserve_pct > self.battery_critical_pct:
+            raise ValueError(
+                f"battery_reserve_pct ({self.battery_reserve_pct}) must not exceed "
+                f"battery_critical_pct ({self.battery_critical_pct})"
+            )
+        return self
+
+
+# ---- environment source over a given mapping ----
+
+
+class _MappingEnvSource(EnvSettingsSource):
+    """`EnvSettingsSource` reading a given mapping instead of `os.environ`."""
+
+    def __init__(self, settings_cls: type[BaseSettings], environ: Mapping[str, str]) -> None:
+        self._environ = dict(environ)
+        super().__init__(settings_cls)
+
+    def _load_env_vars(self) -> Mapping[str, str | None]:
+        if self.case_sensitive:
+            return dict(self._environ)
+        return {k.lower(): v for k, v in self._environ.items()}
+
+
+class DaemonConfig(BaseSettings):
+    """Everything the daemon needs: fleet, area, broker, policy, store, thresholds."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX,
+        env_nested_delimiter=ENV_NESTED_DELIMITER,
+        extra="forbid",
+        frozen=True,
+        hide_input_in_errors=True,
+    )
+
+    fleet_id: Identifier
+    origin: OriginConfig
+    area: AreaConfig
+    vehicles: Annotated[list[VehicleEntry], Field(min_length=1)]
+    stations: Annotated[list[StationEntry], Field(min_length=1)]
+    mqtt: Annotated[MqttConfig, Field(validate_default=True)] = MqttConfig()
+    policy: Annotated[str, Field(min_length=1)] = "greedy"  # a heuristic name or a checkpoint path
+    store_path: Annotated[ConfigPath, Field(validate_default=True)] = Path("uavsched.db")
+    time_scale: PositiveFloat = 1.0  # mission seconds per wall second
+    vehicle_spec: VehicleSpec = VehicleSpec()
+    thresholds: ThresholdsConfig = ThresholdsConfig()
+    watchdog_s: PositiveFloat = 5.0
+    log_level: Annotated[LogLevel, BeforeValidator(_upper)] = "INFO"
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # First wins: the environment over the init kwargs (the YAML file). No dotenv, no secrets dir.
+        ctx = _CONTEXT.get()
+        if ctx is not None and ctx.environ is not None:
+            env_settings = _MappingEnvSource(settings_cls, ctx.environ)
+        return env_settings, init_settings
+
+    @field_validator("mqtt")
+    @classmethod
+    def _default_client_id(cls, mqtt: MqttConfig, info: ValidationInfo) -> MqttConfig:
+        fleet_id = info.data.get("fleet_id")
+        if mqtt.client_id is None and isinstance(fleet_id, str):
+            return mqtt.model_copy(update={"client_id": f"uavsched-{fleet_id}"})
+        return mqtt
+
+    @field_validator("vehicles")
+    @classmethod
+    def _unique_vehicles(cls, vehicles: list[VehicleEntry]) -> list[VehicleEntry]:
+        ids: dict[str, int] = {}
+        links: dict[tuple[str, int], int] = {}
+        for i, v in enumerate(vehicles):
+            if v.id in ids:
+                raise ValueError(f"duplicate vehicle id {v.id!r} (vehicles.{ids[v.id]} and vehicles.{i})")
+            ids[v.id] = i
+            key = (v.url, v.system_id)
+            if key in links:
+                raise ValueError(
+                    f"vehicles.{links[key]} and vehicles.{i} are both system {v.system_id} on {v.url}"
+                )
+            links[key] = i
+        return vehicles
+
+    @field_validator("stations")
+    @classmethod
+    def _stations_in_area(cls, stations: list[StationEntry], info: ValidationInfo) -> list[StationEntry]:
+        ids: dict[str, int] = {}
+        for i, s in enumerate(stations):
+            if s.id in ids:
+                raise ValueError(f"duplicate station id {s.id!r} (stations.{ids[s.id]} and stations.{i})")
+            ids[s.id] = i
+        origin, area = info.data.get("origin"), info.data.get("area")
+        if isinstance(origin, OriginConfig) and isinstance(area, AreaConfig):
+            geo = _geo(origin)
+            for i, s in enumerate(stations):
+                east, north, _ = geo.to_local(s.lat_deg, s.lon_deg)
+                if not area.contains_local(east, north):
+                    raise ValueError(
+                        f"station {s.id!r} (stations.{i}) is {east:.0f} m east, {north:.0f} m north of the "
+                        f"origin: outside the area {area.width_m:g} × {area.height_m:g} m"
+                    )
+        return stations
+
+    # ---- helpers ----
+
+    def geo(self) -> GeoOrigin:
+        return _geo(self.origin)
+
+    def to_local(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        """(east_m, north_m) of a geodetic point, from the origin."""
+        east, north, _ = self.geo().to_local(lat_deg, lon_deg)
+        return east, north
+
+    def contains(self, lat_deg: float, lon_deg: float) -> bool:
+        """Whether a geodetic point lies inside the area rectangle."""
+        return self.area.contains_local(*self.to_local(lat_deg, lon_deg))
+
+    def station_positions(self) -> dict[str, tuple[float, float]]:
+        """Station id → (east_m, north_m), in config order."""
+        return {s.id: self.to_local(s.lat_deg, s.lon_deg) for s in self.stations}
+
+    def local_stations(self) -> list[Station]:
+        """The stations as the scenario model has them (local ENU positions), for snapshots and policies."""
+        return [
+            Station(
+                id=s.id,
+                east_m=east,
+                north_m=north,
+                pads=s.pads,
+                charge_power_w=s.charge_power_w,
+                swap_time_s=s.swap_time_s,
+            )
+            for s in self.stations
+            for east, north in (self.to_local(s.lat_deg, s.lon_deg),)
+        ]
+
+
+def _geo(origin: OriginConfig) -> GeoOrigin:
+    return GeoOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m)
+
+
+# ---- loading ----
+
+
+def _env_names_for(err: ValidationError, environ: Mapping[str, str]) -> list[str]:
+    """The environment variables that set a failing field, a structure above it, or a part of it."""
+    paths = {
+        name: name[len(ENV_PREFIX) :].lower().split(ENV_NESTED_DELIMITER)
+        for name in environ
+        if name.upper().startswith(ENV_PREFIX)
+    }
+    names: list[str] = []
+    for e in err.errors():
+        loc = [str(p).lower() for p in e["loc"]]
+        for name, path in paths.items():
+            n = min(len(loc), len(path))
+            if loc[:n] == path[:n] and name not in names:
+                names.append(name)
+    return names
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config file: {err.strerror or err}") from err
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: config file is not UTF-8 text") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        detail = " ".join(str(err).split())  # one line: YAML errors span several
+        raise ConfigError(f"{path}: not valid YAML: {detail}") from err
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    # Keys like `_env_prefix` would reach BaseSettings as its own init options: no field starts with `_`.
+    odd = [str(k) for k in data if not isinstance(k, str) or k.startswith("_")]
+    if odd:
+        raise ConfigError(f"{path}: {'; '.join(f'{k}: Extra inputs are not permitted' for k in odd)}")
+    return data
+
+
+def _check_secrets(config: DaemonConfig) -> list[str]:
+    """Read every secret file once; vehicles sharing a link must share its signing key."""
+    problems: list[str] = []
+    keys: dict[str, tuple[int, bytes | None]] = {}
+    for i, v in enumerate(config.vehicles):
+        try:
+            key = v.signing_key_bytes()
+        except ConfigError as err:
+            problems.append(f"vehicles.{i}.signing_key_file: {err}")
+            continue
+        if v.url in keys and keys[v.url][1] != key:
+            problems.append(
+                f"vehicles.{i}: vehicles on {v.url} must share one signing key (a link signs for all "
+                f"its vehicles), but vehicles.{keys[v.url][0]} has another"
+            )
+        keys.setdefault(v.url, (i, key))
+    try:
+        config.mqtt.password_value()
+    except ConfigError as err:
+        problems.append(f"mqtt.password_file: {err}")
+    return problems
+
+
+def load_config(path: Path | str | None, env: Mapping[str, str] | None = None) -> DaemonConfig:
+    """Read `path` (YAML; None: nothing), apply `UAVSCHED_…` overrides from `env`
+    (None: `os.environ`), validate, and read the secret files once. A `UAVSCHED_`
+    variable that names no setting is an error, not silently ignored.
+
+    Raises `ConfigError` naming the file and every failing field.
+    """
+    file = Path(path) if path is not None else None
+    label = str(file) if file is not None else "<environment>"
+    data = _read_yaml(file) if file is not None else {}
+    environ = os.environ if env is None else env
+    unknown = sorted(
+        name
+        for name in environ
+        if name.upper().startswith(ENV_PREFIX)
+        and name[len(ENV_PREFIX) :].lower().split(ENV_NESTED_DELIMITER)[0] not in DaemonConfig.model_fields
+    )
+    if unknown:  # a typo must not pass for an override that silently did nothing
+        raise ConfigError(f"{label}: environment: {'; '.join(f'{n}: no such setting' for n in unknown)}")
+    ctx = _LoadContext(base_dir=file.absolute().parent if file is not None else None, environ=environ)
+    try:
+        with _loading(ctx):
+            config = DaemonConfig(**data)
+    except ValidationError as err:
+        message = f"{label}: {format_validation_error(err)}"
+        from_env = _env_names_for(err, environ)
+        if from_env:
+            message += f" (set in the environment: {', '.join(from_env)})"
+        raise ConfigError(message) from err
+    except SettingsError as err:  # an environment value that is not the JSON a list/model needs
+        match = re.search(r'field "(\w+)"', str(err))
+        name = ENV_PREFIX + match.group(1).upper() if match else "a UAVSCHED_ variable"
+        raise ConfigError(
+            f"{label}: environment: {name} is not valid JSON (a list or a section given whole must be JSON)"
+        ) from err
+    problems = _check_secrets(config)
+    if problems:
+        raise ConfigError(f"{label}: {'; '.join(problems)}")
+    return config

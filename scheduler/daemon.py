@@ -1,0 +1,776 @@
+"""The daemon: MQTT task intake, the durable store, event-driven dispatch over MAVLink.
+
+    async with Daemon(config) as daemon:      # or: uavsched run --config fleet.yaml
+        await daemon.wait_stopped()
+
+One asyncio TaskGroup holds everything: the MQTT bus, one MAVLink link per
+distinct vehicle URL, a reader of each vehicle's events, the dispatcher and
+its watchdog, and a job coroutine per busy vehicle. The dispatcher wakes on
+events (task submitted or cancelled, waypoint reached, mission complete,
+landed, battery low, link lost or regained, a job ending) and on the
+watchdog; it expires late tasks, applies the safety supervisor, builds a
+`FleetSnapshot` exactly as the simulators do, asks the policy for the free
+vehicles, and turns each macro action into a mission it uploads and starts.
+
+Time: the mission clock is (unix now − the store's epoch) × `time_scale`
+seconds, so deadlines and durations run on the vehicles' time (the mock's
+speedup in tests) and survive a restart.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Coroutine, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import mavlink_bridge as mb
+from mock_vehicle.physics.battery import usable_capacity_wh
+from policies.interface import (
+    Charge,
+    FleetArrays,
+    FleetSnapshot,
+    Hold,
+    MacroAction,
+    Policy,
+    Serve,
+    SpeedLevel,
+    StationView,
+    TaskView,
+    VehicleStatus,
+    VehicleView,
+)
+from policies.registry import load as load_policy
+from scheduler.bus import MqttBus
+from scheduler.config import DaemonConfig, VehicleEntry
+from scheduler.mqtt_api import (
+    DecisionMsg,
+    PayloadError,
+    TaskRejectedMsg,
+    TaskStatusMsg,
+    Topics,
+    VehicleStateMsg,
+    parse_cancel,
+    parse_submit,
+)
+from scheduler.store import NewTask, StoredTask, TaskState, TaskStore
+from scheduler.supervisor import OverrideKind, StationFacts, VehicleFacts, safety_override
+
+log = logging.getLogger(__name__)
+
+NEAR_M = 8.0  # within this of a target, a vehicle is there
+CRUISE_ALT_M = 30.0
+TERMINAL = {TaskState.COMPLETED, TaskState.FAILED, TaskState.EXPIRED, TaskState.CANCELLED}
+
+
+class JobAborted(Exception):  # noqa: N818 - control flow inside a job
+    """A job that cannot go on; its task fails (`fail_task`) or goes back to the pool."""
+
+    def __init__(self, reason: str, fail_task: bool = False) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.fail_task = fail_task
+
+
+@dataclass
+class Job:
+    kind: Literal["serve", "charge"]
+    task_id: str | None = None
+    station_id: str | None = None
+    target_soc: float = 0.95
+    task: asyncio.Task[None] | None = None
+
+
+@dataclass
+class TrackedVehicle:
+    entry: VehicleEntry
+    vehicle: mb.Vehicle | None = None
+    job: Job | None = None
+    in_service: bool = True
+    reason: str | None = None
+    failures: int = 0
+    published: tuple[object, ...] = field(default_factory=tuple)
+
+    @property
+    def id(self) -> str:
+        return self.entry.id
+
+    @property
+    def state(self) -> mb.VehicleState | None:
+        return self.vehicle.state if self.vehicle is not None else None
+
+
+class Daemon:
+    def __init__(self, config: DaemonConfig, policy: Policy | None = None) -> None:
+        self.config = config
+        self.policy = policy if policy is not None else load_policy(config.policy)
+        self.topics = Topics(config.fleet_id)
+        self.geo = config.geo()
+        self.store = TaskStore.open(config.store_path)
+        self.epoch_unix = self.store.epoch_unix()
+        self.vehicles = {e.id: TrackedVehicle(e) for e in config.vehicles}
+        self.stations = {s.id: (s, *config.to_local(s.lat_deg, s.lon_deg)) for s in config.stations}
+        self._wake = asyncio.Event()
+        self._stopped = asyncio.Event()
+        self._group: asyncio.TaskGroup | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._stack = contextlib.AsyncExitStack()
+        self._links: dict[str, mb.Link] = {}
+        mq = config.mqtt
+        self.bus = MqttBus(
+            mq.host,
+            mq.port,
+            client_id=mq.client_id or f"uavsched-{config.fleet_id}",
+            username=mq.username,
+            password=mq.password_value(),
+            tls=mq.tls,
+            tls_ca_file=mq.ca_file,
+            keepalive_s=mq.keepalive_s,
+        )
+        self.decisions = 0
+        # One publisher drains this in order, so a task's statuses never overtake each other.
+        self._outbox: asyncio.Queue[tuple[str, object, bool]] = asyncio.Queue()
+
+    # ---- clock ----
+
+    def mission_now(self) -> float:
+        return (time.time() - self.epoch_unix) * self.config.time_scale
+
+    def wall_seconds(self, mission_s: float) -> float:
+        return mission_s / self.config.time_scale
+
+    # ---- lifecycle ----
+
+    async def __aenter__(self) -> Daemon:
+        self.bus.subscribe(self.topics.submit, self._on_submit)
+        self.bus.subscribe(self.topics.cancel, self._on_cancel)
+        await self._stack.enter_async_context(self.bus)
+        for url, entries in self._links_by_url().items():
+            key = next((e.signing_key_bytes() for e in entries if e.signing_key_bytes() is not None), None)
+            link = mb.connect(
+                url, signing_key=key, heartbeat_timeout_s=self.config.thresholds.heartbeat_timeout_s
+            )
+            self._links[url] = await self._stack.enter_async_context(link)
+        self._group = await self._stack.enter_async_context(asyncio.TaskGroup())
+        for tv in self.vehicles.values():
+            self._spawn(self._attach(tv), f"attach-{tv.id}")
+        self._publisher_task = self._group.create_task(self._publisher(), name="publisher")
+        self._spawn(self._dispatch_loop(), "dispatcher")
+        self._spawn(self._watchdog(), "watchdog")
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self._stopped.set()
+        self._wake.set()
+        # Vehicles keep flying their missions and the store keeps the tasks: a restart
+        # picks them up. Stop our own loops, let the publisher send what is queued.
+        for task in self._tasks:
+            task.cancel()
+        self._outbox.put_nowait(("", None, False))
+        try:
+            await self._stack.aclose()
+        finally:
+            self.store.close()
+
+    def stop(self) -> None:
+        self._stopped.set()
+        self._wake.set()
+
+    async def wait_stopped(self) -> None:
+        await self._stopped.wait()
+
+    def _post(self, topic: str, msg: object, retain: bool = False) -> None:
+        self._outbox.put_nowait((topic, msg, retain))
+
+    async def _publisher(self) -> None:
+        while True:
+            topic, msg, retain = await self._outbox.get()
+            if msg is None:
+                if self._stopped.is_set():
+                    return
+                continue
+            await self.bus.publish(topic, msg, retain=retain)  # type: ignore[arg-type]
+
+    def _links_by_url(self) -> dict[str, list[VehicleEntry]]:
+        out: dict[str, list[VehicleEntry]] = {}
+        for e in self.config.vehicles:
+            out.setdefault(e.url, []).append(e)
+        return out
+
+    # ---- vehicles ----
+
+    async def _attach(self, tv: TrackedVehicle) -> None:
+        link = self._links[tv.entry.url]
+        while not self._stopped.is_set():
+            try:
+                tv.vehicle = await link.vehicle(tv.entry.system_id, timeout_s=5.0)
+                break
+            except mb.VehicleNotFoundError:
+                log.warning("vehicle %s (system %d) not heard yet", tv.id, tv.entry.system_id)
+        if tv.vehicle is None:
+            return
+        log.info("vehicle %s attached", tv.id)
+        await self._recover(tv)
+        self._wake.set()
+        async for event in tv.vehicle.events():
+            if event.kind is mb.EventKind.LINK_REGAINED and tv.reason == "link lost":
+                tv.reason = None
+            if event.kind in _WAKING_EVENTS:
+                self._wake.set()
+            if self._stopped.is_set():
+                return
+
+    async def _recover(self, tv: TrackedVehicle) -> None:
+        """After a restart: keep following a task this vehicle is still flying, finish one it
+        completed while we were away, release any other."""
+        assert_vehicle = tv.vehicle
+        if assert_vehicle is None:
+            return
+        mine = [t for t in self.store.open_tasks() if t.vehicle_id == tv.id and t.state != TaskState.ACCEPTED]
+        if not mine:
+            return
+        task = mine[0]
+        try:
+            items = await assert_vehicle.download_mission()
+        except mb.BridgeError as err:
+            self._release(task, f"could not read the vehicle's mission after a restart: {err}")
+            return
+        if not _mission_serves(items, task):
+            self._release(task, "the vehicle is not flying this task any more")
+            return
+        await self._wait_fresh_state(assert_vehicle)
+        state = assert_vehicle.state
+        if state.mission_state == 5:  # MISSION_STATE_COMPLETE: done while we were away
+            self._set_state(task, TaskState.COMPLETED, tv.id, "completed while the daemon was down")
+            return
+        log.info("vehicle %s: resuming task %s after a restart", tv.id, task.id)
+        self._start_job(tv, Job("serve", task_id=task.id), resume=True)
+
+    async def _wait_fresh_state(self, vehicle: mb.Vehicle) -> None:
+        with contextlib.suppress(TimeoutError):
+            await vehicle.wait_until(lambda s: s.mission_total > 0 and not math.isnan(s.lat_deg), 3.0)
+
+    # ---- MQTT intake ----
+
+    async def _on_submit(self, topic: str, payload: bytes) -> None:
+        now = self.mission_now()
+        try:
+            req = parse_submit(payload)
+        except PayloadError as err:
+            self._reject(err.task_id, err.reason, topic)
+            return
+        if not self.config.contains(req.lat, req.lon):
+            self._reject(req.id, f"({req.lat}, {req.lon}) is outside the operating area")
+            return
+        if req.deadline is not None:
+            deadline_s = (req.deadline - self.epoch_unix) * self.config.time_scale
+        else:
+            deadline_s = now + float(req.deadline_in_s or 0.0)
+        if deadline_s <= now:
+            self._reject(req.id, "the deadline is in the past")
+            return
+        if deadline_s < now + req.service_s:
+            self._reject(req.id, "the deadline leaves less time than the service takes")
+            return
+        existing = self.store.get(req.id)
+        if existing is not None:
+            self._publish_status(existing, note="duplicate submission; the task was stored before")
+            return
+        east, north = self.config.to_local(req.lat, req.lon)
+        stored, created = self.store.submit(
+            NewTask(
+                req.id, req.lat, req.lon, req.alt, east, north, now, deadline_s, req.service_s, req.priority
+            )
+        )
+        self._publish_status(stored)
+        if created:
+            self._wake.set()
+
+    def _reject(self, task_id: str | None, reason: str, source_topic: str = "") -> None:
+        log.info("rejected %s: %s", task_id or "<unreadable>", reason)
+        if task_id:
+            msg: object = TaskStatusMsg(
+                id=task_id,
+                state="rejected",
+                vehicle=None,
+                reason=reason,
+                at=time.time(),
+                mission_s=self.mission_now(),
+            )
+            self._post(self.topics.status(task_id), msg)
+        else:
+            msg = TaskRejectedMsg(
+                source_topic=source_topic, reason=reason, at=time.time(), mission_s=self.mission_now()
+            )
+            self._post(self.topics.rejected, msg)
+
+    async def _on_cancel(self, topic: str, payload: bytes) -> None:
+        try:
+            req = parse_cancel(payload)
+        except PayloadError as err:
+            self._reject(err.task_id, err.reason, topic)
+            return
+        task = self.store.get(req.id)
+        if task is None:
+            self._reject(req.id, "no such task")
+            return
+        if task.state in TERMINAL:
+            self._publish_status(task, note="already finished")
+            return
+        tv = self.vehicles.get(task.vehicle_id or "")
+        if tv is not None and tv.job is not None and tv.job.task_id == task.id:
+            self._cancel_job(tv)
+            if tv.vehicle is not None and tv.vehicle.state.in_air:
+                self._spawn(self._hold(tv), f"hold-{tv.id}")
+        self._set_state(task, TaskState.CANCELLED, None, "cancelled by the operator")
+        self._wake.set()
+
+    # ---- status ----
+
+    def _set_state(
+        self, task: StoredTask, state: TaskState, vehicle_id: str | None, reason: str | None
+    ) -> StoredTask:
+        updated = self.store.transition(
+            task.id, state, vehicle_id=vehicle_id, reason=reason, mission_s=self.mission_now()
+        )
+        self._publish_status(updated)
+        return updated
+
+    def _publish_status(self, task: StoredTask, note: str | None = None) -> None:
+        msg = TaskStatusMsg(
+            id=task.id,
+            state=task.state.value,
+            vehicle=task.vehicle_id,
+            reason=note or task.reason,
+            at=time.time(),
+            mission_s=self.mission_now(),
+        )
+        self._post(self.topics.status(task.id), msg)
+
+    def _release(self, task: StoredTask, reason: str) -> None:
+        current = self.store.get(task.id)
+        if current is not None and current.state in (TaskState.ASSIGNED, TaskState.IN_PROGRESS):
+            self._set_state(current, TaskState.ACCEPTED, None, reason)
+
+    def _publish_vehicle(self, tv: TrackedVehicle) -> None:
+        s = tv.state
+        if s is None:
+            return
+        key = (s.armed, s.mode, s.landed_state, s.link_up, tv.in_service, tv.job.task_id if tv.job else None,
+               round(s.lat_deg, 5), round(s.lon_deg, 5), round(s.battery_remaining_pct))  # fmt: skip
+        if key == tv.published:
+            return
+        tv.published = key
+        msg = VehicleStateMsg(
+            id=tv.id,
+            system_id=tv.entry.system_id,
+            lat=s.lat_deg if not math.isnan(s.lat_deg) else 0.0,
+            lon=s.lon_deg if not math.isnan(s.lon_deg) else 0.0,
+            rel_alt_m=s.rel_alt_m if not math.isnan(s.rel_alt_m) else 0.0,
+            soc_pct=s.battery_remaining_pct if not math.isnan(s.battery_remaining_pct) else 0.0,
+            mode=s.mode,
+            armed=s.armed,
+            landed_state=s.landed_state.value,
+            task=tv.job.task_id if tv.job else None,
+            link_up=s.link_up,
+            in_service=tv.in_service,
+            reason=tv.reason,
+            at=time.time(),
+        )
+        self._post(self.topics.vehicle_state(tv.id), msg, retain=True)
+
+    # ---- dispatch ----
+
+    async def _watchdog(self) -> None:
+        while not self._stopped.is_set():
+            await asyncio.sleep(self.config.watchdog_s)
+            self._wake.set()
+
+    async def _dispatch_loop(self) -> None:
+        while not self._stopped.is_set():
+            await self._wake.wait()
+            self._wake.clear()
+            if self._stopped.is_set():
+                return
+            try:
+                await self.dispatch_once()
+            except Exception:
+                log.exception("dispatch failed; trying again at the next wake-up")
+
+    async def dispatch_once(self) -> None:
+        now = self.mission_now()
+        self._expire(now)
+        self._supervise()
+        for tv in self.vehicles.values():
+            self._publish_vehicle(tv)
+        free = [tv for tv in self.vehicles.values() if self._is_free(tv)]
+        if not free:
+            return
+        snapshot = self.snapshot(now)
+        actions: Mapping[str, MacroAction] = self.policy.decide(snapshot)
+        taken: set[str] = set()
+        for tv in free:
+            action = actions.get(tv.id, Hold())
+            if isinstance(action, Serve):
+                if action.task_id in taken:
+                    continue
+                task = self.store.get(action.task_id)
+                if task is None or task.state != TaskState.ACCEPTED:
+                    continue
+                taken.add(action.task_id)
+                self._set_state(task, TaskState.ASSIGNED, tv.id, None)
+                self._start_job(tv, Job("serve", task_id=task.id, station_id=None), speed=action.speed)
+                self._decision(tv, "serve", task.id, None, "policy")
+            elif isinstance(action, Charge):
+                self._start_job(tv, Job("charge", station_id=action.station_id, target_soc=action.target_soc))
+                self._decision(tv, "charge", None, action.station_id, "policy")
+
+    def _is_free(self, tv: TrackedVehicle) -> bool:
+        s = tv.state
+        return (
+            s is not None
+            and tv.in_service
+            and tv.job is None
+            and s.link_up
+            and not math.isnan(s.lat_deg)
+            and not math.isnan(s.battery_remaining_pct)
+        )
+
+    def _expire(self, now: float) -> None:
+        for task in self.store.open_tasks():
+            if task.deadline_s > now:
+                continue
+            if task.state == TaskState.ACCEPTED:
+                self._set_state(task, TaskState.EXPIRED, None, "nobody could take it before its deadline")
+            else:
+                tv = self.vehicles.get(task.vehicle_id or "")
+                if tv is not None and tv.job is not None and tv.job.task_id == task.id:
+                    self._cancel_job(tv)
+                    self._spawn(self._hold(tv), f"hold-{tv.id}")
+                self._set_state(
+                    task, TaskState.FAILED, task.vehicle_id, "deadline passed before the service ended"
+                )
+
+    def _supervise(self) -> None:
+        stations = self._station_facts()
+        th = self.config.thresholds
+        for tv in self.vehicles.values():
+            s = tv.state
+            if s is None:
+                continue
+            facts = VehicleFacts(
+                tv.id,
+                s.link_up,
+                tv.in_service,
+                s.in_air,
+                s.battery_remaining_pct,
+                *self._local(s),
+                tv.job is not None and tv.job.kind == "charge",
+                tv.failures,
+            )
+            ruling = safety_override(
+                facts, stations, battery_critical_pct=th.battery_critical_pct,
+                failures_out_of_service=th.command_failures_out_of_service,
+            )  # fmt: skip
+            if ruling is None:
+                continue
+            if ruling.kind is OverrideKind.OUT_OF_SERVICE:
+                self._cancel_job(tv, release_reason=f"vehicle out of service: {ruling.reason}")
+                tv.in_service = False
+                tv.reason = ruling.reason
+                log.warning("vehicle %s out of service: %s", tv.id, ruling.reason)
+            elif ruling.kind is OverrideKind.RELEASE:
+                if tv.job is not None:
+                    self._cancel_job(tv, release_reason=f"vehicle {tv.id}: {ruling.reason}")
+                tv.reason = ruling.reason
+            elif ruling.kind is OverrideKind.CHARGE and ruling.station_id is not None:
+                self._cancel_job(tv, release_reason=f"vehicle {tv.id}: {ruling.reason}")
+                self._start_job(tv, Job("charge", station_id=ruling.station_id))
+                self._decision(tv, "charge", None, ruling.station_id, f"safety: {ruling.reason}")
+
+    def _station_facts(self) -> list[StationFacts]:
+        out = []
+        for sid, (st, east, north) in self.stations.items():
+            busy = sum(
+                1 for tv in self.vehicles.values() if self._at_station(tv) == sid and self._charging(tv)
+            )
+            out.append(StationFacts(sid, east, north, st.pads - busy))
+        return out
+
+    def _decision(
+        self,
+        tv: TrackedVehicle,
+        action: Literal["serve", "charge", "hold"],
+        task: str | None,
+        station: str | None,
+        why: str,
+    ) -> None:
+        self.decisions += 1
+        msg = DecisionMsg(
+            at=time.time(),
+            mission_s=self.mission_now(),
+            vehicle=tv.id,
+            action=action,
+            task=task,
+            station=station,
+            reason=why,
+        )
+        self._post(self.topics.events, msg)
+
+    # ---- snapshot ----
+
+    def _local(self, s: mb.VehicleState) -> tuple[float, float]:
+        if math.isnan(s.lat_deg):
+            return (math.nan, math.nan)
+        return self.config.to_local(s.lat_deg, s.lon_deg)
+
+    def _at_station(self, tv: TrackedVehicle) -> str | None:
+        s = tv.state
+        if s is None or s.in_air or math.isnan(s.lat_deg):
+            return None
+        east, north = self._local(s)
+        for sid, (_, se, sn) in self.stations.items():
+            if math.hypot(se - east, sn - north) <= NEAR_M:
+                return sid
+        return None
+
+    def _charging(self, tv: TrackedVehicle) -> bool:
+        s = tv.state
+        return s is not None and s.battery_charge_state == 7  # MAV_BATTERY_CHARGE_STATE_CHARGING
+
+    def snapshot(self, now: float) -> FleetSnapshot:
+        spec = self.config.vehicle_spec
+        views = []
+        for tv in self.vehicles.values():
+            s = tv.state
+            if s is None:
+                continue
+            east, north = self._local(s)
+            if not s.link_up:
+                status = VehicleStatus.LOST
+            elif tv.job is not None and tv.job.kind == "charge":
+                status = VehicleStatus.CHARGING if self._charging(tv) else VehicleStatus.CRUISING
+            elif tv.job is not None:
+                status = VehicleStatus.CRUISING
+            elif self._charging(tv):
+                status = VehicleStatus.CHARGING
+            else:
+                status = VehicleStatus.HOLDING if s.in_air else VehicleStatus.LANDED
+            views.append(
+                VehicleView(
+                    tv.id,
+                    east,
+                    north,
+                    0.0 if not s.in_air else (s.rel_alt_m if not math.isnan(s.rel_alt_m) else 0.0),
+                    (s.battery_remaining_pct / 100.0) if not math.isnan(s.battery_remaining_pct) else 0.0,
+                    tv.entry.state_of_health,
+                    usable_capacity_wh(spec.battery, tv.entry.state_of_health),
+                    status,
+                    self._is_free(tv),
+                    tv.job.task_id if tv.job else None,
+                    self._at_station(tv),
+                    s.vel_east_m_s if not math.isnan(s.vel_east_m_s) else 0.0,
+                    s.vel_north_m_s if not math.isnan(s.vel_north_m_s) else 0.0,
+                )  # fmt: skip
+            )
+        tasks = tuple(
+            TaskView(
+                t.id, t.east_m, t.north_m, t.release_s, t.deadline_s, t.service_s, t.priority, t.vehicle_id
+            )
+            for t in self.store.open_tasks()
+        )
+        facts = {f.id: f for f in self._station_facts()}
+        stations = tuple(
+            StationView(
+                sid,
+                east,
+                north,
+                st.pads,
+                st.pads - facts[sid].pads_free,
+                0,
+                st.charge_power_w,
+                st.swap_time_s,
+                0.8,
+            )
+            for sid, (st, east, north) in self.stations.items()
+        )
+        return FleetSnapshot(now, FleetArrays.from_views(views), tasks, stations, spec)
+
+    # ---- jobs ----
+
+    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> asyncio.Task[None]:
+        if self._group is None or self._stopped.is_set():
+            coro.close()
+            raise RuntimeError("daemon is not running")
+        task = self._group.create_task(coro, name=name)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
+
+    def _start_job(
+        self, tv: TrackedVehicle, job: Job, *, speed: SpeedLevel = SpeedLevel.CRUISE, resume: bool = False
+    ) -> None:
+        tv.job = job
+        job.task = self._spawn(self._run_job(tv, job, speed, resume), f"job-{tv.id}")
+
+    def _cancel_job(self, tv: TrackedVehicle, release_reason: str | None = None) -> None:
+        job = tv.job
+        if job is None:
+            return
+        tv.job = None
+        if job.task is not None and job.task is not asyncio.current_task():
+            job.task.cancel()
+        if release_reason is not None and job.task_id is not None:
+            task = self.store.get(job.task_id)
+            if task is not None:
+                self._release(task, release_reason)
+
+    async def _run_job(self, tv: TrackedVehicle, job: Job, speed: SpeedLevel, resume: bool) -> None:
+        vehicle = tv.vehicle
+        if vehicle is None:
+            tv.job = None
+            return
+        try:
+            if job.kind == "serve":
+                await self._serve(tv, vehicle, job, speed, resume)
+            else:
+                await self._charge(tv, vehicle, job)
+            tv.failures = 0
+        except asyncio.CancelledError:
+            raise
+        except JobAborted as err:
+            log.info("vehicle %s: job aborted: %s", tv.id, err.reason)
+            task = self.store.get(job.task_id) if job.task_id is not None else None
+            if task is not None and err.fail_task and task.state not in TERMINAL:
+                self._set_state(task, TaskState.FAILED, tv.id, err.reason)
+                self._spawn(self._hold(tv), f"hold-{tv.id}")
+            elif task is not None:
+                self._release(task, err.reason)
+        except mb.BridgeError as err:
+            tv.failures += 1
+            log.warning("vehicle %s: %s (failure %d)", tv.id, err, tv.failures)
+            if job.task_id is not None:
+                task = self.store.get(job.task_id)
+                if task is not None:
+                    self._release(task, f"vehicle {tv.id}: {err}")
+        finally:
+            if tv.job is job:
+                tv.job = None
+            self._wake.set()
+
+    def _task_target(self, task: StoredTask) -> tuple[float, float, float]:
+        return task.lat_deg, task.lon_deg, task.alt_m
+
+    async def _serve(
+        self, tv: TrackedVehicle, v: mb.Vehicle, job: Job, speed: SpeedLevel, resume: bool
+    ) -> None:
+        task = self.store.get(job.task_id or "")
+        if task is None:
+            raise JobAborted("task vanished")
+        lat, lon, alt = self._task_target(task)
+        if not resume:
+            items: list[mb.MissionItem] = []
+            spec = self.config.vehicle_spec
+            if speed is SpeedLevel.FAST:
+                items.append(mb.ChangeSpeed(spec.max_airspeed_m_s))
+            items.append(mb.Waypoint(lat, lon, alt, hold_s=task.service_s, acceptance_radius_m=2.0))
+            await v.upload_mission(items)
+            if not v.state.armed:
+                await v.arm()
+            await v.start_mission()
+        # In progress once it is over the place, done when the mission completes.
+        deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
+        east, north = task.east_m, task.north_m
+
+        def there(s: mb.VehicleState) -> bool:
+            if math.isnan(s.lat_deg):
+                return False
+            e, n = self.config.to_local(s.lat_deg, s.lon_deg)
+            return math.hypot(e - east, n - north) <= NEAR_M and s.in_air
+
+        try:
+            await v.wait_until(
+                lambda s: there(s) or s.mission_state == 5 or not s.link_up, max(deadline_wall, 0.1)
+            )
+        except TimeoutError:
+            raise JobAborted("deadline passed on the way", fail_task=True) from None
+        if not v.state.link_up:
+            raise JobAborted("link lost")
+        current = self.store.get(task.id)
+        if current is not None and current.state == TaskState.ASSIGNED:
+            self._set_state(current, TaskState.IN_PROGRESS, tv.id, None)
+        deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
+        try:
+            await v.wait_until(lambda s: s.mission_state == 5 or not s.link_up, max(deadline_wall, 0.1))
+        except TimeoutError:
+            raise JobAborted("deadline passed during the service", fail_task=True) from None
+        if not v.state.link_up:
+            raise JobAborted("link lost")
+        current = self.store.get(task.id)
+        if current is not None and current.state == TaskState.IN_PROGRESS:
+            if self.mission_now() <= task.deadline_s + 1e-6:
+                self._set_state(current, TaskState.COMPLETED, tv.id, None)
+            else:
+                self._set_state(current, TaskState.FAILED, tv.id, "service ended after the deadline")
+
+    async def _charge(self, tv: TrackedVehicle, v: mb.Vehicle, job: Job) -> None:
+        st, east, north = self.stations[job.station_id or ""]
+        if self._at_station(tv) != st.id:
+            await v.upload_mission(
+                [
+                    mb.Waypoint(st.lat_deg, st.lon_deg, CRUISE_ALT_M, acceptance_radius_m=1.0),
+                    mb.Land(st.lat_deg, st.lon_deg),
+                ]
+            )
+            if not v.state.armed:
+                await v.arm()
+            await v.start_mission()
+            await v.wait_until(
+                lambda s: (s.mission_state == 5 and not s.in_air and not s.armed) or not s.link_up, 3600.0
+            )
+            if not v.state.link_up:
+                raise JobAborted("link lost")
+        target_pct = job.target_soc * 100.0 - 1.0
+        # Charging happens on the pad by itself; wait until it is enough, or the pad gives up.
+        await v.wait_until(
+            lambda s: s.battery_remaining_pct >= target_pct or s.in_air or not s.link_up or (
+                s.battery_charge_state != 7 and s.battery_remaining_pct >= 98.0
+            ),
+            self.wall_seconds(6 * 3600.0),
+        )  # fmt: skip
+
+    async def _hold(self, tv: TrackedVehicle) -> None:
+        if tv.vehicle is None:
+            return
+        with contextlib.suppress(mb.BridgeError):
+            await tv.vehicle.hold()
+
+
+def _mission_serves(items: list[mb.MissionItem], task: StoredTask) -> bool:
+    for it in items:
+        if (
+            isinstance(it, mb.Waypoint)
+            and abs(it.lat_deg - task.lat_deg) < 2e-6
+            and abs(it.lon_deg - task.lon_deg) < 2e-6
+        ):
+            return True
+    return False
+
+
+_WAKING_EVENTS = frozenset(
+    {
+        mb.EventKind.MISSION_ITEM_REACHED,
+        mb.EventKind.MISSION_COMPLETE,
+        mb.EventKind.LANDED,
+        mb.EventKind.IN_AIR,
+        mb.EventKind.BATTERY_LOW,
+        mb.EventKind.BATTERY_CRITICAL,
+        mb.EventKind.LINK_LOST,
+        mb.EventKind.LINK_REGAINED,
+        mb.EventKind.DISARMED,
+    }
+)

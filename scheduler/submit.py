@@ -1,0 +1,95 @@
+"""Submit one task to a running daemon over MQTT and wait for its answer (`uavsched submit`)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import secrets
+
+from pydantic import ValidationError
+
+from scheduler.bus import BusTimeout, MqttBus, time_limit
+from scheduler.mqtt_api import TaskStatusMsg, TaskSubmit, Topics
+
+log = logging.getLogger(__name__)
+
+
+class SubmitTimeout(BusTimeout):
+    """No status came back for the task in time (or the broker could not be reached)."""
+
+
+async def submit_task(
+    host: str,
+    port: int,
+    fleet_id: str,
+    task: TaskSubmit,
+    *,
+    username: str | None = None,
+    password: str | None = None,
+    timeout_s: float = 10.0,
+    retry_every_s: float = 2.0,
+    tls: bool = False,
+    tls_ca_file: str | os.PathLike[str] | None = None,
+) -> TaskStatusMsg:
+    """Publish `task` on the fleet's `tasks/submit` (QoS 1) and return the first status the
+    daemon publishes for it (`accepted`, `rejected`, or a later state).
+
+    The status topic is subscribed before the first submit; the submit is sent again every
+    `retry_every_s` seconds of connected time until an answer comes (the daemon answers a
+    repeated id with the task's current status). `SubmitTimeout` (a `TimeoutError` and a
+    `BusError`) after `timeout_s` without one; `BusAuthError` at once for refused credentials.
+    """
+    if timeout_s <= 0 or retry_every_s <= 0:
+        raise ValueError("timeout_s and retry_every_s must be > 0")
+    topics = Topics(fleet_id)
+    status_topic = topics.status(task.id)
+    answer: asyncio.Future[TaskStatusMsg] = asyncio.get_running_loop().create_future()
+    sent = 0
+
+    async def on_status(topic: str, payload: bytes) -> None:
+        try:
+            status = TaskStatusMsg.model_validate_json(payload)
+        except ValidationError as exc:
+            log.warning(
+                "ignoring an invalid status on %s: %s", topic, exc.errors(include_url=False)[0]["msg"]
+            )
+            return
+        if status.id == task.id and not answer.done():
+            answer.set_result(status)
+
+    bus = MqttBus(
+        host,
+        port,
+        client_id=f"uavsched-submit-{secrets.token_hex(6)}",
+        username=username,
+        password=password,
+        tls=tls,
+        tls_ca_file=tls_ca_file,
+        persistent_session=False,
+        reconnect_min_s=0.2,
+        reconnect_max_s=max(0.2, min(2.0, timeout_s / 4)),
+        io_timeout_s=max(1.0, min(10.0, timeout_s)),
+        drain_on_exit_s=0.0,
+    )
+
+    def timed_out() -> SubmitTimeout:
+        if sent == 0:
+            why = f" (last error: {bus.last_error})" if bus.last_error else ""
+            return SubmitTimeout(
+                f"could not reach the MQTT broker at {host}:{port} within {timeout_s:g} s{why}"
+            )
+        return SubmitTimeout(
+            f"no status for task {task.id!r} within {timeout_s:g} s "
+            f"(submitted {sent} time{'s' if sent != 1 else ''}); is the daemon of fleet {fleet_id!r} running?"
+        )
+
+    bus.subscribe(status_topic, on_status)
+    async with bus, time_limit(timeout_s, timed_out):
+        while True:
+            await bus.wait_connected(None)
+            await bus.publish(topics.submit, task, qos=1)
+            sent += 1
+            await asyncio.wait([answer], timeout=retry_every_s)
+            if answer.done():
+                return answer.result()
