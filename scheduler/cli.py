@@ -389,10 +389,10 @@ def status(
         tasks = store.tasks()
         counts = store.counts()
     if as_json:
-        typer.echo(json.dumps({
-            "counts": {str(k): v for k, v in counts.items()},
-            "tasks": [{"id": t.id, "state": str(t.state), "vehicle": t.vehicle_id, "reason": t.reason} for t in tasks],
-        }))  # fmt: skip
+        rows = [
+            {"id": t.id, "state": str(t.state), "vehicle": t.vehicle_id, "reason": t.reason} for t in tasks
+        ]
+        typer.echo(json.dumps({"counts": {str(k): v for k, v in counts.items()}, "tasks": rows}))
         return
     table = Table(title=f"fleet {escape(cfg.fleet_id)}: {len(tasks)} tasks")
     for col in ("task", "state", "vehicle", "reason"):

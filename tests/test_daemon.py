@@ -106,7 +106,7 @@ async def watcher(
 
         async def read() -> None:
             async for msg in client.messages:
-                body = json.loads(bytes(msg.payload))  # type: ignore[arg-type]
+                body = json.loads(bytes(msg.payload))
                 if str(msg.topic).endswith("/rejected"):
                     log.rejected.append(body)
                 else:
@@ -188,18 +188,20 @@ async def test_five_vehicles_twenty_tasks_match_the_fast_simulator(tmp_path: Pat
                 await client.publish("uavsched/test/tasks/submit", payload, qos=1)
             ids = [t.id for t in scenario.tasks]
             await wait_all_terminal(log, ids, timeout_s=240.0)
-            for i in ids:
-                check_sequence(log.states(i))
-                assert log.states(i)[0] == "accepted"
+            for task_id in ids:
+                check_sequence(log.states(task_id))
+                assert log.states(task_id)[0] == "accepted"
             energy_wh = sum(v.energy_wh for v in fleet.vehicles)
             lost = sum(1 for v in fleet.vehicles if v.crashed)
-    completed = sum(1 for i in ids if log.last(i) == "completed")
+    completed = sum(1 for task_id in ids if log.last(task_id) == "completed")
     sim = statistics.fmean(
         EventSimulator(scenario, GreedyPolicy(), seed).run().completion_rate for seed in range(3)
     )
     sim_energy = statistics.fmean(
         EventSimulator(scenario, GreedyPolicy(), seed).run().energy_wh for seed in range(3)
     )
+    print(f"daemon: completion {completed / len(ids):.2f}, energy {energy_wh:.0f} Wh; "
+          f"fast simulator: completion {sim:.2f}, energy {sim_energy:.0f} Wh")  # fmt: skip
     assert lost == 0
     # Stated tolerance: completion within 10 points, energy within 30 % of the fast simulator.
     assert completed / len(ids) == pytest.approx(sim, abs=0.10)
