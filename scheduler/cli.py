@@ -281,7 +281,8 @@ def run(
 
     try:
         config = load_config(config_path)
-    except ConfigError as e:
+        load(config.policy)  # fail now, with the name, rather than after connecting
+    except (ConfigError, UnknownPolicyError) as e:
         raise _fail(str(e)) from e
     logging.basicConfig(level=config.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -292,9 +293,11 @@ def run(
                 loop.add_signal_handler(sig, daemon.stop)
             await daemon.wait_stopped()
 
+    from scheduler.bus import BusAuthError
+
     try:
         asyncio.run(main())
-    except UnknownPolicyError as e:
+    except (UnknownPolicyError, BusAuthError) as e:
         raise _fail(str(e)) from e
 
 

@@ -45,7 +45,7 @@ from policies.interface import (
     VehicleView,
 )
 from policies.registry import load as load_policy
-from scheduler.bus import MqttBus
+from scheduler.bus import BusAuthError, BusError, MqttBus
 from scheduler.config import DaemonConfig, VehicleEntry
 from scheduler.mqtt_api import (
     DecisionMsg,
@@ -149,6 +149,14 @@ class Daemon:
         self.bus.subscribe(self.topics.submit, self._on_submit)
         self.bus.subscribe(self.topics.cancel, self._on_cancel)
         await self._stack.enter_async_context(self.bus)
+        try:
+            await self.bus.wait_connected(timeout_s=5.0)
+        except BusAuthError:
+            await self._stack.aclose()
+            self.store.close()
+            raise
+        except BusError as err:  # the broker is not up yet: the bus keeps trying
+            log.warning("MQTT broker not reachable yet (%s); carrying on, reconnecting in the background", err)
         for url, entries in self._links_by_url().items():
             key = next((e.signing_key_bytes() for e in entries if e.signing_key_bytes() is not None), None)
             link = mb.connect(
