@@ -156,7 +156,9 @@ class Daemon:
             self.store.close()
             raise
         except BusError as err:  # the broker is not up yet: the bus keeps trying
-            log.warning("MQTT broker not reachable yet (%s); carrying on, reconnecting in the background", err)
+            log.warning(
+                "MQTT broker not reachable yet (%s); carrying on, reconnecting in the background", err
+            )
         for url, entries in self._links_by_url().items():
             key = next((e.signing_key_bytes() for e in entries if e.signing_key_bytes() is not None), None)
             link = mb.connect(

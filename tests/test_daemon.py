@@ -496,3 +496,45 @@ async def test_mqtt_credentials_are_required_and_a_wrong_password_is_refused(tmp
         async with MockFleet(scenario, ("127.0.0.1", port), speedup=SPEEDUP), Daemon(good) as daemon:
             await daemon.bus.wait_connected(timeout_s=5.0)
             assert daemon.bus.connected
+
+
+async def test_signed_mavlink_works_and_an_unsigned_impostor_is_ignored(tmp_path: Path) -> None:
+    key = bytes(range(32))
+    scenario = generate("baseline", 1, 8)
+    port = free_udp_port()
+    with MosquittoBroker() as broker:
+        cfg = daemon_config(scenario, port, broker, tmp_path / "store.db")
+        data = cfg.model_dump(mode="json", exclude_none=True)
+        data["vehicles"][0]["signing_key"] = key.hex()
+        cfg = DaemonConfig.model_validate(data)
+        # The impostor claims the same system id from the far corner of the area, unsigned.
+        far = scenario.model_copy(
+            update={"fleet": scenario.fleet.model_copy(update={"vehicles": [
+                scenario.fleet.vehicles[0].model_copy(update={"east_m": 50.0, "north_m": 50.0})
+            ]})}
+        )  # fmt: skip
+        async with (
+            MockFleet(scenario, ("127.0.0.1", port), speedup=SPEEDUP, signing_key=key) as real,
+            MockFleet(far, ("127.0.0.1", port), speedup=SPEEDUP) as impostor,
+            Daemon(cfg) as daemon,
+            watcher(broker) as (client, log),
+        ):
+            await wait_for(lambda: daemon.vehicles["uav0"].vehicle is not None, 10.0)
+            depot = scenario.stations[0]
+            await client.publish(
+                "uavsched/test/tasks/submit",
+                one_task(scenario, "s1", depot.east_m + 200.0, depot.north_m, 3000.0, 20.0),
+                qos=1,
+            )
+            await wait_for(lambda: log.last("s1") in TERMINAL, 60.0)
+            assert log.last("s1") == "completed"
+            tracked = daemon.vehicles["uav0"].state
+            assert tracked is not None
+            east, north = daemon.config.to_local(tracked.lat_deg, tracked.lon_deg)
+            mock = real.vehicles[0]
+            # The real one (telemetry lags a few sim-seconds at 50x), not the impostor 2.8 km away.
+            assert math.hypot(east - mock.east_m, north - mock.north_m) < 300.0
+            link = next(iter(daemon._links.values()))
+            assert link.stats.rejected_signature > 0
+            assert not impostor.vehicles[0].armed  # never commanded
+            assert mock.energy_wh > 0.0
