@@ -57,7 +57,7 @@ from scheduler.mqtt_api import (
     parse_cancel,
     parse_submit,
 )
-from scheduler.store import NewTask, StoredTask, TaskState, TaskStore
+from scheduler.store import InvalidTransitionError, NewTask, StoredTask, TaskState, TaskStore
 from scheduler.supervisor import OverrideKind, StationFacts, VehicleFacts, safety_override
 
 log = logging.getLogger(__name__)
@@ -94,6 +94,8 @@ class TrackedVehicle:
     reason: str | None = None
     failures: int = 0
     published: tuple[object, ...] = field(default_factory=tuple)
+    last_event_s: float | None = None  # monotonic time of the last event that ended a job
+    recovering: bool = True  # until we know what it was doing before a restart: not free
 
     @property
     def id(self) -> str:
@@ -132,6 +134,7 @@ class Daemon:
             keepalive_s=mq.keepalive_s,
         )
         self.decisions = 0
+        self.reaction_s: list[float] = []  # event → next mission upload, wall seconds
         # One publisher drains this in order, so a task's statuses never overtake each other.
         self._outbox: asyncio.Queue[tuple[str, object, bool]] = asyncio.Queue()
 
@@ -224,11 +227,16 @@ class Daemon:
         if tv.vehicle is None:
             return
         log.info("vehicle %s attached", tv.id)
-        await self._recover(tv)
+        try:
+            await self._recover(tv)
+        finally:
+            tv.recovering = False
         self._wake.set()
         async for event in tv.vehicle.events():
             if event.kind is mb.EventKind.LINK_REGAINED and tv.reason == "link lost":
                 tv.reason = None
+            if event.kind in (mb.EventKind.MISSION_COMPLETE, mb.EventKind.LANDED):
+                tv.last_event_s = event.time_s
             if event.kind in _WAKING_EVENTS:
                 self._wake.set()
             if self._stopped.is_set():
@@ -344,9 +352,14 @@ class Daemon:
     def _set_state(
         self, task: StoredTask, state: TaskState, vehicle_id: str | None, reason: str | None
     ) -> StoredTask:
-        updated = self.store.transition(
-            task.id, state, vehicle_id=vehicle_id, reason=reason, mission_s=self.mission_now()
-        )
+        try:
+            updated = self.store.transition(
+                task.id, state, vehicle_id=vehicle_id, reason=reason, mission_s=self.mission_now()
+            )
+        except InvalidTransitionError as err:
+            # Two paths raced for one task (e.g. a deadline and a job ending): the first won.
+            log.warning("%s", err)
+            return self.store.get(task.id) or task
         self._publish_status(updated)
         return updated
 
@@ -371,7 +384,7 @@ class Daemon:
         if s is None:
             return
         key = (s.armed, s.mode, s.landed_state, s.link_up, tv.in_service, tv.job.task_id if tv.job else None,
-               round(s.lat_deg, 5), round(s.lon_deg, 5), round(s.battery_remaining_pct))  # fmt: skip
+               round(s.lat_deg, 5), round(s.lon_deg, 5), round(s.battery_remaining_pct, 0))  # fmt: skip
         if key == tv.published:
             return
         tv.published = key
@@ -425,6 +438,8 @@ class Daemon:
         taken: set[str] = set()
         for tv in free:
             action = actions.get(tv.id, Hold())
+            if isinstance(action, Hold):
+                tv.last_event_s = None  # idle by choice: not a reaction to time
             if isinstance(action, Serve):
                 if action.task_id in taken:
                     continue
@@ -444,6 +459,7 @@ class Daemon:
         return (
             s is not None
             and tv.in_service
+            and not tv.recovering
             and tv.job is None
             and s.link_up
             and not math.isnan(s.lat_deg)
@@ -654,7 +670,7 @@ class Daemon:
             raise
         except JobAborted as err:
             log.info("vehicle %s: job aborted: %s", tv.id, err.reason)
-            task = self.store.get(job.task_id) if job.task_id is not None else None
+            task = self._held_by(job.task_id, tv) if job.task_id is not None else None
             if task is not None and err.fail_task and task.state not in TERMINAL:
                 self._set_state(task, TaskState.FAILED, tv.id, err.reason)
                 self._spawn(self._hold(tv), f"hold-{tv.id}")
@@ -663,10 +679,14 @@ class Daemon:
         except mb.BridgeError as err:
             tv.failures += 1
             log.warning("vehicle %s: %s (failure %d)", tv.id, err, tv.failures)
-            if job.task_id is not None:
-                task = self.store.get(job.task_id)
-                if task is not None:
-                    self._release(task, f"vehicle {tv.id}: {err}")
+            task = self._held_by(job.task_id, tv) if job.task_id is not None else None
+            if task is not None:
+                self._release(task, f"vehicle {tv.id}: {err}")
+        except Exception:  # a bug must not take the daemon down: log it, free the task
+            log.exception("vehicle %s: job failed", tv.id)
+            task = self._held_by(job.task_id, tv) if job.task_id is not None else None
+            if task is not None:
+                self._release(task, f"vehicle {tv.id}: internal error")
         finally:
             if tv.job is job:
                 tv.job = None
@@ -688,6 +708,7 @@ class Daemon:
             if speed is SpeedLevel.FAST:
                 items.append(mb.ChangeSpeed(spec.max_airspeed_m_s))
             items.append(mb.Waypoint(lat, lon, alt, hold_s=task.service_s, acceptance_radius_m=2.0))
+            self._upload_started(tv)
             await v.upload_mission(items)
             if not v.state.armed:
                 await v.arm()
@@ -710,7 +731,7 @@ class Daemon:
             raise JobAborted("deadline passed on the way", fail_task=True) from None
         if not v.state.link_up:
             raise JobAborted("link lost")
-        current = self.store.get(task.id)
+        current = self._held_by(task.id, tv)
         if current is not None and current.state == TaskState.ASSIGNED:
             self._set_state(current, TaskState.IN_PROGRESS, tv.id, None)
         deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
@@ -720,7 +741,7 @@ class Daemon:
             raise JobAborted("deadline passed during the service", fail_task=True) from None
         if not v.state.link_up:
             raise JobAborted("link lost")
-        current = self.store.get(task.id)
+        current = self._held_by(task.id, tv)
         if current is not None and current.state == TaskState.IN_PROGRESS:
             if self.mission_now() <= task.deadline_s + 1e-6:
                 self._set_state(current, TaskState.COMPLETED, tv.id, None)
@@ -730,6 +751,7 @@ class Daemon:
     async def _charge(self, tv: TrackedVehicle, v: mb.Vehicle, job: Job) -> None:
         st, east, north = self.stations[job.station_id or ""]
         if self._at_station(tv) != st.id:
+            self._upload_started(tv)
             await v.upload_mission(
                 [
                     mb.Waypoint(st.lat_deg, st.lon_deg, CRUISE_ALT_M, acceptance_radius_m=1.0),
@@ -752,6 +774,19 @@ class Daemon:
             ),
             self.wall_seconds(6 * 3600.0),
         )  # fmt: skip
+
+    def _held_by(self, task_id: str, tv: TrackedVehicle) -> StoredTask | None:
+        """The task if this vehicle still holds it (it may have been released and handed on)."""
+        task = self.store.get(task_id)
+        if task is None or task.vehicle_id != tv.id or task.state in TERMINAL or tv.job is None:
+            return None
+        return task
+
+    def _upload_started(self, tv: TrackedVehicle) -> None:
+        """Record how long after the vehicle's last event its next mission went up (benchmarks)."""
+        if tv.last_event_s is not None:
+            self.reaction_s.append(time.monotonic() - tv.last_event_s)
+            tv.last_event_s = None
 
     async def _hold(self, tv: TrackedVehicle) -> None:
         if tv.vehicle is None:

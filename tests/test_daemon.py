@@ -427,7 +427,7 @@ async def test_kill_9_and_restart_loses_no_task_and_serves_none_twice(tmp_path: 
             for task_id in ids:
                 states = log.states(task_id)
                 check_sequence(states)
-                assert states[-1] == "completed", states
+                assert states[-1] == "completed", log.by_task[task_id]
                 # Served once: never released and handed out again across the restart.
                 assert states.count("assigned") == 1, states
                 assert states.count("completed") == 1, states
