@@ -101,9 +101,8 @@ async def run(args: argparse.Namespace) -> None:
         finally:
             mock.send_signal(signal.SIGINT)
             mock.wait(timeout=20)
-    print(
-        f"{args.vehicles} vehicles at speedup {args.speedup:g}, {n_tasks} tasks at {args.rate:g}/s over {wall:.0f} s"
-    )
+    head = f"{args.vehicles} vehicles at speedup {args.speedup:g}"
+    print(f"{head}, {n_tasks} tasks at {args.rate:g}/s over {wall:.0f} s")
     if samples:
         p99 = samples[min(len(samples) - 1, int(0.99 * len(samples)))]
         print(
