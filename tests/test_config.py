@@ -471,3 +471,12 @@ def test_models_are_frozen(tmp_path: Path) -> None:
     entry = VehicleEntry(id="x", url="serial:///dev/ttyUSB0?baud=57600")
     assert entry.system_id == 1
     assert StationEntry(id="s", lat_deg=0.0, lon_deg=0.0).pads == 1
+
+
+def test_the_shipped_example_config_loads() -> None:
+    from pathlib import Path as _Path
+
+    cfg = load_config(_Path(__file__).resolve().parents[1] / "examples" / "fleet.yaml", env={})
+    assert cfg.fleet_id == "demo"
+    assert [v.id for v in cfg.vehicles] == ["uav1", "uav2"]
+    assert all(cfg.contains(s.lat_deg, s.lon_deg) for s in cfg.stations)
