@@ -284,7 +284,9 @@ def run(
         load(config.policy)  # fail now, with the name, rather than after connecting
     except (ConfigError, UnknownPolicyError) as e:
         raise _fail(str(e)) from e
-    logging.basicConfig(level=config.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from scheduler.logs import setup_logging
+
+    setup_logging(config.log_level, config.log_format)
 
     async def main() -> None:
         async with Daemon(config) as daemon:

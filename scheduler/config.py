@@ -377,6 +377,7 @@ class DaemonConfig(BaseSettings):
     thresholds: ThresholdsConfig = ThresholdsConfig()
     watchdog_s: PositiveFloat = 5.0
     log_level: Annotated[LogLevel, BeforeValidator(_upper)] = "INFO"
+    log_format: Literal["text", "json"] = "text"  # json: one object per line, for log shippers
 
     @classmethod
     def settings_customise_sources(
