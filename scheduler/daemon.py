@@ -245,23 +245,23 @@ class Daemon:
     async def _recover(self, tv: TrackedVehicle) -> None:
         """After a restart: keep following a task this vehicle is still flying, finish one it
         completed while we were away, release any other."""
-        assert_vehicle = tv.vehicle
-        if assert_vehicle is None:
+        vehicle = tv.vehicle
+        if vehicle is None:
             return
         mine = [t for t in self.store.open_tasks() if t.vehicle_id == tv.id and t.state != TaskState.ACCEPTED]
         if not mine:
             return
         task = mine[0]
         try:
-            items = await assert_vehicle.download_mission()
+            items = await vehicle.download_mission()
         except mb.BridgeError as err:
             self._release(task, f"could not read the vehicle's mission after a restart: {err}")
             return
         if not _mission_serves(items, task):
             self._release(task, "the vehicle is not flying this task any more")
             return
-        await self._wait_fresh_state(assert_vehicle)
-        state = assert_vehicle.state
+        await self._wait_fresh_state(vehicle)
+        state = vehicle.state
         if state.mission_state == 5:  # MISSION_STATE_COMPLETE: done while we were away
             self._set_state(task, TaskState.COMPLETED, tv.id, "completed while the daemon was down")
             return
