@@ -15,14 +15,12 @@ FUZZ_UNIT / FUZZ_LIVE (environment) raise the example counts for a deeper run.
 
 from __future__ import annotations
 
-import asyncio
 import math
 import os
 import socket
 import struct
-import threading
 import time
-from collections.abc import Callable, Coroutine, Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -31,10 +29,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
+from vehicle_thread import VehicleThread
 
 from mavlink_bridge.codec import CodecStats, MavlinkCodec, SigningConfig
 from mock_vehicle.geo import GeoOrigin
-from mock_vehicle.px4.vehicle import MockVehicle, VehicleSetup
+from mock_vehicle.px4.vehicle import VehicleSetup
 from mock_vehicle.scenarios.model import VehicleSpec
 
 M = mavlink2
@@ -240,40 +239,6 @@ def test_a_message_id_outside_the_dialect_is_dropped_not_returned(signed: bool) 
 
 
 # ---- a running vehicle ----
-
-
-class VehicleThread:
-    """A MockVehicle on an asyncio loop in a daemon thread; `call` runs code on that loop."""
-
-    def __init__(self, setup: VehicleSetup) -> None:
-        self.loop = asyncio.new_event_loop()
-        self.loop_errors: list[dict[str, Any]] = []
-        self.loop.set_exception_handler(lambda _loop, ctx: self.loop_errors.append(ctx))
-        self.thread = threading.Thread(target=self.loop.run_forever, name="fuzzed-vehicle", daemon=True)
-        self.vehicle = MockVehicle(setup)
-
-    def __enter__(self) -> VehicleThread:
-        self.thread.start()
-        self.run(self.vehicle.start())
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        try:
-            self.run(self.vehicle.stop())
-            self.run(asyncio.sleep(0.01))
-        finally:
-            self.loop.call_soon_threadsafe(self.loop.stop)
-            self.thread.join(5.0)
-            self.loop.close()
-
-    def run(self, coro: Coroutine[Any, Any, T], timeout_s: float = 5.0) -> T:
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
-
-    def call(self, fn: Callable[[], T]) -> T:
-        async def on_loop() -> T:
-            return fn()
-
-        return self.run(on_loop())
 
 
 @dataclass

@@ -7,13 +7,11 @@ the tests change on the vehicle (faults, battery) goes through that loop.
 
 from __future__ import annotations
 
-import asyncio
 import math
 import os
 import struct
-import threading
 import time
-from collections.abc import Callable, Coroutine, Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import astuple, dataclass
 from typing import Any, TypeVar
@@ -21,11 +19,12 @@ from typing import Any, TypeVar
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
+from vehicle_thread import VehicleThread
 
 from mavlink_bridge.codec import SigningConfig
 from mock_vehicle.geo import GeoOrigin, deg_to_e7
 from mock_vehicle.px4.modes import Px4Mode
-from mock_vehicle.px4.vehicle import MockVehicle, VehicleSetup
+from mock_vehicle.px4.vehicle import VehicleSetup
 from mock_vehicle.scenarios.model import VehicleSpec
 
 # MAVLink 2 from the first byte. Left on MAVLink 1, mavutil swaps its parser for a new
@@ -47,48 +46,6 @@ SIGNING_UNITS_PER_S = 100_000  # MAVLink 2 signing timestamps count 10 µs
 
 
 # ---- the vehicle on a loop of its own ----
-
-
-class VehicleThread:
-    """A MockVehicle on an asyncio loop in a daemon thread; `call` runs code on that loop."""
-
-    def __init__(self, setup: VehicleSetup) -> None:
-        self.loop = asyncio.new_event_loop()
-        self.loop_errors: list[dict[str, Any]] = []
-        self.loop.set_exception_handler(lambda _loop, ctx: self.loop_errors.append(ctx))
-        self.thread = threading.Thread(target=self.loop.run_forever, name="mock-vehicle", daemon=True)
-        self.vehicle = MockVehicle(setup)
-
-    def __enter__(self) -> VehicleThread:
-        self.thread.start()
-        self.run(self.vehicle.start())
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        try:
-            self.run(self.vehicle.stop())
-            self.run(asyncio.sleep(0.01))  # let the socket close
-        finally:
-            self.loop.call_soon_threadsafe(self.loop.stop)
-            self.thread.join(5.0)
-            self.loop.close()
-
-    def run(self, coro: Coroutine[Any, Any, T], timeout_s: float = 5.0) -> T:
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
-
-    def call(self, fn: Callable[[], T]) -> T:
-        async def on_loop() -> T:
-            return fn()
-
-        return self.run(on_loop())
-
-    def assert_healthy(self) -> None:
-        """Nothing escaped into the loop, no handler raised, and the vehicle's tasks still run."""
-        v = self.vehicle
-        assert self.loop_errors == []
-        assert v._transport is not None
-        assert self.call(lambda: v._transport.handler_errors if v._transport else -1) == 0
-        assert all(not t.done() for t in v._tasks), [t for t in v._tasks if t.done()]
 
 
 # ---- the ground station ----
