@@ -16,7 +16,6 @@ import asyncio
 import dataclasses
 import logging
 import math
-import struct
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from mavlink_bridge.errors import (
     command_error,
 )
 from mavlink_bridge.items import MissionItem, RawItem, from_raw, to_raw
+from mavlink_bridge.params import decode_param_value, encode_param_value, param_name
 from mavlink_bridge.px4_modes import Px4Mode, parse_px4_mode
 from mavlink_bridge.state import (
     LANDED_FROM_MAVLINK,
@@ -184,7 +184,7 @@ class Vehicle:
             if self._mission_inbox is not None:
                 self._mission_inbox.put_nowait(msg)
         elif kind == "PARAM_VALUE":
-            name = _param_name(msg.param_id)
+            name = param_name(msg.param_id)
             for fut in self._param_waiters.pop(name, []):
                 if not fut.done():
                     fut.set_result(msg)
@@ -436,7 +436,7 @@ class Vehicle:
             name,
             lambda: self._mav.param_request_read_encode(self.system_id, self.component_id, name.encode(), -1),
         )
-        return _param_decode(reply)
+        return decode_param_value(reply.param_value, reply.param_type)
 
     async def set_param(self, name: str, value: float) -> float:
         """Set a parameter (its type taken from the vehicle) and return the value it echoes."""
@@ -445,16 +445,12 @@ class Vehicle:
             lambda: self._mav.param_request_read_encode(self.system_id, self.component_id, name.encode(), -1),
         )
         ptype = current.param_type
-        wire = (
-            struct.unpack("<f", struct.pack("<i", int(value)))[0]
-            if ptype == M.MAV_PARAM_TYPE_INT32
-            else value
-        )
+        wire = encode_param_value(value, ptype)
         reply = await self._param_exchange(
             name,
             lambda: self._mav.param_set_encode(self.system_id, self.component_id, name.encode(), wire, ptype),
         )
-        return _param_decode(reply)
+        return decode_param_value(reply.param_value, reply.param_type)
 
     async def _param_exchange(self, name: str, build: Callable[[], MavMessage]) -> MavMessage:
         policy = self.command_policy
@@ -654,17 +650,6 @@ class _MissionTransfer:
 
 def _mtype(msg: MavMessage) -> int:
     return int(getattr(msg, "mission_type", 0))
-
-
-def _param_name(raw: str | bytes) -> str:
-    text = raw.decode(errors="replace") if isinstance(raw, bytes) else raw
-    return text.rstrip("\x00")
-
-
-def _param_decode(msg: MavMessage) -> float:
-    if msg.param_type == M.MAV_PARAM_TYPE_INT32:
-        return float(struct.unpack("<i", struct.pack("<f", msg.param_value))[0])
-    return float(msg.param_value)
 
 
 _TELEMETRY: dict[str, Callable[[Vehicle, MavMessage], None]] = {

@@ -312,47 +312,13 @@ class MissionServer:
             self._ack(partner, M.MAV_MISSION_INVALID_SEQUENCE, mtype)
             return
         it = plan[seq]
+        head = (partner[0], partner[1], it.seq, it.frame, it.command, it.current, it.autocontinue)
+        params = (it.param1, it.param2, it.param3, it.param4)
         if as_int:
-            self._send(
-                self._mav.mission_item_int_encode(
-                    partner[0],
-                    partner[1],
-                    it.seq,
-                    it.frame,
-                    it.command,
-                    it.current,
-                    it.autocontinue,
-                    it.param1,
-                    it.param2,
-                    it.param3,
-                    it.param4,
-                    it.x,
-                    it.y,
-                    it.z,
-                    mtype,
-                )
-            )
+            self._send(self._mav.mission_item_int_encode(*head, *params, it.x, it.y, it.z, mtype))
             return
-        is_global = it.frame in POSITION_FRAMES
-        self._send(
-            self._mav.mission_item_encode(
-                partner[0],
-                partner[1],
-                it.seq,
-                it.frame,
-                it.command,
-                it.current,
-                it.autocontinue,
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                it.x / 1e7 if is_global else float(it.x),
-                it.y / 1e7 if is_global else float(it.y),
-                it.z,
-                mtype,
-            )
-        )
+        scale = 1e-7 if it.frame in POSITION_FRAMES else 1.0  # MISSION_ITEM: float degrees
+        self._send(self._mav.mission_item_encode(*head, *params, it.x * scale, it.y * scale, it.z, mtype))
 
     def poll(self) -> None:
         """Re-send a request the client has not answered; give up after the retries."""

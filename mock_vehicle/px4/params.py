@@ -1,14 +1,11 @@
 """A small PX4-named parameter set, served through PARAM_REQUEST_LIST / READ / SET.
 
-PX4 carries INT32 parameters *bytewise* in PARAM_VALUE/PARAM_SET's float
-field (the int's four bytes reinterpreted as a float), as MAVSDK and QGC
-expect from a PX4 autopilot; REAL32 values are plain floats.
+The wire format (INT32 bytewise) is `mavlink_bridge.params`, shared with the client.
 """
 
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -16,20 +13,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 INT32 = mavlink2.MAV_PARAM_TYPE_INT32
-
-
-def encode_param_value(value: float, param_type: int) -> float:
-    """The float that goes on the wire for a parameter value of this type."""
-    if param_type == INT32:
-        return float(struct.unpack("<f", struct.pack("<i", int(value)))[0])
-    return float(value)
-
-
-def decode_param_value(wire: float, param_type: int) -> float:
-    """The value a PARAM_SET float carries for this type."""
-    if param_type == INT32:
-        return float(struct.unpack("<i", struct.pack("<f", wire))[0])
-    return float(wire)
 
 
 @dataclass

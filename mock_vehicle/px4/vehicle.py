@@ -27,6 +27,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.codec import MavlinkCodec, MavMessage, SigningConfig
+from mavlink_bridge.params import decode_param_value, encode_param_value, param_name
 from mavlink_bridge.transport import Address, UdpTransport
 from mock_vehicle.geo import GeoOrigin, deg_to_e7
 from mock_vehicle.physics.battery import (
@@ -43,7 +44,7 @@ from mock_vehicle.physics.wind import ou_stationary_sample, ou_step
 from mock_vehicle.px4.faults import FaultConfig, FaultState
 from mock_vehicle.px4.mission import RELATIVE_FRAMES, MissionServer, StoredItem
 from mock_vehicle.px4.modes import Px4Mode
-from mock_vehicle.px4.params import ParamTable, decode_param_value, default_params, encode_param_value
+from mock_vehicle.px4.params import ParamTable, default_params
 from mock_vehicle.px4.stations import PadStation, StationRegistry
 from mock_vehicle.scenarios.model import VehicleSpec, Wind
 
@@ -599,7 +600,7 @@ class MockVehicle:
                 if reply is not None:
                     self._send(reply)
         elif kind == "PARAM_REQUEST_READ":
-            name = _param_name(msg.param_id)
+            name = param_name(msg.param_id)
             if msg.param_index >= 0:
                 by_index = self.params.by_index(msg.param_index)
                 name = by_index.name if by_index is not None else ""
@@ -607,7 +608,7 @@ class MockVehicle:
             if reply is not None:
                 self._send(reply)
         elif kind == "PARAM_SET":
-            name = _param_name(msg.param_id)
+            name = param_name(msg.param_id)
             known = self.params.get(name)
             if known is None:
                 return  # unknown: PX4 stays silent
@@ -1180,11 +1181,6 @@ class MockVehicle:
 def _as_int(value: float, default: int = 0) -> int:
     """A command parameter as an integer; NaN (unset, as clients send it) gives the default."""
     return int(value) if math.isfinite(value) else default
-
-
-def _param_name(raw: str | bytes) -> str:
-    text = raw.decode(errors="replace") if isinstance(raw, bytes) else raw
-    return text.rstrip("\x00")
 
 
 def _is_nav(cmd: int) -> bool:
