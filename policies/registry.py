@@ -13,6 +13,11 @@ HEURISTICS: dict[str, Callable[[], Policy]] = {
 }
 
 
+# What the demo and the daemon use when no policy is named; becomes the shipped
+# checkpoint once one is trained (issue 5).
+DEFAULT_POLICY = "greedy"
+
+
 class UnknownPolicyError(LookupError):
     def __init__(self, name: str) -> None:
         super().__init__(name)
