@@ -27,11 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from mock_vehicle.physics.battery import battery_drain_rate_w
 from mock_vehicle.physics.charging import charge_time_s
-from mock_vehicle.physics.leg import J_PER_WH, ground_speed_m_s
-from mock_vehicle.physics.power import forward_power_w, vertical_power_w
-from mock_vehicle.scenarios.model import VehicleSpec
+from mock_vehicle.physics.leg import J_PER_WH
+from policies.estimates import SpecCosts, leg_durations_s, spec_costs
 from policies.interface import (
     Charge,
     FleetSnapshot,
@@ -56,81 +54,18 @@ class GreedyConfig:
     top_up_below_soc: float = 0.75
 
 
-@dataclass(frozen=True)
-class _SpecCosts:
-    """Chemical power (W) drawn for each flight regime of one vehicle type."""
-
-    cruise_airspeed_m_s: float
-    climb_w: float
-    land_w: float
-    hover_w: float
-    cruise_w: float
-    cruise_alt_m: float
-    climb_rate_m_s: float
-    descent_rate_m_s: float
-
-    @staticmethod
-    def of(spec: VehicleSpec) -> _SpecCosts:
-        rotor, bat = spec.rotorcraft, spec.battery
-
-        def drain(p: float) -> float:
-            return float(battery_drain_rate_w(p, bat))
-
-        return _SpecCosts(
-            cruise_airspeed_m_s=spec.cruise_airspeed_m_s,
-            climb_w=drain(vertical_power_w(spec.climb_rate_m_s, rotor)),
-            land_w=drain(vertical_power_w(-spec.descent_rate_m_s, rotor)),
-            hover_w=drain(rotor.hover_power_w),
-            cruise_w=drain(float(forward_power_w(spec.cruise_airspeed_m_s, rotor))),
-            cruise_alt_m=spec.cruise_alt_m,
-            climb_rate_m_s=spec.climb_rate_m_s,
-            descent_rate_m_s=spec.descent_rate_m_s,
-        )
-
-    @property
-    def landing_j(self) -> float:
-        return self.land_w * self.cruise_alt_m / self.descent_rate_m_s
-
-
-def _legs(
-    from_e: FloatArray,
-    from_n: FloatArray,
-    to_e: FloatArray,
-    to_n: FloatArray,
-    airspeed: float,
-    we: float,
-    wn: float,
-) -> tuple[FloatArray, FloatArray]:
-    """Durations (s) of legs between broadcastable points, inf where unflyable."""
-    de = to_e - from_e
-    dn = to_n - from_n
-    dist = np.hypot(de, dn)
-    safe = np.where(dist > 0.0, dist, 1.0)
-    vg, ok = ground_speed_m_s(de / safe, dn / safe, airspeed, we, wn)
-    dur = np.where(dist > 0.0, dist / np.where(ok, vg, 1.0), 0.0)
-    return np.where(ok | (dist == 0.0), dur, np.inf), dist
-
-
 class GreedyPolicy:
     name = "greedy"
 
     def __init__(self, config: GreedyConfig | None = None) -> None:
         self.config = config or GreedyConfig()
-        self._costs: dict[int, _SpecCosts] = {}
 
     def reset(self, seed: int) -> None:
         return None
 
-    def _costs_for(self, spec: VehicleSpec) -> _SpecCosts:
-        key = id(spec)
-        costs = self._costs.get(key)
-        if costs is None:
-            costs = self._costs[key] = _SpecCosts.of(spec)
-        return costs
-
     def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
         cfg = self.config
-        c = self._costs_for(snapshot.spec)
+        c = spec_costs(snapshot.spec)
         fleet = snapshot.fleet
         free_idx = np.flatnonzero(fleet.free)
         if free_idx.size == 0:
@@ -150,7 +85,7 @@ class GreedyPolicy:
             deadline = np.array([t.deadline_s for t in tasks])
             service = np.array([t.service_s for t in tasks])
             priority = np.array([t.priority for t in tasks], dtype=np.float64)
-            home_s, _ = _legs(
+            home_s, _ = leg_durations_s(
                 tk_e[:, None],
                 tk_n[:, None],
                 st_e[None, :],
@@ -168,7 +103,7 @@ class GreedyPolicy:
                 * fleet.usable_capacity_wh[free_idx]
                 * J_PER_WH
             )
-            leg_s, _ = _legs(
+            leg_s, _ = leg_durations_s(
                 fe[:, None],
                 fn[:, None],
                 tk_e[None, :],
@@ -217,7 +152,7 @@ class GreedyPolicy:
         snap: FleetSnapshot,
         v: VehicleView,
         energy_limited: bool,
-        c: _SpecCosts,
+        c: SpecCosts,
         claims: dict[str, int],
     ) -> MacroAction:
         cfg = self.config
@@ -239,12 +174,12 @@ class GreedyPolicy:
         return 1.0 if station.swap_time_s is not None else self.config.charge_target_soc
 
     def _best_station(
-        self, snap: FleetSnapshot, v: VehicleView, c: _SpecCosts, claims: dict[str, int]
+        self, snap: FleetSnapshot, v: VehicleView, c: SpecCosts, claims: dict[str, int]
     ) -> StationView:
         stations = snap.stations
         st_e = np.array([s.east_m for s in stations])
         st_n = np.array([s.north_m for s in stations])
-        leg_s, _ = _legs(
+        leg_s, _ = leg_durations_s(
             np.array(v.east_m),
             np.array(v.north_m),
             st_e,

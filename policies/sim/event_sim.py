@@ -13,6 +13,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+from collections.abc import Generator
 from enum import IntEnum
 
 import numpy as np
@@ -33,6 +34,7 @@ class _Ev(IntEnum):
     STEP_END = 2
     CRASH = 3
     WAKE = 4
+    EPOCH = 5
 
 
 class EventSimulator(FleetWorld):
@@ -49,6 +51,17 @@ class EventSimulator(FleetWorld):
         heapq.heappush(self._heap, (t, next(self._seq), kind, idx, epoch))
 
     def _run(self) -> float:
+        epochs = self.epochs()
+        try:
+            while True:
+                self.decide(next(epochs))
+        except StopIteration as stop:
+            end_s: float = stop.value
+            return end_s
+
+    def epochs(self) -> Generator[float, None, float]:
+        """Advance the clock, yielding each time a decision epoch is due (its time);
+        the caller decides (or not) before asking for the next. Returns the end time."""
         for task in self.tasks:
             self._push(task.spec.release_s, _Ev.RELEASE, task.idx)
         for task in sorted(self.tasks, key=lambda x: x.spec.deadline_s):
@@ -57,7 +70,8 @@ class EventSimulator(FleetWorld):
         heap = self._heap
         while True:
             if self.epoch_needed:
-                self.decide(t)
+                self.epoch_needed = False
+                yield t
             if self.all_tasks_terminal or not heap:
                 break
             t_next = heap[0][0]
@@ -70,7 +84,16 @@ class EventSimulator(FleetWorld):
                 self._handle(kind, idx, epoch, t)
         return t
 
+    def schedule_epoch(self, t: float) -> None:
+        """Make a decision epoch happen at t (fixed-step and barrier alignments use this)."""
+        self._push(t, _Ev.EPOCH, -1)
+
     def _handle(self, kind: _Ev, idx: int, epoch: int, t: float) -> None:
+        self.clock_s = t
+        if kind is _Ev.EPOCH:
+            self.epoch_needed = True
+            self.epoch_scheduled(t)
+            return
         if kind is _Ev.RELEASE:
             self.release_task(self.tasks[idx])
             return
@@ -85,6 +108,10 @@ class EventSimulator(FleetWorld):
             self.vehicle_lost(v, t)
         else:
             self.finish_step(v, t)
+
+    def epoch_scheduled(self, t: float) -> None:
+        """A `schedule_epoch` time has come (a hook for subclasses)."""
+        return None
 
     # ---- the clock ----
 

@@ -52,6 +52,14 @@ from policies.interface import (
     TaskView,
     VehicleStatus,
 )
+from policies.micro import (
+    CHECKPOINT_M,
+    MICRO_HOVER_S,
+    LegOutcome,
+    MicroAction,
+    MicroContext,
+    MicroHook,
+)
 from policies.sim.metrics import EpisodeMetrics
 
 log = logging.getLogger(__name__)
@@ -61,6 +69,7 @@ FloatArray = NDArray[np.float64]
 TIME_EPS_S = 1e-6
 # A vehicle asked more often than this at one instant holds until the next epoch.
 MAX_DECISIONS_PER_INSTANT = 4
+_MICRO_SPEEDS = {MicroAction.ECO: SpeedLevel.ECO, MicroAction.FAST: SpeedLevel.FAST}
 
 
 class StepKind(Enum):
@@ -85,6 +94,8 @@ class Step:
     station: int = -1  # CHARGE
     target_soc: float = 0.0
     until_s: float = math.inf  # HOVER, WAIT
+    micro_leg: bool = False  # CRUISE: checkpoints are decided by the micro hook, if any
+    micro_hover: bool = False  # HOVER: a pause inside a plan, the vehicle stays busy
 
 
 class TaskState(Enum):
@@ -144,6 +155,7 @@ class VehicleRT:
         "id",
         "idx",
         "last_done_s",
+        "micro_on",
         "north",
         "plan",
         "soc",
@@ -195,6 +207,7 @@ class VehicleRT:
         self.charge_count = 0
         self.decisions_now = 0
         self.decisions_now_t = -1.0
+        self.micro_on = False  # on a leg whose checkpoints the micro hook decides
 
     @property
     def airborne(self) -> bool:
@@ -255,6 +268,9 @@ class FleetWorld(abc.ABC):
         self._cap_wh = np.array([v.cap_wh for v in self.vehicles])
         self.climb_power_w = vertical_power_w(spec.climb_rate_m_s, self.rotor)
         self.descent_power_w = vertical_power_w(-spec.descent_rate_m_s, self.rotor)
+        # A policy with a micro level flies its legs checkpoint by checkpoint.
+        self.micro: MicroHook | None = getattr(policy, "micro", None)
+        self.clock_s = 0.0  # the time of the event being handled (for subclasses' bookkeeping)
 
     # ---- physics helpers (cached: a handful of distinct values per episode) ----
 
@@ -329,6 +345,7 @@ class FleetWorld(abc.ABC):
                 raise InvalidActionError(f"task {action.task_id!r} is {task.state.name.lower()}, not open")
             steps.append(self._climb_step(v.alt))
             steps.append(self._cruise_step(v, task.spec.east_m, task.spec.north_m, action.speed))
+            self._mark_micro(steps[-1])
             steps.append(Step(StepKind.SERVE, task.spec.service_s, self.hover_power_w))
         elif isinstance(action, Charge):
             si = self.station_index.get(action.station_id)
@@ -340,6 +357,7 @@ class FleetWorld(abc.ABC):
             if not (v.station == si and not v.airborne):
                 steps.append(self._climb_step(v.alt))
                 steps.append(self._cruise_step(v, station.spec.east_m, station.spec.north_m, action.speed))
+                self._mark_micro(steps[-1])
                 steps.append(self._land_step(self.spec.cruise_alt_m))
             if v.soc < action.target_soc:
                 steps.append(Step(StepKind.CHARGE, station=si, target_soc=action.target_soc))
@@ -351,6 +369,10 @@ class FleetWorld(abc.ABC):
             power = self.hover_power_w if v.airborne else 0.0
             steps.append(Step(kind, power_w=power, until_s=until))
         return [s for s in steps if s is not None]
+
+    def _mark_micro(self, step: Step | None) -> None:
+        if step is not None and self.micro is not None:
+            step.micro_leg = True
 
     def _land_step(self, alt_from: float) -> Step:
         rate = self.spec.descent_rate_m_s
@@ -373,6 +395,10 @@ class FleetWorld(abc.ABC):
         snap = self.snapshot(t)
         self.decision_epochs += 1
         actions: Mapping[str, MacroAction] = self.policy.decide(snap)
+        self.apply_actions(t, askable, actions)
+
+    def apply_actions(self, t: float, askable: list[VehicleRT], actions: Mapping[str, MacroAction]) -> None:
+        """Start the plans of `actions` for the free vehicles `askable` (missing ones hold)."""
         for v in askable:
             v.decisions_now += 1
             action = actions.get(v.id)
@@ -408,6 +434,13 @@ class FleetWorld(abc.ABC):
         """Start the vehicle's next planned step, or free it when the plan is done."""
         while v.plan:
             step = v.plan.popleft()
+            if v.micro_on and not (step.kind is StepKind.CRUISE or step.micro_hover):
+                self._end_micro_leg(v, t, step)
+            if step.micro_leg and self.micro is not None:
+                checkpoint = self._micro_checkpoint(v, step, t)
+                if checkpoint is None:
+                    continue  # diverted: the plan was replaced
+                step = checkpoint
             v.epoch += 1
             v.step = step
             v.step_t0 = t
@@ -429,7 +462,7 @@ class FleetWorld(abc.ABC):
                 v.station = step.station
                 self._arrive_at_station(v, t)
             elif step.kind is StepKind.HOVER:
-                v.status = VehicleStatus.HOLDING
+                v.status = VehicleStatus.CRUISING if step.micro_hover else VehicleStatus.HOLDING
             else:
                 v.status = VehicleStatus.LANDED
             self._start(v, step, t)
@@ -445,7 +478,7 @@ class FleetWorld(abc.ABC):
         self.epoch_needed = True
 
     def _start(self, v: VehicleRT, step: Step, t: float) -> None:
-        v.free = step.kind is StepKind.HOVER or step.kind is StepKind.WAIT
+        v.free = (step.kind is StepKind.HOVER and not step.micro_hover) or step.kind is StepKind.WAIT
         v.vel_e = v.vel_n = 0.0
         v.vel_up = step.vertical_speed_m_s if step.kind is StepKind.VERTICAL else 0.0
         powered = step.kind is not StepKind.WAIT and step.kind is not StepKind.CHARGE
@@ -478,6 +511,9 @@ class FleetWorld(abc.ABC):
 
     def _interrupt(self, v: VehicleRT, t: float) -> None:
         """Cut the current step at t (state settled by the clock)."""
+        if v.micro_on and self.micro is not None:
+            v.micro_on = False
+            self.micro.leg_ended(v.idx, t, LegOutcome.ABORTED)
         if v.step is not None:
             self._settle(v, t)
             if v.step.kind is StepKind.CHARGE:
@@ -485,6 +521,96 @@ class FleetWorld(abc.ABC):
         v.step = None
         v.plan.clear()
         v.epoch += 1
+
+    # ---- the micro level ----
+
+    def _micro_checkpoint(self, v: VehicleRT, leg: Step, t: float) -> Step | None:
+        """Ask the micro hook at a checkpoint of `leg`; the step to start now (None: diverted).
+
+        The leg stays at the front of the plan until the last checkpoint, so each
+        segment ends with another question."""
+        micro = self.micro
+        if micro is None:  # pragma: no cover - guarded by the caller
+            return leg
+        de, dn = leg.target_east_m - v.east, leg.target_north_m - v.north
+        dist = math.hypot(de, dn)
+        if dist < 1e-6:
+            return replace(leg, micro_leg=False)
+        ue, un = de / dist, dn / dist
+        on_charge_leg = v.task < 0
+        task = self.tasks[v.task].spec if v.task >= 0 else None
+        ctx = MicroContext(
+            vehicle=v.idx,
+            time_s=t,
+            remaining_m=dist,
+            track_east=ue,
+            track_north=un,
+            soc=v.soc,
+            on_charge_leg=on_charge_leg,
+            wind_east_m_s=self.wind_e,
+            wind_north_m_s=self.wind_n,
+            cruise_ground_speed_m_s=self.ground_speed(
+                ue, un, self.spec.cruise_airspeed_m_s, self.wind_e, self.wind_n
+            ),
+            fast_ground_speed_m_s=self.ground_speed(
+                ue, un, self.spec.max_airspeed_m_s, self.wind_e, self.wind_n
+            ),
+            release_s=task.release_s if task is not None else math.nan,
+            deadline_s=task.deadline_s if task is not None else math.nan,
+            service_s=task.service_s if task is not None else 0.0,
+        )
+        v.micro_on = True
+        action = micro.choose(ctx)
+        if action is MicroAction.DIVERT and not on_charge_leg:
+            self._divert_to_charge(v, t)
+            return None
+        if action is MicroAction.HOVER:
+            v.plan.appendleft(leg)
+            return Step(
+                StepKind.HOVER, power_w=self.hover_power_w, until_s=t + MICRO_HOVER_S, micro_hover=True
+            )
+        level = {MicroAction.ECO: SpeedLevel.ECO, MicroAction.FAST: SpeedLevel.FAST}.get(
+            action, SpeedLevel.CRUISE
+        )
+        airspeed = self.airspeed_for(level, ue, un)
+        if self.ground_speed(ue, un, airspeed, self.wind_e, self.wind_n) <= 0.0:
+            airspeed = leg.airspeed_m_s  # the macro level's speed is known to be flyable
+        if dist > CHECKPOINT_M * 1.5:
+            v.plan.appendleft(leg)
+            return Step(
+                StepKind.CRUISE,
+                power_w=self.forward_power(airspeed),
+                target_east_m=v.east + ue * CHECKPOINT_M,
+                target_north_m=v.north + un * CHECKPOINT_M,
+                airspeed_m_s=airspeed,
+            )
+        return replace(leg, micro_leg=False, airspeed_m_s=airspeed, power_w=self.forward_power(airspeed))
+
+    def _end_micro_leg(self, v: VehicleRT, t: float, next_step: Step) -> None:
+        v.micro_on = False
+        if self.micro is not None:
+            arrived = (
+                LegOutcome.ARRIVED_TASK if next_step.kind is StepKind.SERVE else LegOutcome.ARRIVED_STATION
+            )
+            self.micro.leg_ended(v.idx, t, arrived)
+
+    def _divert_to_charge(self, v: VehicleRT, t: float) -> None:
+        """Give the task back (open again) and make for the nearest station to charge."""
+        if self.micro is not None:
+            v.micro_on = False
+            self.micro.leg_ended(v.idx, t, LegOutcome.DIVERTED)
+        if v.task >= 0:
+            task = self.tasks[v.task]
+            if task.state is TaskState.ASSIGNED:
+                task.state = TaskState.OPEN
+                task.assigned = -1
+                task.view = replace(task.view, assigned_to=None)
+                self.epoch_needed = True
+            v.task = -1
+        nearest = min(
+            self.stations, key=lambda s: math.hypot(s.spec.east_m - v.east, s.spec.north_m - v.north)
+        )
+        v.plan = deque(self.build_plan(v, Charge(nearest.spec.id, 0.85, SpeedLevel.ECO)))
 
     # ---- tasks ----
 
@@ -519,6 +645,9 @@ class FleetWorld(abc.ABC):
         self.terminal_count += 1
 
     def vehicle_lost(self, v: VehicleRT, t: float) -> None:
+        if v.micro_on and self.micro is not None:
+            v.micro_on = False
+            self.micro.leg_ended(v.idx, t, LegOutcome.LOST)
         v.soc = 0.0
         v.status = VehicleStatus.LOST
         v.free = False

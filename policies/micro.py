@@ -1,0 +1,120 @@
+"""The micro level's vocabulary: what a vehicle may do between checkpoints of a leg.
+
+A leg (toward a task or a charging station) is cut into checkpoints every
+`checkpoint_m` metres. At each checkpoint the world asks a `MicroHook` for one
+`MicroAction`, which lasts until the next checkpoint (speed levels), for
+`hover_s` (hover), or ends the leg (divert to charge). The world runs without
+a hook too: then legs are flown in one piece at the speed the macro action named.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum, StrEnum
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float32]
+
+CHECKPOINT_M = 500.0
+MICRO_HOVER_S = 10.0
+# Scales that bring the micro features to O(1); the area of every built-in scenario is 4 km.
+DISTANCE_SCALE_M = 4000.0
+TIME_SCALE_S = 600.0
+WIND_SCALE_M_S = 10.0
+
+
+class MicroAction(IntEnum):
+    ECO = 0
+    CRUISE = 1
+    FAST = 2
+    HOVER = 3
+    DIVERT = 4
+
+
+N_MICRO_ACTIONS = len(MicroAction)
+
+
+class LegOutcome(StrEnum):
+    ARRIVED_TASK = "arrived_task"
+    ARRIVED_STATION = "arrived_station"
+    DIVERTED = "diverted"
+    ABORTED = "aborted"
+    LOST = "lost"
+
+
+@dataclass(frozen=True, slots=True)
+class MicroContext:
+    """What a vehicle knows at a checkpoint (all local: no other vehicle appears)."""
+
+    vehicle: int
+    time_s: float
+    remaining_m: float
+    track_east: float  # unit vector of the track
+    track_north: float
+    soc: float
+    on_charge_leg: bool
+    wind_east_m_s: float
+    wind_north_m_s: float
+    cruise_ground_speed_m_s: float
+    fast_ground_speed_m_s: float
+    # The task the leg leads to (nan on a charge leg).
+    release_s: float = math.nan
+    deadline_s: float = math.nan
+    service_s: float = 0.0
+
+    @property
+    def rho_time(self) -> float:
+        """ρ_time = t_elapsed / T_deadline of the paper: the used fraction of the task's window."""
+        if self.on_charge_leg or not math.isfinite(self.deadline_s):
+            return 0.0
+        window = max(self.deadline_s - self.release_s, 1e-6)
+        return min(max((self.time_s - self.release_s) / window, 0.0), 1.5)
+
+    def slack_s(self, ground_speed_m_s: float) -> float:
+        """Time to spare at the deadline flying the rest at `ground_speed_m_s` (inf on a charge leg)."""
+        if self.on_charge_leg or not math.isfinite(self.deadline_s):
+            return math.inf
+        if ground_speed_m_s <= 0.0:
+            return -math.inf
+        return self.deadline_s - self.time_s - self.remaining_m / ground_speed_m_s - self.service_s
+
+
+MICRO_OBS_DIM = 9
+
+
+def micro_features(ctx: MicroContext) -> FloatArray:
+    """The local state of the paper's micro SMDP: distance, energy, wind, urgency."""
+    head = ctx.wind_east_m_s * ctx.track_east + ctx.wind_north_m_s * ctx.track_north
+    cross = -ctx.wind_east_m_s * ctx.track_north + ctx.wind_north_m_s * ctx.track_east
+    slack_cruise = ctx.slack_s(ctx.cruise_ground_speed_m_s)
+    slack_fast = ctx.slack_s(ctx.fast_ground_speed_m_s)
+
+    def clip_slack(s: float) -> float:
+        return 3.0 if not math.isfinite(s) and s > 0 else max(-3.0, min(3.0, s / TIME_SCALE_S))
+
+    return np.array(
+        [
+            ctx.remaining_m / DISTANCE_SCALE_M,
+            ctx.soc,
+            head / WIND_SCALE_M_S,
+            cross / WIND_SCALE_M_S,
+            ctx.rho_time,
+            clip_slack(slack_cruise),
+            clip_slack(slack_fast),
+            1.0 if ctx.on_charge_leg else 0.0,
+            1.0,  # bias
+        ],
+        dtype=np.float32,
+    )
+
+
+class MicroHook(Protocol):
+    """What the world calls on legs flown under a micro policy."""
+
+    def choose(self, ctx: MicroContext) -> MicroAction: ...
+
+    def leg_ended(self, vehicle: int, time_s: float, outcome: LegOutcome) -> None: ...
