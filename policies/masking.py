@@ -1,0 +1,72 @@
+"""State-aware action masking of the micro level (paper §3.5.2, Algorithm 1).
+
+Three tiers, checked in order; the mask is never empty:
+1. Safety shield: E_ratio ≤ E_critical, or E_ratio ≤ E_low while ω_e exceeds its
+   threshold → recharge only (on a task leg: divert to charge; on a charge leg:
+   fly on at the best-range speed).
+2. Deadline avoidance: ρ_time > 0.9 → the slow actions (eco, cruise, hover) are
+   masked: fast, or divert.
+3. Otherwise every action is open (divert only makes sense on a task leg).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from policies.micro import N_MICRO_ACTIONS, MicroAction
+from policies.reward import RewardConfig, omega_energy
+
+BoolArray = NDArray[np.bool_]
+
+
+class MaskingConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    enabled: bool = True  # False: the --no-masking ablation (only the structural mask stays)
+    e_critical: float = Field(0.08, ge=0, le=1)
+    e_low: float = Field(0.15, ge=0, le=1)
+    omega_e_threshold: float = Field(5.0, ge=0)
+    rho_urgent: float = Field(0.9, ge=0)
+
+
+class Tier:
+    SAFETY = 1
+    DEADLINE = 2
+    FREE = 3
+
+
+def micro_tier(e_ratio: float, rho_time: float, mask_cfg: MaskingConfig, reward_cfg: RewardConfig) -> int:
+    """Which tier of Algorithm 1 applies."""
+    if e_ratio <= mask_cfg.e_critical:
+        return Tier.SAFETY
+    if e_ratio <= mask_cfg.e_low and omega_energy(e_ratio, reward_cfg) > mask_cfg.omega_e_threshold:
+        return Tier.SAFETY
+    if rho_time > mask_cfg.rho_urgent:
+        return Tier.DEADLINE
+    return Tier.FREE
+
+
+def micro_mask(
+    e_ratio: float,
+    rho_time: float,
+    on_charge_leg: bool,
+    mask_cfg: MaskingConfig,
+    reward_cfg: RewardConfig,
+) -> BoolArray:
+    """The available micro actions (True = allowed), indexed by `MicroAction`."""
+    mask = np.ones(N_MICRO_ACTIONS, dtype=np.bool_)
+    if on_charge_leg:
+        mask[MicroAction.DIVERT] = False  # already on the way to charge
+    if not mask_cfg.enabled:
+        return mask
+    tier = micro_tier(e_ratio, 0.0 if on_charge_leg else rho_time, mask_cfg, reward_cfg)
+    if tier == Tier.SAFETY:
+        mask[:] = False
+        mask[MicroAction.ECO if on_charge_leg else MicroAction.DIVERT] = True
+    elif tier == Tier.DEADLINE:
+        mask[[MicroAction.ECO, MicroAction.CRUISE, MicroAction.HOVER]] = False
+    if not mask.any():  # cannot happen by construction; keep the guarantee explicit
+        mask[MicroAction.CRUISE] = True
+    return mask
