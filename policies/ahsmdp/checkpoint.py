@@ -1,0 +1,208 @@
+"""Checkpoints: weights in safetensors, a JSON manifest beside them. No pickle, ever.
+
+A checkpoint is a directory:
+- `manifest.json`: format and observation-spec versions, the algorithm, the full
+  training config, the training scenario and seed, metrics, the command that
+  made it, and the SHA-256 of every weights file;
+- `model.safetensors`: what execution needs (the agent network, `agent.*`, and
+  the micro Q network, `micro.*`);
+- `train_state.safetensors` (optional): the mixer and the target networks, so
+  `uavsched train` can resume.
+
+`load_policy(path)` refuses a manifest of another format or observation-spec
+version, a weights file whose hash differs from the manifest's (changed after
+training), or missing tensors, each with a `PolicyLoadError` naming the reason.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, ValidationError
+from safetensors.numpy import load_file as load_numpy
+from safetensors.torch import save_file
+
+from policies.ahsmdp.config import TrainConfig
+from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
+from policies.ahsmdp.policy import AhSmdpPolicy, GreedyMicro
+from policies.features import OBS_SPEC_VERSION
+
+FORMAT = "uavsched-policy"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+WEIGHTS = "model.safetensors"
+TRAIN_STATE = "train_state.safetensors"
+
+
+class PolicyLoadError(ValueError):
+    """A checkpoint that cannot be used, with the reason."""
+
+
+class Manifest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    format: str
+    format_version: int
+    algorithm: str
+    obs_spec_version: int
+    config: TrainConfig
+    scenario: str
+    n_vehicles: int
+    seed: int
+    episodes_trained: int
+    wall_s: float
+    metrics: dict[str, float] = {}
+    command: str = ""
+    created_utc: str
+    torch_version: str
+    sha256: dict[str, str]
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _prefixed(prefix: str, module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {f"{prefix}.{k}": v.detach().contiguous().clone() for k, v in module.state_dict().items()}
+
+
+def save_checkpoint(
+    out_dir: Path,
+    config: TrainConfig,
+    execution: dict[str, torch.nn.Module],
+    train_state: dict[str, torch.nn.Module],
+    episodes_trained: int,
+    wall_s: float,
+    metrics: dict[str, float],
+    command: str,
+) -> Path:
+    """Write the checkpoint into `out_dir` (files replaced atomically) and return it."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    hashes: dict[str, str] = {}
+    for filename, modules in ((WEIGHTS, execution), (TRAIN_STATE, train_state)):
+        if not modules:
+            continue
+        tensors: dict[str, torch.Tensor] = {}
+        for prefix, module in modules.items():
+            tensors.update(_prefixed(prefix, module))
+        tmp = out_dir / f".{filename}.tmp"
+        save_file(tensors, str(tmp))
+        tmp.replace(out_dir / filename)
+        hashes[filename] = _sha256(out_dir / filename)
+    manifest = Manifest(
+        format=FORMAT,
+        format_version=FORMAT_VERSION,
+        algorithm=config.algo,
+        obs_spec_version=OBS_SPEC_VERSION,
+        config=config,
+        scenario=config.env.scenario,
+        n_vehicles=config.env.n,
+        seed=config.seed,
+        episodes_trained=episodes_trained,
+        wall_s=wall_s,
+        metrics=metrics,
+        command=command,
+        created_utc=datetime.now(UTC).isoformat(timespec="seconds"),
+        torch_version=torch.__version__,
+        sha256=hashes,
+    )
+    tmp = out_dir / f".{MANIFEST}.tmp"
+    tmp.write_text(manifest.model_dump_json(indent=2) + "\n")
+    tmp.replace(out_dir / MANIFEST)
+    return out_dir
+
+
+def checkpoint_dir(path: Path) -> Path:
+    """The checkpoint directory for a path naming it or its manifest."""
+    return path.parent if path.name == MANIFEST else path
+
+
+def is_checkpoint(path: Path) -> bool:
+    return (checkpoint_dir(path) / MANIFEST).is_file()
+
+
+def load_manifest(path: Path) -> Manifest:
+    directory = checkpoint_dir(path)
+    file = directory / MANIFEST
+    if not file.is_file():
+        raise PolicyLoadError(f"{directory}: no {MANIFEST} (not a uavsched checkpoint)")
+    try:
+        raw: Any = json.loads(file.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise PolicyLoadError(f"{file}: unreadable manifest: {err}") from err
+    if not isinstance(raw, dict) or raw.get("format") != FORMAT:
+        raise PolicyLoadError(f"{file}: not a {FORMAT} manifest")
+    if raw.get("format_version") != FORMAT_VERSION:
+        raise PolicyLoadError(
+            f"{file}: checkpoint format version {raw.get('format_version')!r}, "
+            f"this uavsched reads {FORMAT_VERSION}"
+        )
+    if raw.get("obs_spec_version") != OBS_SPEC_VERSION:
+        raise PolicyLoadError(
+            f"{file}: trained on observation spec v{raw.get('obs_spec_version')}, this uavsched "
+            f"featurizes with v{OBS_SPEC_VERSION}; retrain the policy (see docs/training.md)"
+        )
+    try:
+        return Manifest.model_validate(raw)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise PolicyLoadError(f"{file}: invalid manifest at {where}: {first['msg']}") from err
+
+
+def load_tensors(path: Path, filename: str, manifest: Manifest) -> dict[str, np.ndarray[Any, Any]]:
+    """The tensors of one weights file, after checking its hash against the manifest."""
+    directory = checkpoint_dir(path)
+    file = directory / filename
+    expected = manifest.sha256.get(filename)
+    if expected is None:
+        raise PolicyLoadError(f"{directory}: the manifest lists no {filename}")
+    if not file.is_file():
+        raise PolicyLoadError(f"{file}: missing")
+    if _sha256(file) != expected:
+        raise PolicyLoadError(
+            f"{file}: SHA-256 differs from the manifest's: the file was changed after training; refusing it"
+        )
+    try:
+        return load_numpy(str(file))
+    except Exception as err:  # safetensors raises its own error types for corrupt files
+        raise PolicyLoadError(f"{file}: not a valid safetensors file: {err}") from err
+
+
+def _sub(tensors: dict[str, np.ndarray[Any, Any]], prefix: str) -> dict[str, np.ndarray[Any, Any]]:
+    n = len(prefix) + 1
+    return {k[n:]: v.astype(np.float32) for k, v in tensors.items() if k.startswith(prefix + ".")}
+
+
+def load_policy(path: Path) -> AhSmdpPolicy:
+    manifest = load_manifest(path)
+    tensors = load_tensors(path, WEIGHTS, manifest)
+    cfg = manifest.config
+    agent_w = _sub(tensors, "agent")
+    try:
+        agent = NumpyRnnAgent(agent_w)
+        micro_w = _sub(tensors, "micro")
+        micro = (
+            GreedyMicro(NumpyMlp(micro_w), cfg.env.masking, cfg.env.reward)
+            if cfg.env.micro and micro_w
+            else None
+        )
+    except KeyError as err:
+        raise PolicyLoadError(f"{checkpoint_dir(path) / WEIGHTS}: missing tensor {err}") from err
+    expected = cfg.env.features.obs_dim
+    if agent.w1.shape[0] != expected:
+        raise PolicyLoadError(
+            f"{checkpoint_dir(path) / WEIGHTS}: agent input is {agent.w1.shape[0]} wide, "
+            f"the manifest's features give {expected}"
+        )
+    return AhSmdpPolicy(agent, cfg.env.features, micro, name=f"ahsmdp:{checkpoint_dir(path).name}")

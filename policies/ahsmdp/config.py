@@ -1,0 +1,51 @@
+"""The typed training configuration, validated before anything runs."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from policies.envs.smdp import EnvConfig
+
+# Scenario seeds used in training are 1e6·(seed + 1) + episode, far from the held-out
+# evaluation seeds (100–104 by convention), so no training episode is ever evaluated on.
+TRAIN_SEED_BASE = 1_000_000
+
+
+def training_scenario_seed(seed: int, episode: int) -> int:
+    return TRAIN_SEED_BASE * (seed + 1) + episode
+
+
+class TrainConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    algo: Literal["ahsmdp"] = "ahsmdp"
+    env: EnvConfig = EnvConfig()
+    hierarchy: bool = True  # False: the A-SMDP ablation (independent SMDP Q-learning, no mixer)
+    seed: int = Field(0, ge=0)
+    episodes: int = Field(1500, ge=1)
+    batch_episodes: int = Field(16, ge=1)
+    updates_per_episode: int = Field(1, ge=0)
+    buffer_episodes: int = Field(800, ge=1)
+    lr: float = Field(5e-4, gt=0)
+    hidden_dim: int = Field(64, ge=4)
+    mixer_embed_dim: int = Field(32, ge=2)
+    target_update_every: int = Field(100, ge=1)  # macro gradient updates between target syncs
+    epsilon_start: float = Field(1.0, ge=0, le=1)
+    epsilon_end: float = Field(0.05, ge=0, le=1)
+    epsilon_decay_episodes: int = Field(600, ge=1)
+    # Episodes at the start whose behaviour is the greedy dispatcher (its actions are
+    # recorded as slots and learned from off-policy): a warm start, 0 to switch off.
+    demo_episodes: int = Field(0, ge=0)
+    micro_hidden_dim: int = Field(64, ge=4)
+    micro_batch: int = Field(128, ge=1)
+    micro_updates_per_episode: int = Field(4, ge=0)
+    micro_buffer: int = Field(50_000, ge=1)
+    micro_lr: float = Field(5e-4, gt=0)
+    checkpoint_every: int = Field(50, ge=1)
+    torch_threads: int = Field(1, ge=1)
+
+    def epsilon(self, episode: int) -> float:
+        frac = min(1.0, episode / self.epsilon_decay_episodes)
+        return self.epsilon_start + frac * (self.epsilon_end - self.epsilon_start)

@@ -1,0 +1,110 @@
+"""A trained AH-SMDP policy as a `Policy`: what the simulator and the daemon call.
+
+The agent network runs once per decision for every vehicle (the GRU's hidden
+state is kept per vehicle id, so the policy runs at any fleet size); slots are
+decoded greedily with the conflict rule of `policies.decode`. The micro level,
+when the checkpoint has one, is exposed as `micro` (a `MicroHook`): the
+simulators fly legs checkpoint by checkpoint with it; the daemon uses its
+choice at the start of a leg as the macro action's speed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mock_vehicle.physics.leg import track_ground_speed_m_s
+from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
+from policies.decode import select_slots, slots_to_actions
+from policies.features import FeatureConfig, featurize
+from policies.interface import FleetSnapshot, MacroAction, Serve, SpeedLevel
+from policies.masking import MaskingConfig, micro_mask
+from policies.micro import LegOutcome, MicroAction, MicroContext, micro_features
+from policies.reward import RewardConfig
+
+F32 = NDArray[np.float32]
+
+_SPEED_OF = {MicroAction.ECO: SpeedLevel.ECO, MicroAction.FAST: SpeedLevel.FAST}
+
+
+class GreedyMicro:
+    """The micro Q network decoded greedily within Algorithm 1's mask."""
+
+    def __init__(self, net: NumpyMlp, masking: MaskingConfig, reward: RewardConfig) -> None:
+        self.net = net
+        self.masking = masking
+        self.reward = reward
+
+    def choose(self, ctx: MicroContext) -> MicroAction:
+        mask = micro_mask(ctx.soc, ctx.rho_time, ctx.on_charge_leg, self.masking, self.reward)
+        q = self.net.forward(micro_features(ctx)[None, :])[0]
+        return MicroAction(int(np.argmax(np.where(mask, q, -np.inf))))
+
+    def leg_ended(self, vehicle: int, time_s: float, outcome: LegOutcome) -> None:
+        return None
+
+
+class AhSmdpPolicy:
+    def __init__(
+        self,
+        agent: NumpyRnnAgent,
+        features: FeatureConfig,
+        micro: GreedyMicro | None,
+        name: str = "ahsmdp",
+    ) -> None:
+        self.name = name
+        self.agent = agent
+        self.features = features
+        self.micro = micro
+        self._hidden: dict[str, F32] = {}
+
+    def reset(self, seed: int) -> None:
+        self._hidden = {}
+
+    def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
+        obs = featurize(snapshot, self.features)
+        ids = snapshot.fleet.ids
+        zero = np.zeros(self.agent.hidden_dim, dtype=np.float32)
+        hidden = np.stack([self._hidden.get(vid, zero) for vid in ids])
+        q, new_hidden = self.agent.forward(obs.obs, hidden)
+        for i, vid in enumerate(ids):
+            self._hidden[vid] = new_hidden[i]
+        slots = select_slots(q, obs, self.features)
+        actions = slots_to_actions(slots, obs, ids, snapshot.time_s, self.features)
+        if self.micro is None:
+            return actions
+        return {vid: self._with_speed(snapshot, vid, a) for vid, a in actions.items()}
+
+    def _with_speed(self, snap: FleetSnapshot, vid: str, action: MacroAction) -> MacroAction:
+        """The micro level's choice at the start of the leg, as the macro action's speed."""
+        if self.micro is None or not isinstance(action, Serve):
+            return action
+        v = snap.vehicle(vid)
+        task = snap.task(action.task_id)
+        de, dn = task.east_m - v.east_m, task.north_m - v.north_m
+        dist = math.hypot(de, dn)
+        if dist < 1.0:
+            return action
+        ue, un = de / dist, dn / dist
+        we, wn = snap.wind_east_m_s, snap.wind_north_m_s
+        ctx = MicroContext(
+            vehicle=0,
+            time_s=snap.time_s,
+            remaining_m=dist,
+            track_east=ue,
+            track_north=un,
+            soc=v.soc,
+            on_charge_leg=False,
+            wind_east_m_s=we,
+            wind_north_m_s=wn,
+            cruise_ground_speed_m_s=track_ground_speed_m_s(ue, un, snap.spec.cruise_airspeed_m_s, we, wn),
+            fast_ground_speed_m_s=track_ground_speed_m_s(ue, un, snap.spec.max_airspeed_m_s, we, wn),
+            release_s=task.release_s,
+            deadline_s=task.deadline_s,
+            service_s=task.service_s,
+        )
+        choice = self.micro.choose(ctx)
+        return Serve(action.task_id, _SPEED_OF.get(choice, SpeedLevel.CRUISE))
