@@ -262,6 +262,16 @@ def featurize(snap: FleetSnapshot, cfg: FeatureConfig) -> Observation:
                 ],
                 axis=1,
             )
+            # Algorithm 1's safety shield lifted to the macro level: an airborne vehicle that
+            # could not hover through one more hold and still reach a station above the
+            # reserve may not hold or take a task; it must go to charge.
+            hold_j = cfg.hold_s * c.hover_w * cfg.energy_margin
+            spare_j = (soc - cfg.reserve_soc) * cap_j - need_st.min(axis=1) - hold_j
+            must_charge = airborne[free_idx] & (spare_j < 0.0)
+            if cfg.masking and must_charge.any():
+                shielded = free_idx[must_charge]
+                avail[shielded, : cfg.k_tasks] = False
+                avail[shielded, cfg.hold_action] = False
             full = here & (soc[:, None] >= cfg.charge_target_soc - 0.01)
             usable = reach_st & ~full
             if not cfg.masking:
@@ -289,6 +299,9 @@ def featurize(snap: FleetSnapshot, cfg: FeatureConfig) -> Observation:
             off = base + k_slots * TASK_DIM
             obs[free_idx, off : off + m_slots * STATION_DIM] = s_feat.reshape(free_idx.size, -1)
             avail[free_idx[:, None], k_slots + np.arange(m_take)[None, :]] = usable[rows, top_st]
+            # Never an empty mask: a shielded vehicle with no usable station slot holds.
+            empty = ~avail[free_idx].any(axis=1)
+            avail[free_idx[empty], cfg.hold_action] = True
             st_ids = [s.id for s in snap.stations]
             for r, vi in enumerate(free_idx.tolist()):
                 station_slots[vi] = tuple(st_ids[j] for j in top_st[r]) + (None,) * (m_slots - m_take)

@@ -6,7 +6,9 @@ Three tiers, checked in order; the mask is never empty:
    fly on at the best-range speed).
 2. Deadline avoidance: ρ_time > 0.9 → the slow actions (eco, cruise, hover) are
    masked: fast, or divert.
-3. Otherwise every action is open (divert only makes sense on a task leg).
+3. Otherwise every action is open.
+Structurally (with or without masking): divert and hover only on task legs,
+and at most `MAX_HOVERS_PER_LEG` hovers on one leg.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from policies.micro import N_MICRO_ACTIONS, MicroAction
+from policies.micro import MAX_HOVERS_PER_LEG, N_MICRO_ACTIONS, MicroAction
 from policies.reward import RewardConfig, omega_energy
 
 BoolArray = NDArray[np.bool_]
@@ -54,11 +56,15 @@ def micro_mask(
     on_charge_leg: bool,
     mask_cfg: MaskingConfig,
     reward_cfg: RewardConfig,
+    hovers_on_leg: int = 0,
 ) -> BoolArray:
     """The available micro actions (True = allowed), indexed by `MicroAction`."""
     mask = np.ones(N_MICRO_ACTIONS, dtype=np.bool_)
     if on_charge_leg:
         mask[MicroAction.DIVERT] = False  # already on the way to charge
+        mask[MicroAction.HOVER] = False  # waiting for a pad is done landed, for free
+    if hovers_on_leg >= MAX_HOVERS_PER_LEG:
+        mask[MicroAction.HOVER] = False
     if not mask_cfg.enabled:
         return mask
     tier = micro_tier(e_ratio, 0.0 if on_charge_leg else rho_time, mask_cfg, reward_cfg)

@@ -21,6 +21,8 @@ FloatArray = NDArray[np.float32]
 
 CHECKPOINT_M = 500.0
 MICRO_HOVER_S = 10.0
+# A hover is a short pause: at most this many in a row on one leg, then the mask closes it.
+MAX_HOVERS_PER_LEG = 2
 # Scales that bring the micro features to O(1); the area of every built-in scenario is 4 km.
 DISTANCE_SCALE_M = 4000.0
 TIME_SCALE_S = 600.0
@@ -65,6 +67,7 @@ class MicroContext:
     release_s: float = math.nan
     deadline_s: float = math.nan
     service_s: float = 0.0
+    hovers_on_leg: int = 0
 
     @property
     def rho_time(self) -> float:

@@ -1,4 +1,4 @@
-"""Policies by name, and `load` for names or (later) checkpoint paths."""
+"""Policies by name or checkpoint path: `load("greedy")`, `load("policies/pretrained/…")`."""
 
 from __future__ import annotations
 
@@ -12,9 +12,11 @@ HEURISTICS: dict[str, Callable[[], Policy]] = {
     "greedy": GreedyPolicy,
 }
 
+# The checkpoint that ships in the repository (trained on multi_constraint; docs/training.md).
+PRETRAINED_DIR = Path(__file__).parent / "pretrained"
+PRETRAINED_POLICY = PRETRAINED_DIR / "ahsmdp-multi_constraint"
 
-# What the demo and the daemon use when no policy is named; becomes the shipped
-# checkpoint once one is trained (issue 5).
+# What the demo and the daemon use when no policy is named.
 DEFAULT_POLICY = "greedy"
 
 
@@ -24,13 +26,26 @@ class UnknownPolicyError(LookupError):
         self.name = name
 
     def __str__(self) -> str:
-        return f"unknown policy {self.name!r}; available: {', '.join(sorted(HEURISTICS))}"
+        return (
+            f"unknown policy {self.name!r}: neither a heuristic ({', '.join(sorted(HEURISTICS))}) "
+            "nor a checkpoint directory with a manifest.json"
+        )
 
 
 def load(name_or_path: str | Path) -> Policy:
-    """A ready policy: a heuristic by name (checkpoints arrive with the learner)."""
+    """A ready policy: a heuristic by name, or a trained checkpoint by path.
+
+    Raises `UnknownPolicyError` for a name that is neither, and
+    `policies.ahsmdp.checkpoint.PolicyLoadError` for a checkpoint that cannot be used."""
     key = str(name_or_path)
     factory = HEURISTICS.get(key)
-    if factory is None:
-        raise UnknownPolicyError(key)
-    return factory()
+    if factory is not None:
+        return factory()
+    if key == "pretrained":
+        name_or_path = PRETRAINED_POLICY
+    path = Path(name_or_path)
+    if path.exists():
+        from policies.ahsmdp.checkpoint import load_policy  # torch is imported only when needed
+
+        return load_policy(path)
+    raise UnknownPolicyError(key)

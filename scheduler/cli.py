@@ -33,8 +33,10 @@ from mock_vehicle.scenarios import (
     save_scenario,
     scenario_to_text,
 )
+from policies.errors import PolicyLoadError
 from policies.registry import UnknownPolicyError, load
 from policies.sim import EpisodeMetrics, EventSimulator, TickSimulator
+from scheduler import demo as uavsched_demo
 
 app = typer.Typer(
     name="uavsched",
@@ -176,7 +178,7 @@ def simulate(
     scenario = _resolve_scenario(scenario_name, n, seed, scenario_file)
     try:
         pol = load(policy)
-    except UnknownPolicyError as e:
+    except (UnknownPolicyError, PolicyLoadError) as e:
         raise _fail(str(e)) from e
     sim_cls = EventSimulator if engine is Engine.event else TickSimulator
     started = time.perf_counter()
@@ -282,7 +284,7 @@ def run(
     try:
         config = load_config(config_path)
         load(config.policy)  # fail now, with the name, rather than after connecting
-    except (ConfigError, UnknownPolicyError) as e:
+    except (ConfigError, UnknownPolicyError, PolicyLoadError) as e:
         raise _fail(str(e)) from e
     from scheduler.logs import setup_logging
 
@@ -408,6 +410,52 @@ def status(
     out.print(", ".join(f"{k}: {v}" for k, v in counts.items() if v), highlight=False)
 
 
+@app.command("demo")
+def demo(
+    scenario_name: Annotated[
+        str, typer.Option("--scenario", help="Built-in scenario name.")
+    ] = uavsched_demo.DEFAULT_SCENARIO,
+    n: Annotated[
+        int,
+        typer.Option(
+            "--n", help=f"Fleet size ({uavsched_demo.MIN_DEMO_FLEET}–{uavsched_demo.MAX_DEMO_FLEET})."
+        ),
+    ] = uavsched_demo.DEFAULT_N,
+    seed: SeedOption = uavsched_demo.DEFAULT_SEED,
+    speedup: Annotated[
+        float, typer.Option("--speedup", help="Mission seconds per wall second.")
+    ] = uavsched_demo.DEFAULT_SPEEDUP,
+    policy: Annotated[
+        str | None,
+        typer.Option("--policy", help="Policy name or checkpoint path (default: the default policy)."),
+    ] = None,
+    mqtt_url: Annotated[
+        str | None, typer.Option("--mqtt", help="Use this broker (mqtt://HOST:PORT), not an embedded one.")
+    ] = None,
+    out_dir: Annotated[
+        Path, typer.Option("--out", help="Where metrics.json, events.jsonl, map.png, timeline.png go.")
+    ] = uavsched_demo.DEFAULT_OUT,
+) -> None:
+    """The whole chain on this machine: an MQTT broker, N mock vehicles on MAVLink, the daemon and
+    tasks over MQTT, shown live; then the metrics against the fast simulator, and the pictures."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    options = uavsched_demo.DemoOptions(
+        scenario=scenario_name, n=n, seed=seed, speedup=speedup, policy=policy, mqtt_url=mqtt_url,
+        out_dir=out_dir,
+    )  # fmt: skip
+    try:
+        result = uavsched_demo.run_demo_blocking(options, out)
+    except uavsched_demo.DemoInputError as e:
+        raise _fail(str(e)) from e
+    except uavsched_demo.DemoError as e:
+        err.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False)
+        raise typer.Exit(code=1) from e
+    except KeyboardInterrupt:
+        raise typer.Exit(code=130) from None
+    if result.interrupted:
+        raise typer.Exit(code=130)
+
+
 def _load_faults(path: Path) -> FaultConfig | dict[int, FaultConfig]:
     import yaml
     from pydantic import ValidationError
@@ -424,6 +472,12 @@ def _load_faults(path: Path) -> FaultConfig | dict[int, FaultConfig]:
         return FaultConfig.model_validate(data)
     except ValidationError as e:
         raise ValueError(f"{path}: invalid faults: {format_validation_error(e)}") from e
+
+
+# train / evaluate live in their own module (they pull in torch only when run).
+from scheduler.cli_learn import register as _register_learning  # noqa: E402
+
+_register_learning(app, _fail)
 
 
 def main() -> None:

@@ -31,17 +31,16 @@ from safetensors.torch import save_file
 from policies.ahsmdp.config import TrainConfig
 from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
 from policies.ahsmdp.policy import AhSmdpPolicy, GreedyMicro
+from policies.errors import PolicyLoadError
 from policies.features import OBS_SPEC_VERSION
+
+__all__ = ["Manifest", "PolicyLoadError", "load_manifest", "load_policy", "save_checkpoint"]
 
 FORMAT = "uavsched-policy"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 WEIGHTS = "model.safetensors"
 TRAIN_STATE = "train_state.safetensors"
-
-
-class PolicyLoadError(ValueError):
-    """A checkpoint that cannot be used, with the reason."""
 
 
 class Manifest(BaseModel):

@@ -39,7 +39,9 @@ class GreedyMicro:
         self.reward = reward
 
     def choose(self, ctx: MicroContext) -> MicroAction:
-        mask = micro_mask(ctx.soc, ctx.rho_time, ctx.on_charge_leg, self.masking, self.reward)
+        mask = micro_mask(
+            ctx.soc, ctx.rho_time, ctx.on_charge_leg, self.masking, self.reward, ctx.hovers_on_leg
+        )
         q = self.net.forward(micro_features(ctx)[None, :])[0]
         return MicroAction(int(np.argmax(np.where(mask, q, -np.inf))))
 

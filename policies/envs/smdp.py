@@ -338,7 +338,9 @@ class SmdpEnv:
     def choose(self, ctx: MicroContext) -> MicroAction:
         cfg = self.config
         feats = micro_features(ctx)
-        mask = micro_mask(ctx.soc, ctx.rho_time, ctx.on_charge_leg, cfg.masking, cfg.reward)
+        mask = micro_mask(
+            ctx.soc, ctx.rho_time, ctx.on_charge_leg, cfg.masking, cfg.reward, ctx.hovers_on_leg
+        )
         self._close_micro(ctx.vehicle, ctx.time_s, 0.0, done=False, next_obs=feats, next_mask=mask)
         if self.micro_chooser is None:
             action = MicroAction.CRUISE if mask[MicroAction.CRUISE] else MicroAction(int(np.argmax(mask)))

@@ -54,6 +54,7 @@ from policies.interface import (
 )
 from policies.micro import (
     CHECKPOINT_M,
+    MAX_HOVERS_PER_LEG,
     MICRO_HOVER_S,
     LegOutcome,
     MicroAction,
@@ -155,6 +156,7 @@ class VehicleRT:
         "id",
         "idx",
         "last_done_s",
+        "micro_hovers",
         "micro_on",
         "north",
         "plan",
@@ -208,6 +210,7 @@ class VehicleRT:
         self.decisions_now = 0
         self.decisions_now_t = -1.0
         self.micro_on = False  # on a leg whose checkpoints the micro hook decides
+        self.micro_hovers = 0  # hovers in a row on the current leg
 
     @property
     def airborne(self) -> bool:
@@ -558,17 +561,22 @@ class FleetWorld(abc.ABC):
             release_s=task.release_s if task is not None else math.nan,
             deadline_s=task.deadline_s if task is not None else math.nan,
             service_s=task.service_s if task is not None else 0.0,
+            hovers_on_leg=v.micro_hovers if v.micro_on else 0,
         )
+        if not v.micro_on:
+            v.micro_hovers = 0
         v.micro_on = True
         action = micro.choose(ctx)
         if action is MicroAction.DIVERT and not on_charge_leg:
             self._divert_to_charge(v, t)
             return None
-        if action is MicroAction.HOVER:
+        if action is MicroAction.HOVER and v.micro_hovers < MAX_HOVERS_PER_LEG:
+            v.micro_hovers += 1
             v.plan.appendleft(leg)
             return Step(
                 StepKind.HOVER, power_w=self.hover_power_w, until_s=t + MICRO_HOVER_S, micro_hover=True
             )
+        v.micro_hovers = 0
         level = {MicroAction.ECO: SpeedLevel.ECO, MicroAction.FAST: SpeedLevel.FAST}.get(
             action, SpeedLevel.CRUISE
         )
