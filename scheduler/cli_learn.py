@@ -132,9 +132,8 @@ def register(app: typer.Typer, fail: Fail) -> None:
             TextColumn("[bold]train[/]"),
             BarColumn(),
             MofNCompleteColumn(),
-            TextColumn(
-                "return {task.fields[ret]:>8}  completion {task.fields[completion]:>5}  lost {task.fields[lost]}"
-            ),
+            TextColumn("return {task.fields[ret]:>8}  completion {task.fields[completion]:>5}"),
+            TextColumn("lost {task.fields[lost]}"),
             TimeElapsedColumn(),
             TextColumn("ETA"),
             TimeRemainingColumn(),
