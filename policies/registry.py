@@ -44,7 +44,7 @@ def load(name_or_path: str | Path) -> Policy:
     if key == "pretrained":
         name_or_path = PRETRAINED_POLICY
     path = Path(name_or_path)
-    if path.exists():
+    if (path / "manifest.json").is_file() or (path.name == "manifest.json" and path.is_file()):
         from policies.ahsmdp.checkpoint import load_policy  # torch is imported only when needed
 
         return load_policy(path)

@@ -1,21 +1,21 @@
-"""MqttBus and submit_task against a real mosquitto (tests/mqtt_broker.py starts one per test)."""
+"""MqttBus and submit_task against a real broker (the testing kit's `mqtt_broker` fixture, one per test)."""
 
 from __future__ import annotations
 
 import asyncio
 import time
 import uuid
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
 import aiomqtt
 import pytest
-from mqtt_broker import MosquittoBroker, free_port
 
 from scheduler.bus import BusAuthError, BusClosedError, BusError, BusTimeout, MqttBus
 from scheduler.mqtt_api import TaskStatusMsg, TaskSubmit, Topics, parse_submit
 from scheduler.submit import SubmitTimeout, submit_task
+from uavsched_testing import MqttBroker, free_port
 
 HOST = "127.0.0.1"
 WAIT_S = 5.0
@@ -23,9 +23,9 @@ USERS = {"daemon": "s3cret", "operator": "hunter2"}
 
 
 @pytest.fixture
-def broker() -> Iterator[MosquittoBroker]:
-    with MosquittoBroker() as b:
-        yield b
+def broker(mqtt_broker: MqttBroker) -> MqttBroker:
+    """The plugin's broker (its `mqtt_broker` marker picks users and persistence), by a shorter name."""
+    return mqtt_broker
 
 
 def cid(role: str) -> str:
@@ -76,7 +76,7 @@ async def publish_from_another_client(port: int, topic: str, payload: bytes) -> 
 # --- the bus -------------------------------------------------------------------------------------
 
 
-async def test_round_trip_qos1(broker: MosquittoBroker) -> None:
+async def test_round_trip_qos1(broker: MqttBroker) -> None:
     inbox = Inbox()
     sub, pub = make_bus(broker.port, "sub"), make_bus(broker.port, "pub")
     sub.subscribe("uavsched/demo/tasks/+/status", inbox.handler)
@@ -95,19 +95,19 @@ async def test_round_trip_qos1(broker: MosquittoBroker) -> None:
     assert pub.counters.publishes_queued == 0
 
 
-async def test_publishes_while_broker_is_down_are_queued_and_sent_in_order(broker: MosquittoBroker) -> None:
+async def test_publishes_while_broker_is_down_are_queued_and_sent_in_order(broker: MqttBroker) -> None:
     inbox = Inbox()
     sub, pub = make_bus(broker.port, "sub"), make_bus(broker.port, "pub", max_queued=3)
     sub.subscribe("q/#", inbox.handler)
     async with sub, pub:
         await sub.wait_connected(WAIT_S)
         await pub.wait_connected(WAIT_S)
-        broker.stop()
+        await broker.stop()
         await until(lambda: not pub.connected and not sub.connected)
         results = [await pub.publish(f"q/{i}", f"m{i}".encode()) for i in range(4)]
         assert results == [False] * 4  # never raises, says it was queued
         assert (pub.pending, pub.counters.publishes_queued, pub.counters.publishes_dropped) == (3, 4, 1)
-        broker.start()
+        await broker.start()
         await inbox.wait_for(3)
         await asyncio.sleep(0.2)  # nothing else comes
         assert pub.pending == 0
@@ -117,28 +117,28 @@ async def test_publishes_while_broker_is_down_are_queued_and_sent_in_order(broke
     assert pub.counters.reconnects == 1
 
 
-async def test_reconnects_and_resubscribes_after_restart() -> None:
+@pytest.mark.mqtt_broker(persistence=False)
+async def test_reconnects_and_resubscribes_after_restart(broker: MqttBroker) -> None:
     # No persistence: the restarted broker knows no sessions, only resubscribing brings messages.
-    with MosquittoBroker(persistence=False) as broker:
-        inbox = Inbox()
-        bus = make_bus(broker.port, "daemon")
-        bus.subscribe("uavsched/demo/tasks/submit", inbox.handler)
-        async with bus:
-            await bus.wait_connected(WAIT_S)
-            broker.stop()
-            await until(lambda: not bus.connected)
-            with pytest.raises(BusTimeout):
-                await bus.wait_connected(0.1)
-            broker.start()
-            await bus.wait_connected(WAIT_S)
-            await publish_from_another_client(broker.port, "uavsched/demo/tasks/submit", b"after restart")
-            await inbox.wait_for(1)
-        assert inbox.payloads == [b"after restart"]
-        assert bus.counters.reconnects == 1
-        assert bus.last_error is None
+    inbox = Inbox()
+    bus = make_bus(broker.port, "daemon")
+    bus.subscribe("uavsched/demo/tasks/submit", inbox.handler)
+    async with bus:
+        await bus.wait_connected(WAIT_S)
+        await broker.stop()
+        await until(lambda: not bus.connected)
+        with pytest.raises(BusTimeout):
+            await bus.wait_connected(0.1)
+        await broker.start()
+        await bus.wait_connected(WAIT_S)
+        await publish_from_another_client(broker.port, "uavsched/demo/tasks/submit", b"after restart")
+        await inbox.wait_for(1)
+    assert inbox.payloads == [b"after restart"]
+    assert bus.counters.reconnects == 1
+    assert bus.last_error is None
 
 
-async def test_subscribe_while_connected(broker: MosquittoBroker) -> None:
+async def test_subscribe_while_connected(broker: MqttBroker) -> None:
     async with aiomqtt.Client(HOST, broker.port, identifier=cid("other")) as other:
         await other.publish("late/1", b"retained", qos=1, retain=True)
     inbox = Inbox()
@@ -151,7 +151,7 @@ async def test_subscribe_while_connected(broker: MosquittoBroker) -> None:
     assert inbox.items == [("late/1", b"retained")]
 
 
-async def test_failing_handler_does_not_stop_delivery(broker: MosquittoBroker) -> None:
+async def test_failing_handler_does_not_stop_delivery(broker: MqttBroker) -> None:
     inbox, also = Inbox(), Inbox()
 
     async def flaky(topic: str, payload: bytes) -> None:
@@ -174,7 +174,7 @@ async def test_failing_handler_does_not_stop_delivery(broker: MosquittoBroker) -
     assert sub.connected is False  # closed
 
 
-async def test_a_busy_handler_keeps_its_messages_across_a_reconnect(broker: MosquittoBroker) -> None:
+async def test_a_busy_handler_keeps_its_messages_across_a_reconnect(broker: MqttBroker) -> None:
     # Messages the client has acknowledged are handled even though the connection drops while
     # the handler is still busy with the first one, and the handler is not cancelled.
     release = asyncio.Event()
@@ -193,17 +193,17 @@ async def test_a_busy_handler_keeps_its_messages_across_a_reconnect(broker: Mosq
                 await other.publish("busy/x", body, qos=1)
         await until(lambda: bus.counters.messages_in >= 1)
         await asyncio.sleep(0.1)  # let b and c arrive
-        broker.stop()
+        await broker.stop()
         await until(lambda: not bus.connected)
         release.set()
         await inbox.wait_for(3)
-        broker.start()
+        await broker.start()
         await bus.wait_connected(WAIT_S)
     assert inbox.payloads == [b"a", b"b", b"c"]
     assert bus.counters.handler_errors == 0
 
 
-async def test_persistent_session_gets_what_was_sent_while_away(broker: MosquittoBroker) -> None:
+async def test_persistent_session_gets_what_was_sent_while_away(broker: MqttBroker) -> None:
     client_id = cid("daemon")
     first = make_bus(broker.port, "daemon", client_id=client_id)
     first.subscribe("tasks/submit", Inbox().handler)
@@ -232,28 +232,28 @@ async def test_wait_connected_times_out_without_a_broker() -> None:
         await bus.__aenter__()
 
 
-async def test_username_and_password() -> None:
-    with MosquittoBroker(users=USERS) as broker:
-        inbox = Inbox()
-        sub = make_bus(broker.port, "sub", username="daemon", password="s3cret")
-        pub = make_bus(broker.port, "pub", username="operator", password="hunter2")
-        sub.subscribe("auth/#", inbox.handler)
-        async with sub, pub:
-            await sub.wait_connected(WAIT_S)
-            await pub.publish("auth/ok", b"yes")
-            await inbox.wait_for(1)
+@pytest.mark.mqtt_broker(users=USERS)
+async def test_username_and_password(broker: MqttBroker) -> None:
+    inbox = Inbox()
+    sub = make_bus(broker.port, "sub", username="daemon", password="s3cret")
+    pub = make_bus(broker.port, "pub", username="operator", password="hunter2")
+    sub.subscribe("auth/#", inbox.handler)
+    async with sub, pub:
+        await sub.wait_connected(WAIT_S)
+        await pub.publish("auth/ok", b"yes")
+        await inbox.wait_for(1)
 
-        start = time.monotonic()
-        with pytest.raises(BusAuthError) as info:
-            async with make_bus(broker.port, "intruder", username="daemon", password="wrong") as bad:
-                await bad.wait_connected(WAIT_S)
-        assert "Not authorized" in info.value.reason
-        with pytest.raises(BusAuthError):  # anonymous, and not waiting for the connection
-            async with make_bus(broker.port, "anonymous"):
-                await asyncio.sleep(WAIT_S)
-        with pytest.raises(BusAuthError):
-            await submit_task(HOST, broker.port, "demo", TASK, username="operator", password="wrong")
-        assert time.monotonic() - start < 1.5  # refused at once, not retried
+    start = time.monotonic()
+    with pytest.raises(BusAuthError) as info:
+        async with make_bus(broker.port, "intruder", username="daemon", password="wrong") as bad:
+            await bad.wait_connected(WAIT_S)
+    assert "Not authorized" in info.value.reason
+    with pytest.raises(BusAuthError):  # anonymous, and not waiting for the connection
+        async with make_bus(broker.port, "anonymous"):
+            await asyncio.sleep(WAIT_S)
+    with pytest.raises(BusAuthError):
+        await submit_task(HOST, broker.port, "demo", TASK, username="operator", password="wrong")
+    assert time.monotonic() - start < 1.5  # refused at once, not retried
 
 
 # --- submit_task ---------------------------------------------------------------------------------
@@ -281,21 +281,21 @@ async def fake_daemon(port: int, fleet: str, *, ignore_first: int = 0) -> AsyncI
         yield seen
 
 
-async def test_submit_returns_the_daemons_status(broker: MosquittoBroker) -> None:
+async def test_submit_returns_the_daemons_status(broker: MqttBroker) -> None:
     async with fake_daemon(broker.port, "demo") as seen:
         status = await submit_task(HOST, broker.port, "demo", TASK, timeout_s=5.0)
     assert (status.id, status.state, status.mission_s) == ("survey-17", "accepted", 12.5)
     assert seen == [TASK]
 
 
-async def test_submit_resends_until_answered(broker: MosquittoBroker) -> None:
+async def test_submit_resends_until_answered(broker: MqttBroker) -> None:
     async with fake_daemon(broker.port, "demo", ignore_first=1) as seen:
         status = await submit_task(HOST, broker.port, "demo", TASK, timeout_s=5.0, retry_every_s=0.3)
     assert status.state == "accepted"
     assert seen == [TASK, TASK]
 
 
-async def test_submit_times_out_when_nobody_answers(broker: MosquittoBroker) -> None:
+async def test_submit_times_out_when_nobody_answers(broker: MqttBroker) -> None:
     start = time.monotonic()
     expected = r"no status for task 'survey-17' within 1 s \(submitted 4 times\)"
     with pytest.raises(SubmitTimeout, match=expected):

@@ -44,6 +44,10 @@ class TrainConfig(BaseModel):
     micro_buffer: int = Field(50_000, ge=1)
     micro_lr: float = Field(5e-4, gt=0)
     checkpoint_every: int = Field(50, ge=1)
+    # Greedy-decoded validation every this many episodes (0: off) on seeds that are neither
+    # training nor the held-out evaluation seeds; the best one is kept in OUT/best.
+    validate_every: int = Field(50, ge=0)
+    validation_seeds: tuple[int, ...] = tuple(range(900, 910))
     torch_threads: int = Field(1, ge=1)
 
     def epsilon(self, episode: int) -> float:

@@ -6,7 +6,10 @@ micro level choose ε-greedily at each checkpoint within its mask, record the
 episode and the micro transitions, then train both levels from replay.
 Every `checkpoint_every` episodes (and at the end) a checkpoint is written
 into the output directory and one row per episode is appended to `metrics.csv`
-(also to TensorBoard when it is installed). Running again with the same
+(also to TensorBoard when it is installed). Every `validate_every` episodes the
+current networks are decoded greedily on the validation seeds (`validation.csv`)
+and the best so far (completion, then energy; never one that lost a vehicle)
+is kept as a checkpoint in `OUT/best`. Running again with the same
 output directory resumes from the last checkpoint: weights, target networks
 and the episode counter are restored; replay and optimiser moments start afresh.
 """
@@ -34,6 +37,8 @@ from policies.ahsmdp.checkpoint import (
     save_checkpoint,
 )
 from policies.ahsmdp.config import TrainConfig, training_scenario_seed
+from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
+from policies.ahsmdp.policy import AhSmdpPolicy, GreedyMicro
 from policies.decode import actions_to_slots, select_slots
 from policies.envs.smdp import SmdpEnv
 from policies.greedy import GreedyPolicy
@@ -42,6 +47,7 @@ from policies.learners.micro import MicroLearner, MicroQNet
 from policies.learners.qmix import MacroLearner
 from policies.micro import MICRO_OBS_DIM, N_MICRO_ACTIONS
 from policies.mixers.qmix import QMixer
+from policies.sim.evaluate import evaluate
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +67,10 @@ CSV_FIELDS = (
 )
 
 
+VALIDATION_FIELDS = ("episode", "completion_rate", "energy_wh", "vehicles_lost", "wall_s")
+BEST_DIR = "best"
+# Options that may differ between a run and its resumption (more episodes, other bookkeeping).
+RESUMABLE_CHANGES = {"episodes", "torch_threads", "checkpoint_every", "validate_every"}
 _TB_KEYS = ("ret", "completion_rate", "energy_wh", "vehicles_lost", "macro_loss", "epsilon")
 
 
@@ -125,6 +135,7 @@ class Trainer:
         self.wall_s = 0.0
         self.greedy = GreedyPolicy()
         self.last_logs: list[EpisodeLog] = []
+        self.best_validation: tuple[float, float] | None = None  # (completion, -energy)
 
     # ---- resume ----
 
@@ -132,7 +143,9 @@ class Trainer:
         if not is_checkpoint(self.out_dir):
             return False
         manifest = load_manifest(self.out_dir)
-        if manifest.config != self.config:
+        if manifest.config.model_dump(exclude=RESUMABLE_CHANGES) != self.config.model_dump(
+            exclude=RESUMABLE_CHANGES
+        ):
             raise TrainingError(
                 f"{self.out_dir} holds a checkpoint trained with another configuration; "
                 "use another --out or the same options"
@@ -154,8 +167,51 @@ class Trainer:
             restore(self.macro.target_mixer, "target_mixer", state)
         self.episode = manifest.episodes_trained
         self.wall_s = manifest.wall_s
+        # Rows written after the last checkpoint (a run killed between two) are played again.
+        for name in ("metrics.csv", "validation.csv"):
+            _truncate_csv(self.out_dir / name, self.episode, inclusive=name == "validation.csv")
+        if is_checkpoint(self.out_dir / BEST_DIR):
+            best = load_manifest(self.out_dir / BEST_DIR).metrics
+            if "validation_completion" in best:
+                self.best_validation = (best["validation_completion"], -best["validation_energy_wh"])
         log.info("resumed from %s at episode %d", self.out_dir, self.episode)
         return True
+
+    def current_policy(self) -> AhSmdpPolicy:
+        """The networks as they are now, as an executable policy (numpy, greedy decoding)."""
+        env_cfg = self.config.env
+
+        def arrays(module: torch.nn.Module) -> dict[str, Any]:
+            return {k: v.detach().numpy().copy() for k, v in module.state_dict().items()}
+
+        micro = (
+            GreedyMicro(NumpyMlp(arrays(self.micro_net)), env_cfg.masking, env_cfg.reward)
+            if env_cfg.micro
+            else None
+        )
+        return AhSmdpPolicy(NumpyRnnAgent(arrays(self.agent)), env_cfg.features, micro)
+
+    def validate(self) -> dict[str, float]:
+        cfg = self.config
+        policy = self.current_policy()
+        runs = evaluate(lambda: policy, cfg.env.scenario, cfg.env.n, cfg.validation_seeds)
+        return {
+            "validation_completion": float(np.mean([r.completion_rate for r in runs])),
+            "validation_energy_wh": float(np.mean([r.energy_wh for r in runs])),
+            "validation_vehicles_lost": float(np.mean([r.vehicles_lost for r in runs])),
+        }
+
+    def save_best(self, metrics: dict[str, float]) -> None:
+        save_checkpoint(
+            self.out_dir / BEST_DIR,
+            self.config,
+            {"agent": self.agent, "micro": self.micro_net},
+            {},
+            self.episode,
+            self.wall_s,
+            metrics,
+            self.command,
+        )
 
     def save(self, metrics: dict[str, float]) -> None:
         train_state: dict[str, torch.nn.Module] = {
@@ -252,6 +308,26 @@ class Trainer:
 
     # ---- the loop ----
 
+    def _validation_round(self, writer: Any, logs: list[EpisodeLog]) -> None:
+        val = self.validate()
+        writer.writerow(
+            [
+                self.episode,
+                round(val["validation_completion"], 4),
+                round(val["validation_energy_wh"], 2),
+                round(val["validation_vehicles_lost"], 2),
+                round(self.wall_s, 2),
+            ]
+        )
+        score = _validation_score(val)
+        # A policy that loses vehicles is never "best", whatever it completes.
+        if val["validation_vehicles_lost"] == 0 and (
+            self.best_validation is None or score > self.best_validation
+        ):
+            self.best_validation = score
+            self.save_best({**_recent_metrics(logs), **val})
+            log.info("episode %d: new best validation completion %.3f", self.episode, score[0])
+
     def train(self, on_episode: Callable[[EpisodeLog], None] | None = None) -> list[EpisodeLog]:
         cfg = self.config
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -263,6 +339,12 @@ class Trainer:
             writer.writerow(CSV_FIELDS)
         tb = _tensorboard(self.out_dir)
         logs: list[EpisodeLog] = []
+        val_path = self.out_dir / "validation.csv"
+        val_new = not val_path.exists() or self.episode == 0
+        val_file = val_path.open("w" if val_new else "a", newline="")
+        val_writer = csv.writer(val_file)
+        if val_new:
+            val_writer.writerow(VALIDATION_FIELDS)
         try:
             while self.episode < cfg.episodes:
                 started = time.perf_counter()
@@ -286,15 +368,39 @@ class Trainer:
                 logs.append(entry)
                 if on_episode is not None:
                     on_episode(entry)
+                if cfg.validate_every and (
+                    self.episode % cfg.validate_every == 0 or self.episode == cfg.episodes
+                ):
+                    self._validation_round(val_writer, logs)
+                    val_file.flush()
                 if self.episode % cfg.checkpoint_every == 0 or self.episode == cfg.episodes:
                     writer_file.flush()
                     self.save(_recent_metrics(logs))
         finally:
             writer_file.close()
+            val_file.close()
             if tb is not None:
                 tb.close()
         self.last_logs = logs
         return logs
+
+
+def _truncate_csv(path: Path, episodes_done: int, inclusive: bool) -> None:
+    """Keep the header and the rows of episodes already in the checkpoint."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    limit = episodes_done + 1 if inclusive else episodes_done
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) < limit]
+    with path.open("w", newline="") as f:
+        csv.writer(f).writerows(kept)
+
+
+def _validation_score(metrics: dict[str, float]) -> tuple[float, float]:
+    return (round(metrics["validation_completion"], 6), -metrics["validation_energy_wh"])
 
 
 def _recent_metrics(logs: list[EpisodeLog], window: int = 50) -> dict[str, float]:

@@ -269,12 +269,13 @@ class SmdpEnv:
     def _accept(self, t: float) -> bool:
         world = self.world
         alive = [v for v in world.vehicles if v.status is not VehicleStatus.LOST]
-        if not any(v.free for v in alive):
-            return False
         align = self.config.alignment
         if align is Alignment.FIXED:
-            if not self._tick_due:
+            # A due tick is an epoch even when everyone is busy (all continue): steps stay on the grid.
+            if not self._tick_due or not alive:
                 return False
+        elif not any(v.free for v in alive):
+            return False
         elif align is Alignment.BARRIER:
             all_done = all(v.free for v in alive)
             if not (all_done or t >= self._round_deadline - 1e-6):

@@ -21,4 +21,4 @@ def smdp_micro_target(
 
 def masked_argmax(q: torch.Tensor, avail: torch.Tensor) -> torch.Tensor:
     """argmax over the last axis among available actions (never an unavailable one)."""
-    return torch.where(avail, q, torch.full_like(q, -1e9)).argmax(dim=-1)
+    return torch.where(avail, q, torch.full_like(q, -torch.inf)).argmax(dim=-1)
