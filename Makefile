@@ -1,5 +1,5 @@
 # Two entry points that set everything up on a fresh machine:
-#   make demo   run the main job (for now: one simulated episode with a summary)
+#   make demo   the whole chain on this machine: broker, mock vehicles, daemon, tasks over MQTT (docs/demo.md)
 #   make test   lint, type-check and run the test suite
 # Each creates .venv with the project and its test tools on first use.
 
@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/uavsched simulate --scenario multi_constraint --n 10 --seed 0
+	$(BIN)/uavsched demo --seed 0 --out demo-out
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
