@@ -497,6 +497,7 @@ class Daemon:
                 *self._local(s),
                 tv.job is not None and tv.job.kind == "charge",
                 tv.failures,
+                at_station=not s.in_air and self._at_station(tv) is not None,
             )
             ruling = safety_override(
                 facts, stations, battery_critical_pct=th.battery_critical_pct,

@@ -4,7 +4,9 @@ Pure functions over what the daemon knows, so they are tested on their own:
 - a vehicle at or below the critical battery level that is not already going
   to charge is sent to the nearest station with a free pad (the nearest
   station when all are full), whatever the policy said, and its task is
-  released for the others;
+  released for the others — unless it sits landed away from every station
+  (PX4's own failsafe put it down in the field): taking off on a critical
+  pack would risk a crash, so it is put out of service for recovery by hand;
 - a vehicle whose link is lost has its task released and is not commanded
   until it is back;
 - a vehicle whose commands or uploads keep failing is put out of service.
@@ -44,6 +46,7 @@ class VehicleFacts:
     north_m: float
     charging_or_going_to_charge: bool
     consecutive_failures: int
+    at_station: bool = False  # landed on a station's pad
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,12 @@ def safety_override(
         and v.battery_pct <= battery_critical_pct
         and not v.charging_or_going_to_charge
     ):
+        if not v.airborne and not v.at_station:
+            return Override(
+                OverrideKind.OUT_OF_SERVICE,
+                f"landed away from a station with a critical battery ({v.battery_pct:.0f} %): "
+                "recover it by hand",
+            )
         station = nearest_station(v, stations)
         if station is not None:
             return Override(
