@@ -30,29 +30,38 @@ def select_slots(
     n = q.shape[0]
     avail = obs.avail
     slots = np.full(n, cfg.continue_action, dtype=np.int64)
-    masked = np.where(avail, q, -np.inf)
-    best = masked.max(axis=1)
-    explore = np.zeros(n, dtype=np.bool_)
+    explore: list[bool] | None = None
     if epsilon > 0.0:
         if rng is None:
             raise ValueError("exploration needs a random generator")
-        explore = np.asarray(rng.random(n) < epsilon, dtype=np.bool_)
+        explore = np.asarray(rng.random(n) < epsilon, dtype=np.bool_).tolist()
+    free_idx = obs.free.nonzero()[0]
+    if free_idx.size == 0:
+        return slots
+    # Only free agents choose; their order is the stable sort of their best utilities (the
+    # same order as sorting every agent and skipping the busy ones).
+    q_free = q[free_idx]
+    avail_free = avail[free_idx]
+    best = np.where(avail_free, q_free, -np.inf).max(axis=1)
+    order = (-best).argsort(kind="stable").tolist()
+    rows = free_idx.tolist()
     taken: set[str] = set()
     k = cfg.k_tasks
-    for i in np.argsort(-best, kind="stable").tolist():
-        if not obs.free[i]:
-            continue
-        row_avail = avail[i].copy()
-        for s, tid in enumerate(obs.task_slots[i]):
-            if tid is not None and tid in taken:
-                row_avail[s] = False
-        row_avail[cfg.continue_action] = False
+    cont, hold = cfg.continue_action, cfg.hold_action
+    for r in order:
+        i = rows[r]
+        row_avail = avail_free[r].copy()
+        if taken:
+            for s, tid in enumerate(obs.task_slots[i]):
+                if tid is not None and tid in taken:
+                    row_avail[s] = False
+        row_avail[cont] = False
         if not row_avail.any():
-            row_avail[cfg.hold_action] = True
-        if explore[i] and rng is not None:
+            row_avail[hold] = True
+        if explore is not None and explore[i] and rng is not None:
             choice = int(rng.choice(np.flatnonzero(row_avail)))
         else:
-            choice = int(np.argmax(np.where(row_avail, q[i], -np.inf)))
+            choice = int(np.where(row_avail, q_free[r], -np.inf).argmax())
         slots[i] = choice
         if choice < k:
             tid = obs.task_slots[i][choice]
@@ -72,10 +81,10 @@ def slots_to_actions(
     """The macro actions of the free agents (busy agents continue: no entry)."""
     out: dict[str, MacroAction] = {}
     k, m = cfg.k_tasks, cfg.m_stations
-    for i, a in enumerate(slots.tolist()):
-        if not obs.free[i] or a == cfg.continue_action:
-            continue
-        speed = (speeds or {}).get(i, SpeedLevel.CRUISE)
+    speeds = speeds or {}
+    acting = (obs.free & (slots != cfg.continue_action)).nonzero()[0].tolist()
+    for i, a in zip(acting, slots[acting].tolist(), strict=True):
+        speed = speeds.get(i, SpeedLevel.CRUISE)
         if a < k:
             tid = obs.task_slots[i][a]
             out[vehicle_ids[i]] = Serve(tid, speed) if tid is not None else Hold(time_s + cfg.hold_s)

@@ -22,19 +22,29 @@ station above the reserve, and the vehicle arrives above the micro level's
 E_low (so the micro shield does not turn it back); a station slot when the
 vehicle can reach it and land. Free vehicles can always hold; busy or lost
 vehicles can only continue (their macro action runs on).
+
+Implementation: `featurize` runs once per decision, so it is written for the cost of
+numpy's calls rather than their size: one table of destinations (tasks, then stations),
+one leg computation from every free vehicle to all of them at both airspeeds, the slots
+of a few free vehicles in plain floats (`_task_slots_small`, `_station_slots_small`),
+and each task's exit energy memoised (`_exit_j`). Every value is the same IEEE
+operation on the same operands as in the straightforward version it replaced, which
+tests/test_features_equivalence.py keeps as a reference and compares bit for bit.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from mock_vehicle.physics.leg import J_PER_WH
-from policies.estimates import leg_durations_s, spec_costs
+from mock_vehicle.physics.leg import J_PER_WH, MIN_GROUND_SPEED_M_S
+from policies.estimates import SpecCosts, spec_costs
 from policies.interface import FleetSnapshot, VehicleStatus
 
 OBS_SPEC_VERSION = 1
@@ -48,6 +58,7 @@ _BIG_WAIT_S = 1800.0
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+IntpArray = NDArray[np.intp]
 
 _BUSY_KINDS = {
     VehicleStatus.TAKING_OFF: 0,
@@ -109,15 +120,317 @@ class Observation:
     slot_eta_s: F64  # [N, K] arrival times of the task slots (inf: empty), for conflict rules
 
 
-def _expected_wait_s(pads: int, busy: int, queue: int, frees: tuple[float, ...], arrive: F64) -> F64:
-    free_now = pads - busy
-    if queue < free_now:
-        return np.zeros_like(arrive)
-    k = queue - free_now
-    ordered = sorted(frees)
-    if k < len(ordered):
-        return np.maximum(0.0, ordered[k] - arrive)
-    return np.full_like(arrive, _BIG_WAIT_S)
+# Where `featurize` writes each status's busy kind: own-state columns 6..9; statuses with none
+# (and free vehicles) write column 12, which the wind overwrites right after.
+_LOST = VehicleStatus.LOST
+_KIND_COLUMN = {status: 6 + kind for status, kind in _BUSY_KINDS.items()}
+_NO_KIND_COLUMN = 12
+# The own-state columns that the global state repeats per vehicle: soc, east, north,
+# airborne, free, busy kind 0..3 (what `global_state` computes, value for value).
+_STATE_COLUMNS = np.array([0, 10, 11, 3, 5, 6, 7, 8, 9], dtype=np.intp)
+# Task-slot features are built as numerators [TASK_DIM, F, K'], then divided and clipped
+# column by column (a division by 1 and a clip to ±inf leave a value as it is).
+_TASK_DIV = np.array(
+    [
+        1.0,
+        DISTANCE_SCALE_M,
+        DISTANCE_SCALE_M,
+        DISTANCE_SCALE_M,
+        TIME_SCALE_S,
+        TIME_SCALE_S,
+        1.0,
+        3.0,
+        1.0,
+        1.0,
+    ]
+)[:, None, None]
+_TASK_LO = np.array([-np.inf] * 5 + [-3.0, -np.inf, -np.inf, 0.0, -np.inf])[:, None, None]
+_TASK_HI = np.array([np.inf] * 5 + [3.0, 3.0, np.inf, 1.5, np.inf])[:, None, None]
+# Station-slot columns 1..7 likewise (column 0 is 1).
+_STATION_DIV = np.array([DISTANCE_SCALE_M, DISTANCE_SCALE_M, TIME_SCALE_S, TIME_SCALE_S, 1.0, 1.0, 1.0])[
+    :, None, None
+]
+
+# Per vehicle type, wind and station layout: each task position's exit energy (cruise to the
+# station nearest in time, then land). It never changes within an episode, so it is memoised.
+_EXIT_MEMO: dict[tuple[object, ...], dict[tuple[float, ...], float]] = {}
+_EXIT_MEMO_CONTEXTS = 8
+_EXIT_MEMO_SIZE = 4096
+# Up to this many (free vehicle, station) pairs, the station slots are built in plain floats.
+_SMALL_PAIRS = 32
+
+
+@functools.lru_cache(maxsize=64)
+def _obs_template(n: int, obs_dim: int, id_width: int) -> F32:
+    """Zeros with the agent-id one-hot set (read-only: `featurize` copies it)."""
+    obs = np.zeros((n, obs_dim), dtype=np.float32)
+    if id_width:
+        obs[np.arange(n), OWN_DIM_BASE + np.arange(n) % id_width] = 1.0
+    obs.setflags(write=False)
+    return obs
+
+
+@functools.lru_cache(maxsize=64)
+def _inf_template(n: int, k: int) -> F64:
+    out = np.full((n, k), np.inf)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _zeros(n: int) -> F64:
+    out = np.zeros(n)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=256)
+def _row_offsets(rows: int, width: int) -> IntpArray:
+    """[rows, 1]: the flat index of each row's first element in a [rows, width] array."""
+    out = (np.arange(rows, dtype=np.intp) * width)[:, None]
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _arange(n: int) -> IntpArray:
+    out = np.arange(n, dtype=np.intp)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _squared_airspeeds(airspeeds: tuple[float, ...]) -> F64:
+    out: F64 = np.asarray(airspeeds, dtype=np.float64).reshape(-1, 1, 1) ** 2
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _wind_products(we: float, wn: float) -> F64:
+    """[[we, wn], [wn, we]] shaped to multiply unit tracks [2, A, B] into [2, 2, A, B]."""
+    out = np.array([[we, wn], [wn, we]], dtype=np.float64).reshape(2, 2, 1, 1)
+    out.setflags(write=False)
+    return out
+
+
+def _leg_times(
+    origins: F64, dests: F64, airspeeds: tuple[float, ...], we: float, wn: float
+) -> tuple[F64, F64]:
+    """`estimates.leg_durations_s` from origins [2, A, 1] to destinations [2, 1, B] (east, north)
+    at several airspeeds at once: the same arithmetic, element by element (so the same values),
+    with the geometry shared. Returns (durations [len(airspeeds), A, B], inf where unflyable;
+    distances [A, B])."""
+    d = dests - origins  # de, dn
+    dist = np.hypot(d[0], d[1])
+    safe = np.where(dist > 0.0, dist, 1.0)
+    prod = (d / safe) * _wind_products(we, wn)  # [[ue·we, un·wn], [ue·wn, un·we]]
+    along = prod[0, 0] + prod[0, 1]
+    cross = prod[1, 0] - prod[1, 1]
+    disc = _squared_airspeeds(airspeeds) - cross**2
+    vg = along + np.sqrt(np.maximum(disc, 0.0))
+    ok = (disc > 0.0) & (vg > MIN_GROUND_SPEED_M_S)
+    # dist == 0: 0 / (vg or 1) = 0, as leg_durations_s gives.
+    dur: F64 = np.where(ok | (dist == 0.0), dist / np.where(ok, vg, 1.0), np.inf)
+    return dur, dist
+
+
+def _exit_j(
+    keys: list[tuple[float, ...]],
+    st_xy: tuple[tuple[float, float], ...],
+    c: SpecCosts,
+    we: float,
+    wn: float,
+) -> F64:
+    """Per task (keys: tuples starting with its east and north), the energy (J) to cruise
+    to the station nearest in time and land."""
+    ctx = (c.cruise_airspeed_m_s, c.cruise_w, c.landing_j, we, wn, st_xy)
+    memo = _EXIT_MEMO.get(ctx)
+    if memo is None:
+        if len(_EXIT_MEMO) >= _EXIT_MEMO_CONTEXTS:
+            _EXIT_MEMO.clear()
+        memo = _EXIT_MEMO[ctx] = {}
+    vals: list[float | None] = list(map(memo.get, keys))
+    if None in vals:
+        miss = [i for i, v in enumerate(vals) if v is None]
+        pts = np.array([keys[i][:2] for i in miss], dtype=np.float64)
+        st = np.array(st_xy, dtype=np.float64).reshape(len(st_xy), 2)
+        home_s, _ = _leg_times(pts.T[:, :, None], st.T[:, None, :], (c.cruise_airspeed_m_s,), we, wn)
+        exit_new = (home_s[0].min(axis=1) * c.cruise_w + c.landing_j).tolist()
+        if len(memo) + len(miss) > _EXIT_MEMO_SIZE:
+            memo.clear()
+        for i, x in zip(miss, exit_new, strict=True):
+            vals[i] = x
+            memo[keys[i]] = x
+    return np.array(vals, dtype=np.float64)
+
+
+def _np_min(a: float, b: float) -> float:
+    """`np.minimum(a, b)` of two floats (NaN propagates)."""
+    return a if (a <= b or a != a) else b
+
+
+def _np_max0(x: float) -> float:
+    """`np.maximum(0.0, x)` of a float."""
+    return 0.0 if x <= 0.0 else x
+
+
+def _np_max(a: float, b: float) -> float:
+    """`np.maximum(a, b)` of two floats (NaN propagates)."""
+    return a if (a >= b or a != a) else b
+
+
+def _np_clip(x: float, lo: float, hi: float) -> float:
+    """`np.clip(x, lo, hi)` of a float (NaN propagates)."""
+    m = x if (x != x or x > lo) else lo
+    return m if (m != m or m < hi) else hi
+
+
+def _task_slots_small(
+    cfg: FeatureConfig,
+    now: float,
+    obs: F32,
+    avail: BoolArray,
+    slot_eta: F64,
+    task_slots: list[tuple[str | None, ...]],
+    free_list: list[int],
+    ids: list[str | None],
+    base: int,
+    sel_key: list[list[float]],
+    sel_arr: list[list[float]],
+    sel_dist: list[list[float]],
+    sel_need: list[list[float]],
+    sel_feasible: list[list[bool]],
+    sel_task: list[list[list[float]]],
+    sel_top: list[list[int]],
+    sel_rank: list[list[int]] | None,
+    fleet_cols: list[list[float]],
+    avail_j: list[float],
+) -> None:
+    """The task slots of a few free vehicles from their selected (vehicle, task) pairs, in plain
+    floats: the numpy path of `featurize` operation for operation, without numpy's per-call cost."""
+    n_free = len(free_list)
+    n_take = len(sel_top[0])
+    fe_l, fn_l = fleet_cols[0], fleet_cols[1]
+    pad = (None,) * (cfg.k_tasks - n_take)
+    feats: list[list[float]] = []
+    picks: list[list[bool]] = []
+    etas: list[list[float]] = []
+    for r, vi in enumerate(free_list):
+        fe, fn = fe_l[r], fn_l[r]
+        have = _np_max(avail_j[r], 1.0)
+        row: list[float] = []
+        pick: list[bool] = []
+        eta: list[float] = []
+        names: list[str | None] = []
+        for s in range(n_take):
+            ok = math.isfinite(sel_key[r][s])
+            a = sel_arr[r][s]
+            e, n, dl, rel, sv, pr = sel_task[r][s]
+            vals = (
+                1.0 if ok else 0.0,
+                (e - fe) / DISTANCE_SCALE_M,
+                (n - fn) / DISTANCE_SCALE_M,
+                sel_dist[r][s] / DISTANCE_SCALE_M,
+                _np_min(a - now if ok else 0.0, 3 * TIME_SCALE_S) / TIME_SCALE_S,
+                _np_clip((dl - a - sv if ok else 0.0) / TIME_SCALE_S, -3.0, 3.0),
+                _np_min(sel_need[r][s] / have, 3.0),
+                pr / 3.0,
+                _np_clip((now - rel) / _np_max(dl - rel, 1e-6), 0.0, 1.5),
+                sel_rank[r][s] / (n_free - 1) if sel_rank is not None else 0.0,
+            )
+            # An empty slot: every feature times 0, as the numpy path multiplies by the mask.
+            row += vals if ok else [v * 0.0 for v in vals]
+            pick.append(sel_feasible[r][s] and ok)
+            eta.append(a if ok else math.inf)
+            names.append(ids[sel_top[r][s]] if ok else None)
+        feats.append(row)
+        picks.append(pick)
+        etas.append(eta)
+        task_slots[vi] = (*names, *pad)
+    obs[free_list, base : base + n_take * TASK_DIM] = np.array(feats, dtype=np.float32)
+    avail[free_list, :n_take] = np.array(picks, dtype=np.bool_)
+    slot_eta[free_list, :n_take] = etas
+
+
+def _station_slots_small(
+    cfg: FeatureConfig,
+    c: SpecCosts,
+    now: float,
+    obs: F32,
+    avail: BoolArray,
+    station_slots: list[tuple[str | None, ...]],
+    free_list: list[int],
+    sids: list[str | None],
+    st_ids: list[str],
+    st_tab: list[list[float]],
+    st_wait: list[float],
+    st_big: list[int],
+    arrive: list[list[float]],
+    energy: list[list[float]],
+    finite: list[list[bool]],
+    fleet_cols: list[list[float]],
+    cap_j: list[float],
+    off: int,
+) -> bool:
+    """The station slots of a few free vehicles, in plain floats: the numpy path of `featurize`
+    operation for operation (the same IEEE arithmetic, the same stable order), without the
+    per-call cost of numpy on arrays of a few elements. Returns False when the shield took
+    some vehicle's hold action away."""
+    n_st = len(st_ids)
+    m_take = min(cfg.m_stations, n_st)
+    fe_l, fn_l, soc_l, _, alt_l = fleet_cols
+    big = set(st_big)
+    hold_j = cfg.hold_s * c.hover_w * cfg.energy_margin
+    full_soc = cfg.charge_target_soc - 0.01
+    pad = (None,) * (cfg.m_stations - m_take)
+    keep_hold = True
+    feats: list[list[float]] = []
+    picks: list[list[bool]] = []
+    for r, vi in enumerate(free_list):
+        soc, cap, airborne = soc_l[r], cap_j[r], alt_l[r] > 0.0
+        arr = [a + c.landing_s for a in arrive[r]]
+        need = [(e + c.landing_j) * cfg.energy_margin for e in energy[r]]
+        sid = sids[r]
+        here = [False] * n_st
+        if sid is not None and not airborne:
+            here = [sid == x for x in st_ids]
+            for k in range(n_st):
+                if here[k]:
+                    arr[k], need[k] = now, 0.0
+        wait = [_BIG_WAIT_S if k in big else _np_max0(st_wait[k] - arr[k]) for k in range(n_st)]
+        if cfg.masking and airborne and (soc - cfg.reserve_soc) * cap - min(need) - hold_j < 0.0:
+            avail[vi, : cfg.k_tasks] = False
+            avail[vi, cfg.hold_action] = False
+            keep_hold = False
+        have = soc * cap
+        usable = [need[k] <= have and finite[r][k] for k in range(n_st)] if cfg.masking else list(finite[r])
+        for k in range(n_st):
+            if here[k] and soc >= full_soc:
+                usable[k] = False
+        if airborne and not any(usable):
+            usable[min(range(n_st), key=lambda k: arr[k] if math.isfinite(arr[k]) else math.inf)] = True
+        key = [arr[k] + wait[k] if usable[k] else 1e9 + arr[k] for k in range(n_st)]
+        order = sorted(range(n_st), key=key.__getitem__)[:m_take]
+        row: list[float] = []
+        for k in order:
+            e, n, q, f = st_tab[k][:4]
+            row += (
+                1.0,
+                (e - fe_l[r]) / DISTANCE_SCALE_M,
+                (n - fn_l[r]) / DISTANCE_SCALE_M,
+                _np_min(arr[k] - now, 3 * TIME_SCALE_S) / TIME_SCALE_S,
+                _np_min(wait[k], 3 * TIME_SCALE_S) / TIME_SCALE_S,
+                q,
+                f,
+                1.0 if usable[k] else 0.0,
+            )
+        feats.append(row)
+        picks.append([usable[k] for k in order])
+        station_slots[vi] = (*(st_ids[k] for k in order), *pad)
+    obs[free_list, off : off + m_take * STATION_DIM] = np.array(feats, dtype=np.float32)
+    avail[free_list, cfg.k_tasks : cfg.k_tasks + m_take] = np.array(picks, dtype=np.bool_)
+    return keep_hold
 
 
 def featurize(snap: FleetSnapshot, cfg: FeatureConfig) -> Observation:
@@ -127,189 +440,303 @@ def featurize(snap: FleetSnapshot, cfg: FeatureConfig) -> Observation:
     k_slots, m_slots = cfg.k_tasks, cfg.m_stations
     now = snap.time_s
     we, wn = snap.wind_east_m_s, snap.wind_north_m_s
-    obs = np.zeros((n, cfg.obs_dim), dtype=np.float32)
+    ar = _arange(n)
+    obs = _obs_template(n, cfg.obs_dim, cfg.id_width).copy()
     avail = np.zeros((n, cfg.n_actions), dtype=np.bool_)
-    free = fleet.free.copy()
-    alive = np.array([s is not VehicleStatus.LOST for s in fleet.status], dtype=np.bool_)
-    free &= alive
+    status = fleet.status
+    if _LOST in status:
+        alive = np.array([s is not _LOST for s in status], dtype=np.bool_)
+        free = fleet.free & alive
+    else:
+        free = fleet.free.copy()
+    free_idx = free.nonzero()[0]
+    n_free = free_idx.size
     open_tasks = [t for t in snap.tasks if t.assigned_to is None]
-    n_free = int(free.sum())
+    n_open = len(open_tasks)
+    stations = snap.stations
+    n_st = len(stations)
+
+    # One table of the destinations: open tasks (east, north, deadline, release, service, priority),
+    # then stations (east, north, queue / pads, free pads / pads, -, -).
+    rows: list[tuple[float, ...]] = [
+        (t.east_m, t.north_m, t.deadline_s, t.release_s, t.service_s, t.priority) for t in open_tasks
+    ]
+    st_tail: list[float] = []  # the global state's per-station part
+    st_ids: list[str] = []
+    st_xy: list[tuple[float, float]] = []
+    st_wait = np.zeros(n_st)  # expected wait at a station = max(0, st_wait - arrival) ...
+    st_big: list[int] = []  # ... or, at these, _BIG_WAIT_S
+    for k, s in enumerate(stations):
+        pads, busy, queue = s.pads, s.pads_busy, s.queue_length
+        rows.append((s.east_m, s.north_m, queue / pads, (pads - busy) / pads, 0.0, 0.0))
+        st_tail += (busy / pads, queue / pads, pads / 4.0)
+        st_ids.append(s.id)
+        st_xy.append((s.east_m, s.north_m))
+        free_now = pads - busy
+        if queue < free_now:
+            st_wait[k] = -math.inf
+        elif queue - free_now < len(s.pad_free_at_s):
+            st_wait[k] = sorted(s.pad_free_at_s)[queue - free_now]
+        else:
+            st_big.append(k)
+    tab = np.array(rows, dtype=np.float64).reshape(len(rows), 6)
 
     # ---- own state (every agent) ----
     airborne = fleet.alt_m > 0.0
-    at_station = np.array([sid is not None for sid in fleet.station_id]) & ~airborne
-    busy_kind = np.zeros((n, 4), dtype=np.float32)
-    for i, st in enumerate(fleet.status):
-        kind = _BUSY_KINDS.get(st)
-        if kind is not None and not free[i]:
-            busy_kind[i, kind] = 1.0
-    own = obs[:, : OWN_DIM_BASE + cfg.id_width]
-    own[:, 0] = fleet.soc
-    own[:, 1] = fleet.state_of_health
-    own[:, 2] = fleet.usable_capacity_wh / snap.spec.battery_capacity_wh
-    own[:, 3] = airborne
-    own[:, 4] = at_station
-    own[:, 5] = free
-    own[:, 6:10] = busy_kind
-    own[:, 10] = fleet.east_m / DISTANCE_SCALE_M
-    own[:, 11] = fleet.north_m / DISTANCE_SCALE_M
-    own[:, 12] = we / WIND_SCALE_M_S
-    own[:, 13] = wn / WIND_SCALE_M_S
-    own[:, 14] = snap.gust_std_m_s / WIND_SCALE_M_S
-    own[:, 15] = len(open_tasks) / max(n, 1)
-    own[:, 16] = n_free / max(n, 1)
-    if cfg.id_width:
-        own[np.arange(n), OWN_DIM_BASE + np.arange(n) % cfg.id_width] = 1.0
+    zeros = _zeros(n)
+    obs[:, :12] = np.array(
+        (
+            fleet.soc,
+            fleet.state_of_health,
+            fleet.usable_capacity_wh / snap.spec.battery_capacity_wh,
+            airborne,
+            np.array([sid is not None for sid in fleet.station_id], dtype=np.bool_)
+            > airborne,  # at a station
+            free,
+            zeros,  # 6..9: what it is busy with, just below
+            zeros,
+            zeros,
+            zeros,
+            fleet.east_m / DISTANCE_SCALE_M,
+            fleet.north_m / DISTANCE_SCALE_M,
+        )
+    ).T
+    kind_col = np.array([_KIND_COLUMN.get(st, _NO_KIND_COLUMN) for st in status], dtype=np.intp)
+    kind_col[free] = _NO_KIND_COLUMN
+    obs[ar, kind_col] = 1.0
+    obs[:, 12:17] = (
+        we / WIND_SCALE_M_S,
+        wn / WIND_SCALE_M_S,
+        snap.gust_std_m_s / WIND_SCALE_M_S,
+        n_open / max(n, 1),
+        n_free / max(n, 1),
+    )
 
-    avail[~free, cfg.continue_action] = True
-    avail[free, cfg.hold_action] = True
+    avail[:, cfg.continue_action] = ~free
+    avail[:, cfg.hold_action] = free
     task_slots: list[tuple[str | None, ...]] = [(None,) * k_slots] * n
     station_slots: list[tuple[str | None, ...]] = [(None,) * m_slots] * n
-    slot_eta = np.full((n, k_slots), np.inf)
-    free_idx = np.flatnonzero(free)
+    slot_eta = _inf_template(n, k_slots).copy()
 
-    if free_idx.size:
-        fe = fleet.east_m[free_idx]
-        fn = fleet.north_m[free_idx]
-        soc = fleet.soc[free_idx]
-        cap_j = fleet.usable_capacity_wh[free_idx] * J_PER_WH
-        climb_s = np.maximum(0.0, c.cruise_alt_m - fleet.alt_m[free_idx]) / c.climb_rate_m_s
+    if n_free:
+        fl = np.array((fleet.east_m, fleet.north_m, fleet.soc, fleet.usable_capacity_wh, fleet.alt_m))[
+            :, free_idx
+        ]
+        fe, fn, soc, cap_wh, alt = fl
+        fl_l = fl.tolist()
+        cap_j = cap_wh * J_PER_WH
+        air_f = alt > 0.0
+        climb_s = np.maximum(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
         climb_j = climb_s * c.climb_w
-        st_e = np.array([s.east_m for s in snap.stations])
-        st_n = np.array([s.north_m for s in snap.stations])
         base = OWN_DIM_BASE + cfg.id_width
+        free_list = free_idx.tolist()
+        fe_c = fe[:, None]
+        fn_c = fn[:, None]
+        # Every free vehicle to every task and station, at cruise and at maximum airspeed.
+        legs, dist_all = _leg_times(
+            fl[:2, :, None], tab[:, :2].T[:, None, :], (c.cruise_airspeed_m_s, c.max_airspeed_m_s), we, wn
+        )
+        start_s = (now + climb_s)[:, None]
+        arrive_all = start_s + legs[0]
+        energy_all = climb_j[:, None] + legs[0] * c.cruise_w  # climb and cruise there
+        any_air = bool(air_f.any())
+        finite = np.isfinite(legs)
+        avail_j = np.maximum(0.0, soc - cfg.reserve_soc) * cap_j
+        keep_hold = True  # no free vehicle lost its hold action to the shield
 
         # ---- tasks ----
-        if open_tasks:
-            tk_e = np.array([t.east_m for t in open_tasks])
-            tk_n = np.array([t.north_m for t in open_tasks])
-            deadline = np.array([t.deadline_s for t in open_tasks])
-            release = np.array([t.release_s for t in open_tasks])
-            service = np.array([t.service_s for t in open_tasks])
-            priority = np.array([t.priority for t in open_tasks], dtype=np.float64)
-            home_s, _ = leg_durations_s(
-                tk_e[:, None], tk_n[:, None], st_e[None, :], st_n[None, :], c.cruise_airspeed_m_s, we, wn
-            )
-            exit_j = home_s.min(axis=1) * c.cruise_w + c.landing_j
-            leg_s, dist = leg_durations_s(
-                fe[:, None], fn[:, None], tk_e[None, :], tk_n[None, :], c.cruise_airspeed_m_s, we, wn
-            )
-            fast_s, _ = leg_durations_s(
-                fe[:, None], fn[:, None], tk_e[None, :], tk_n[None, :], c.max_airspeed_m_s, we, wn
-            )
-            arrival = now + climb_s[:, None] + leg_s
-            slack = deadline[None, :] - arrival - service[None, :]
-            on_time = now + climb_s[:, None] + fast_s + service[None, :] <= deadline[None, :]
-            travel_j = (climb_j[:, None] + leg_s * c.cruise_w) * cfg.energy_margin
-            need_j = travel_j + (service[None, :] * c.hover_w + exit_j[None, :]) * cfg.energy_margin
-            avail_j = np.maximum(0.0, soc - cfg.reserve_soc) * cap_j
-            reach = need_j <= avail_j[:, None]
-            arrive_ok = soc[:, None] - travel_j / cap_j[:, None] >= cfg.arrival_soc_floor
-            flyable = np.isfinite(leg_s) & np.isfinite(fast_s)
-            feasible = on_time & reach & arrive_ok & flyable
-            if not cfg.masking:
+        if n_open:
+            tk = tab[:n_open]
+            exit_j = _exit_j(rows[:n_open], tuple(st_xy), c, we, wn)
+            deadline, service = tk[:, 2], tk[:, 4]
+            fast_s = legs[1, :, :n_open]
+            arrival = arrive_all[:, :n_open]
+            flyable = finite[0, :, :n_open] & finite[1, :, :n_open]
+            travel_j = energy_all[:, :n_open] * cfg.energy_margin
+            need_j = travel_j + (service * c.hover_w + exit_j) * cfg.energy_margin
+            if cfg.masking:
+                on_time = start_s + fast_s + service <= deadline
+                reach = need_j <= avail_j[:, None]
+                arrive_ok = soc[:, None] - travel_j / cap_j[:, None] >= cfg.arrival_soc_floor
+                feasible = on_time & reach & arrive_ok & flyable
+            else:
                 feasible = flyable
-            # Rank of this vehicle among the free ones by arrival at each task (0: first there).
-            order = np.argsort(np.where(flyable, arrival, np.inf), axis=0, kind="stable")
-            rank = np.empty_like(order)
-            np.put_along_axis(rank, order, np.arange(order.shape[0])[:, None], axis=0)
-            key = np.where(feasible, arrival, arrival + 1e7)
-            key = np.where(flyable, key, np.inf)
-            n_take = min(k_slots, len(open_tasks))
-            top = np.argsort(key, axis=1, kind="stable")[:, :n_take]
-            rows = np.arange(free_idx.size)[:, None]
-            t_feat = np.zeros((free_idx.size, k_slots, TASK_DIM), dtype=np.float32)
-            sel_ok = np.isfinite(key[rows, top])
-            t_feat[:, :n_take, 0] = sel_ok
-            t_feat[:, :n_take, 1] = (tk_e[top] - fe[:, None]) / DISTANCE_SCALE_M
-            t_feat[:, :n_take, 2] = (tk_n[top] - fn[:, None]) / DISTANCE_SCALE_M
-            t_feat[:, :n_take, 3] = dist[rows, top] / DISTANCE_SCALE_M
-            eta = np.where(sel_ok, arrival[rows, top] - now, 0.0)
-            t_feat[:, :n_take, 4] = np.minimum(eta, 3 * TIME_SCALE_S) / TIME_SCALE_S
-            t_feat[:, :n_take, 5] = np.clip(np.where(sel_ok, slack[rows, top], 0.0) / TIME_SCALE_S, -3, 3)
-            t_feat[:, :n_take, 6] = np.minimum(need_j[rows, top] / np.maximum(avail_j[:, None], 1.0), 3.0)
-            t_feat[:, :n_take, 7] = priority[top] / 3.0
-            window = np.maximum(deadline - release, 1e-6)
-            t_feat[:, :n_take, 8] = np.clip((now - release[top]) / window[top], 0.0, 1.5)
-            t_feat[:, :n_take, 9] = rank[rows, top] / max(n_free - 1, 1)
-            t_feat[:, :n_take] *= sel_ok[:, :, None]
-            obs[free_idx, base : base + k_slots * TASK_DIM] = t_feat.reshape(free_idx.size, -1)
-            avail[free_idx[:, None], np.arange(n_take)[None, :]] = feasible[rows, top] & sel_ok
-            ids = [t.id for t in open_tasks]
-            for r, vi in enumerate(free_idx.tolist()):
-                task_slots[vi] = tuple(ids[j] if sel_ok[r, s] else None for s, j in enumerate(top[r])) + (
-                    None,
-                ) * (k_slots - n_take)
-                slot_eta[vi, :n_take] = np.where(sel_ok[r], arrival[r, top[r]], np.inf)
+            key = np.where(flyable, np.where(feasible, arrival, arrival + 1e7), np.inf)
+            n_take = min(k_slots, n_open)
+            top = key.argsort(axis=1, kind="stable")[:, :n_take]
+            flat = top + _row_offsets(n_free, n_open)
+            ids: list[str | None] = [t.id for t in open_tasks]
+            if n_free * n_take <= _SMALL_PAIRS:
+                sel_rank: list[list[int]] | None = None
+                if n_free > 1:
+                    # Rank of this vehicle among the free ones by arrival at each task (0: first there).
+                    order = np.where(flyable, arrival, np.inf).argsort(axis=0, kind="stable")
+                    sel_rank = order.argsort(axis=0).take(flat).tolist()  # the inverse permutation
+                _task_slots_small(
+                    cfg,
+                    now,
+                    obs,
+                    avail,
+                    slot_eta,
+                    task_slots,
+                    free_list,
+                    ids,
+                    base,
+                    key.take(flat).tolist(),
+                    arrival.take(flat).tolist(),
+                    dist_all[:, :n_open].take(flat).tolist(),
+                    need_j.take(flat).tolist(),
+                    feasible.take(flat).tolist(),
+                    tk[top].tolist(),
+                    top.tolist(),
+                    sel_rank,
+                    fl_l,
+                    avail_j.tolist(),
+                )
+            else:
+                sel_ok = np.isfinite(key.take(flat))
+                sel_arr = arrival.take(flat)
+                g_e, g_n, g_dl, g_rel, g_sv, g_pr = tk[top].transpose(2, 0, 1)  # [F, K'] each
+                columns: list[NDArray[Any]] = [
+                    sel_ok,
+                    g_e - fe_c,
+                    g_n - fn_c,
+                    dist_all[:, :n_open].take(flat),
+                    np.minimum(np.where(sel_ok, sel_arr - now, 0.0), 3 * TIME_SCALE_S),
+                    np.where(sel_ok, g_dl - sel_arr - g_sv, 0.0),
+                    need_j.take(flat) / np.maximum(avail_j[:, None], 1.0),
+                    g_pr,
+                    (now - g_rel) / np.maximum(g_dl - g_rel, 1e-6),
+                ]
+                if n_free > 1:
+                    # Rank of this vehicle among the free ones by arrival at each task (0: first there).
+                    order = np.where(flyable, arrival, np.inf).argsort(axis=0, kind="stable")
+                    rank = order.argsort(axis=0)  # the inverse permutation, column by column
+                    columns.append(rank.take(flat) / (n_free - 1))
+                n_col = len(columns)  # alone, a vehicle's rank is 0: the column stays zero
+                t_feat = np.zeros((n_free, k_slots, TASK_DIM), dtype=np.float32)
+                tf = t_feat[:, :n_take]
+                tf[:, :, :n_col] = np.clip(
+                    np.array(columns) / _TASK_DIV[:n_col], _TASK_LO[:n_col], _TASK_HI[:n_col]
+                ).transpose(1, 2, 0)
+                tf *= sel_ok[:, :, None]
+                obs[free_idx, base : base + k_slots * TASK_DIM] = t_feat.reshape(n_free, -1)
+                avail[free_idx, :n_take] = feasible.take(flat) & sel_ok
+                slot_eta[free_idx, :n_take] = np.where(sel_ok, sel_arr, np.inf)
+                ids.append(None)
+                pad = (None,) * (k_slots - n_take)
+                pick = ids.__getitem__
+                for vi, row in zip(free_list, np.where(sel_ok, top, n_open).tolist(), strict=True):
+                    task_slots[vi] = (*map(pick, row), *pad)
 
         # ---- stations ----
-        if snap.stations:
-            leg_st, _ = leg_durations_s(
-                fe[:, None], fn[:, None], st_e[None, :], st_n[None, :], c.cruise_airspeed_m_s, we, wn
-            )
-            arrive_st = now + climb_s[:, None] + leg_st + c.landing_s
-            need_st = (climb_j[:, None] + leg_st * c.cruise_w + c.landing_j) * cfg.energy_margin
-            here = np.array(
-                [[fleet.station_id[i] == s.id and not airborne[i] for s in snap.stations] for i in free_idx]
-            )
-            arrive_st = np.where(here, now, arrive_st)
-            need_st = np.where(here, 0.0, need_st)
-            reach_st = (need_st <= (soc * cap_j)[:, None]) & np.isfinite(leg_st)
-            wait = np.stack(
-                [
-                    _expected_wait_s(s.pads, s.pads_busy, s.queue_length, s.pad_free_at_s, arrive_st[:, k])
-                    for k, s in enumerate(snap.stations)
-                ],
-                axis=1,
-            )
-            # Algorithm 1's safety shield lifted to the macro level: an airborne vehicle that
-            # could not hover through one more hold and still reach a station above the
-            # reserve may not hold or take a task; it must go to charge.
-            hold_j = cfg.hold_s * c.hover_w * cfg.energy_margin
-            spare_j = (soc - cfg.reserve_soc) * cap_j - need_st.min(axis=1) - hold_j
-            must_charge = airborne[free_idx] & (spare_j < 0.0)
-            if cfg.masking and must_charge.any():
-                shielded = free_idx[must_charge]
-                avail[shielded, : cfg.k_tasks] = False
-                avail[shielded, cfg.hold_action] = False
-            full = here & (soc[:, None] >= cfg.charge_target_soc - 0.01)
-            usable = reach_st & ~full
-            if not cfg.masking:
-                usable = np.isfinite(leg_st) & ~full
-            # Nothing reachable and airborne: the nearest station stays open, a last resort.
-            stranded = ~usable.any(axis=1) & airborne[free_idx]
-            nearest = np.argmin(np.where(np.isfinite(arrive_st), arrive_st, np.inf), axis=1)
-            usable[stranded, nearest[stranded]] = True
-            key_st = np.where(usable, arrive_st + wait, 1e9 + arrive_st)
-            m_take = min(m_slots, len(snap.stations))
-            top_st = np.argsort(key_st, axis=1, kind="stable")[:, :m_take]
-            rows = np.arange(free_idx.size)[:, None]
-            pads = np.array([s.pads for s in snap.stations], dtype=np.float64)
-            busy = np.array([s.pads_busy for s in snap.stations], dtype=np.float64)
-            queue = np.array([s.queue_length for s in snap.stations], dtype=np.float64)
-            s_feat = np.zeros((free_idx.size, m_slots, STATION_DIM), dtype=np.float32)
-            s_feat[:, :m_take, 0] = 1.0
-            s_feat[:, :m_take, 1] = (st_e[top_st] - fe[:, None]) / DISTANCE_SCALE_M
-            s_feat[:, :m_take, 2] = (st_n[top_st] - fn[:, None]) / DISTANCE_SCALE_M
-            s_feat[:, :m_take, 3] = np.minimum(arrive_st[rows, top_st] - now, 3 * TIME_SCALE_S) / TIME_SCALE_S
-            s_feat[:, :m_take, 4] = np.minimum(wait[rows, top_st], 3 * TIME_SCALE_S) / TIME_SCALE_S
-            s_feat[:, :m_take, 5] = queue[top_st] / pads[top_st]
-            s_feat[:, :m_take, 6] = (pads[top_st] - busy[top_st]) / pads[top_st]
-            s_feat[:, :m_take, 7] = usable[rows, top_st]
-            off = base + k_slots * TASK_DIM
-            obs[free_idx, off : off + m_slots * STATION_DIM] = s_feat.reshape(free_idx.size, -1)
-            avail[free_idx[:, None], k_slots + np.arange(m_take)[None, :]] = usable[rows, top_st]
-            # Never an empty mask: a shielded vehicle with no usable station slot holds.
-            empty = ~avail[free_idx].any(axis=1)
-            avail[free_idx[empty], cfg.hold_action] = True
-            st_ids = [s.id for s in snap.stations]
-            for r, vi in enumerate(free_idx.tolist()):
-                station_slots[vi] = tuple(st_ids[j] for j in top_st[r]) + (None,) * (m_slots - m_take)
+        if n_st:
+            sids = [fleet.station_id[i] for i in free_list]
+            if n_free * n_st <= _SMALL_PAIRS:
+                keep_hold = _station_slots_small(
+                    cfg,
+                    c,
+                    now,
+                    obs,
+                    avail,
+                    station_slots,
+                    free_list,
+                    sids,
+                    st_ids,
+                    tab[n_open:].tolist(),
+                    st_wait.tolist(),
+                    st_big,
+                    arrive_all[:, n_open:].tolist(),
+                    energy_all[:, n_open:].tolist(),
+                    finite[0, :, n_open:].tolist(),
+                    fl_l,
+                    cap_j.tolist(),
+                    base + k_slots * TASK_DIM,
+                )
+            else:
+                arrive_st = arrive_all[:, n_open:] + c.landing_s
+                need_st = (energy_all[:, n_open:] + c.landing_j) * cfg.energy_margin
+                here: BoolArray | None = None  # landed at that station (None: nobody is)
+                if any(sid is not None for sid in sids):
+                    at = (
+                        np.array([[sid == x for x in st_ids] for sid in sids], dtype=np.bool_)
+                        > air_f[:, None]
+                    )
+                    if at.any():
+                        here = at
+                        arrive_st = np.where(at, now, arrive_st)
+                        need_st = np.where(at, 0.0, need_st)
+                wait = np.maximum(0.0, st_wait - arrive_st)
+                if st_big:
+                    wait[:, st_big] = _BIG_WAIT_S
+                # Algorithm 1's safety shield lifted to the macro level: an airborne vehicle that
+                # could not hover through one more hold and still reach a station above the
+                # reserve may not hold or take a task; it must go to charge.
+                if cfg.masking and any_air:
+                    hold_j = cfg.hold_s * c.hover_w * cfg.energy_margin
+                    spare_j = (soc - cfg.reserve_soc) * cap_j - np.minimum.reduce(need_st, axis=1) - hold_j
+                    must_charge = air_f & (spare_j < 0.0)
+                    if must_charge.any():
+                        shielded = free_idx[must_charge]
+                        avail[shielded, : cfg.k_tasks] = False
+                        avail[shielded, cfg.hold_action] = False
+                        keep_hold = False
+                if cfg.masking:
+                    usable = (need_st <= (soc * cap_j)[:, None]) & finite[0, :, n_open:]
+                else:
+                    usable = finite[0, :, n_open:].copy()
+                if here is not None:
+                    usable &= ~(here & (soc[:, None] >= cfg.charge_target_soc - 0.01))
+                # Nothing reachable and airborne: the nearest station stays open, a last resort.
+                if any_air:
+                    stranded = air_f > usable.any(axis=1)
+                    if stranded.any():
+                        nearest = np.where(np.isfinite(arrive_st), arrive_st, np.inf).argmin(axis=1)
+                        usable[stranded, nearest[stranded]] = True
+                key_st = np.where(usable, arrive_st + wait, 1e9 + arrive_st)
+                m_take = min(m_slots, n_st)
+                top_st = key_st.argsort(axis=1, kind="stable")[:, :m_take]
+                flat_st = top_st + _row_offsets(n_free, n_st)
+                sel_usable = usable.take(flat_st)
+                gs_e, gs_n, gs_q, gs_f = tab[n_open + top_st, :4].transpose(2, 0, 1)  # [F, M'] each
+                numer_st = np.array(
+                    (
+                        gs_e - fe_c,
+                        gs_n - fn_c,
+                        np.minimum(arrive_st.take(flat_st) - now, 3 * TIME_SCALE_S),
+                        np.minimum(wait.take(flat_st), 3 * TIME_SCALE_S),
+                        gs_q,
+                        gs_f,
+                        sel_usable,
+                    )
+                )
+                s_feat = np.zeros((n_free, m_slots, STATION_DIM), dtype=np.float32)
+                s_feat[:, :m_take, 0] = 1.0
+                s_feat[:, :m_take, 1:] = (numer_st / _STATION_DIV).transpose(1, 2, 0)
+                off = base + k_slots * TASK_DIM
+                obs[free_idx, off : off + m_slots * STATION_DIM] = s_feat.reshape(n_free, -1)
+                avail[free_idx, k_slots : k_slots + m_take] = sel_usable
+                pad_st = (None,) * (m_slots - m_take)
+                pick_st = st_ids.__getitem__
+                for vi, row in zip(free_list, top_st.tolist(), strict=True):
+                    station_slots[vi] = (*map(pick_st, row), *pad_st)
+            if not keep_hold:
+                # Never an empty mask: a shielded vehicle with no usable station slot holds.
+                empty = ~avail[free_idx].any(axis=1)
+                avail[free_idx[empty], cfg.hold_action] = True
 
+    # The mixer's state, as `global_state` computes it, from the columns already written.
+    st_tail += (
+        now / CLOCK_SCALE_S,
+        n_open / max(n, 1),
+        (len(snap.tasks) - n_open) / max(n, 1),
+        ((float(tab[:n_open, 2].min()) - now) / TIME_SCALE_S) if n_open else 3.0,
+    )
+    state = np.concatenate((obs[:, _STATE_COLUMNS].reshape(-1), np.array(st_tail, dtype=np.float32)))
     return Observation(
         obs=obs,
         avail=avail,
-        state=global_state(snap, free, airborne, busy_kind),
+        state=state,
         free=free,
         task_slots=tuple(task_slots),
         station_slots=tuple(station_slots),

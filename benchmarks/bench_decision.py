@@ -1,0 +1,269 @@
+"""One joint macro decision: the AH-SMDP policy beside the greedy dispatcher, on real snapshots.
+
+Snapshots: one episode of `--scenario` with N vehicles is played by the event
+simulator with the greedy policy, and every `FleetSnapshot` it passes to
+`decide()` is recorded. Then, `--repeats` times over those snapshots, in
+episode order, in the same process and interleaved snapshot by snapshot:
+
+- AH-SMDP, stage by stage: `featurize` (snapshot → observations and masks),
+  `forward` (the agent network in numpy, GRU state carried from decision to
+  decision), `decode` (`select_slots` with the conflict rule, then
+  `slots_to_actions`); `pipeline` is their sum, one joint decision;
+- AH-SMDP, `AhSmdpPolicy.decide()` end to end: the pipeline plus what the
+  policy adds (the per-vehicle GRU state kept by vehicle id, and the micro
+  network's speed choice for each new Serve);
+- greedy: `GreedyPolicy.decide()`.
+
+Reported per decision: median, p99 and mean (ms), and the ratios AH-SMDP / greedy;
+then a JSON line. Weights: the shipped checkpoint (`policies.registry.PRETRAINED_POLICY`)
+when it exists, else a randomly initialised network with the default `TrainConfig`
+(the timing does not depend on the weights), written and loaded through the
+checkpoint code like a trained one; the output says which. `--reference` also
+times the pre-optimisation featurizer and decoder frozen in
+tests/test_features_equivalence.py (same forward), for a before/after in one run.
+`--clock cpu` times with the thread's CPU clock instead of the wall clock, which
+a machine shared with other work disturbs less.
+
+Run:  .venv/bin/python benchmarks/bench_decision.py [--n 50] [--seed 0] [--repeats 5]
+          [--scenario multi_constraint] [--reference] [--clock wall|cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mock_vehicle.scenarios import generate
+from policies.ahsmdp.checkpoint import is_checkpoint, load_policy
+from policies.ahsmdp.policy import AhSmdpPolicy
+from policies.decode import select_slots, slots_to_actions
+from policies.features import Observation, featurize
+from policies.greedy import GreedyPolicy
+from policies.interface import FleetSnapshot, MacroAction
+from policies.registry import PRETRAINED_POLICY
+from policies.sim import EventSimulator
+
+F32 = NDArray[np.float32]
+
+
+class Recorder:
+    """Greedy, keeping every snapshot it is asked about."""
+
+    name = "greedy"
+
+    def __init__(self) -> None:
+        self.inner = GreedyPolicy()
+        self.snapshots: list[FleetSnapshot] = []
+
+    def reset(self, seed: int) -> None:
+        self.inner.reset(seed)
+
+    def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
+        self.snapshots.append(snapshot)
+        return self.inner.decide(snapshot)
+
+
+def collect_snapshots(scenario: str, n: int, seed: int) -> list[FleetSnapshot]:
+    recorder = Recorder()
+    EventSimulator(generate(scenario, n, seed), recorder, seed).run()
+    return recorder.snapshots
+
+
+def random_policy(scenario: str, n: int, seed: int, out_dir: Path) -> AhSmdpPolicy:
+    """A randomly initialised AH-SMDP policy (default TrainConfig), through a checkpoint."""
+    import torch  # only needed here
+
+    from policies.agents.rnn_agent import RnnAgent
+    from policies.ahsmdp.checkpoint import save_checkpoint
+    from policies.ahsmdp.config import TrainConfig
+    from policies.envs.smdp import EnvConfig
+    from policies.learners.micro import MicroQNet
+    from policies.micro import MICRO_OBS_DIM, N_MICRO_ACTIONS
+
+    config = TrainConfig(env=EnvConfig(scenario=scenario, n=n), seed=seed)
+    torch.manual_seed(seed)
+    features = config.env.features
+    agent = RnnAgent(features.obs_dim, features.n_actions, config.hidden_dim)
+    micro = MicroQNet(MICRO_OBS_DIM, N_MICRO_ACTIONS, config.micro_hidden_dim)
+    save_checkpoint(out_dir, config, {"agent": agent, "micro": micro}, {}, 0, 0.0, {}, "bench_decision")
+    return load_policy(out_dir)
+
+
+def load_ahsmdp(scenario: str, n: int, seed: int, tmp: Path) -> tuple[AhSmdpPolicy, str]:
+    if is_checkpoint(PRETRAINED_POLICY):
+        return load_policy(PRETRAINED_POLICY), f"shipped checkpoint {PRETRAINED_POLICY}"
+    return (
+        random_policy(scenario, n, seed, tmp),
+        f"randomly initialised network, default TrainConfig ({PRETRAINED_POLICY} not found)",
+    )
+
+
+Featurize = Callable[..., Observation]
+Decode = Callable[..., Any]
+
+
+def load_reference() -> tuple[Featurize, Decode, Decode]:
+    """The frozen pre-optimisation featurize / select_slots / slots_to_actions."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    import test_features_equivalence as ref
+
+    return ref.reference_featurize, ref.reference_select_slots, ref.reference_slots_to_actions
+
+
+class Stats:
+    def __init__(self) -> None:
+        self.samples: dict[str, list[float]] = {}
+
+    def add(self, name: str, seconds: float) -> None:
+        self.samples.setdefault(name, []).append(seconds)
+
+    def summary(self, name: str) -> dict[str, float]:
+        xs = self.samples[name]
+        return {
+            "median_ms": statistics.median(xs) * 1e3,
+            "p99_ms": float(np.percentile(xs, 99)) * 1e3,
+            "mean_ms": statistics.fmean(xs) * 1e3,
+        }
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    clock = time.perf_counter if args.clock == "wall" else time.thread_time
+    started = time.perf_counter()
+    snapshots = collect_snapshots(args.scenario, args.n, args.seed)
+    collect_s = time.perf_counter() - started
+    with tempfile.TemporaryDirectory() as tmp:
+        policy, weights = load_ahsmdp(args.scenario, args.n, args.seed, Path(tmp))
+    greedy = GreedyPolicy()
+    fcfg = policy.features
+    agent = policy.agent
+    reference = load_reference() if args.reference else None
+    free_counts = [int(s.fleet.free.sum()) for s in snapshots]
+    print(f"scenario={args.scenario} N={args.n} seed={args.seed} clock={args.clock}")
+    print(f"AH-SMDP weights: {weights}")
+    print(
+        f"snapshots: {len(snapshots)} from one greedy episode ({collect_s:.1f} s), free vehicles per "
+        f"snapshot: median {statistics.median(free_counts):g}, max {max(free_counts)}; "
+        f"repeats {args.repeats} -> {len(snapshots) * args.repeats} decisions each"
+    )
+
+    # Warm up (caches, first-call costs), then time.
+    for snap in snapshots[: min(20, len(snapshots))]:
+        policy.decide(snap)
+        greedy.decide(snap)
+    stats = Stats()
+    gc.collect()
+    for _ in range(args.repeats):
+        policy.reset(args.seed)
+        greedy.reset(args.seed)
+        hidden: F32 = np.zeros((args.n, agent.hidden_dim), dtype=np.float32)
+        ref_hidden = hidden
+        for snap in snapshots:
+            ids, now = snap.fleet.ids, snap.time_s
+            t0 = clock()
+            obs = featurize(snap, fcfg)
+            t1 = clock()
+            q, hidden = agent.forward(obs.obs, hidden)
+            t2 = clock()
+            slots_to_actions(select_slots(q, obs, fcfg), obs, ids, now, fcfg)
+            t3 = clock()
+            policy.decide(snap)
+            t4 = clock()
+            greedy.decide(snap)
+            t5 = clock()
+            stats.add("featurize", t1 - t0)
+            stats.add("forward", t2 - t1)
+            stats.add("decode", t3 - t2)
+            stats.add("pipeline", t3 - t0)
+            stats.add("decide", t4 - t3)
+            stats.add("greedy", t5 - t4)
+            if reference is not None:
+                ref_featurize, ref_select, ref_to_actions = reference
+                r0 = clock()
+                robs = ref_featurize(snap, fcfg)
+                r1 = clock()
+                rq, ref_hidden = agent.forward(robs.obs, ref_hidden)
+                r2 = clock()
+                ref_to_actions(ref_select(rq, robs, fcfg), robs, ids, now, fcfg)
+                r3 = clock()
+                stats.add("ref_featurize", r1 - r0)
+                stats.add("ref_forward", r2 - r1)
+                stats.add("ref_decode", r3 - r2)
+                stats.add("ref_pipeline", r3 - r0)
+
+    rows = [
+        ("featurize", "AH-SMDP  featurize"),
+        ("forward", "AH-SMDP  forward"),
+        ("decode", "AH-SMDP  decode"),
+        ("pipeline", "AH-SMDP  pipeline (sum)"),
+        ("decide", "AH-SMDP  policy.decide()"),
+        ("greedy", "greedy   policy.decide()"),
+    ]
+    if reference is not None:
+        rows += [
+            ("ref_featurize", "before   featurize"),
+            ("ref_forward", "before   forward"),
+            ("ref_decode", "before   decode"),
+            ("ref_pipeline", "before   pipeline (sum)"),
+        ]
+    table = {key: stats.summary(key) for key, _ in rows}
+    print(f"\n  {'per decision':<26} {'median ms':>10} {'p99 ms':>10} {'mean ms':>10}")
+    for key, label in rows:
+        s = table[key]
+        print(f"  {label:<26} {s['median_ms']:>10.3f} {s['p99_ms']:>10.3f} {s['mean_ms']:>10.3f}")
+    g = table["greedy"]
+    ratios = {
+        f"{key}_over_greedy_{m}": table[key][f"{m}_ms"] / g[f"{m}_ms"]
+        for key in ("pipeline", "decide")
+        for m in ("median", "p99")
+    }
+    print(
+        f"\n  AH-SMDP / greedy, median: pipeline {ratios['pipeline_over_greedy_median']:.2f}x, "
+        f"decide() {ratios['decide_over_greedy_median']:.2f}x; p99: pipeline "
+        f"{ratios['pipeline_over_greedy_p99']:.2f}x, decide() {ratios['decide_over_greedy_p99']:.2f}x"
+    )
+    pipe = table["pipeline"]["median_ms"]
+    print(f"  pipeline median {pipe:.3f} ms vs paper ~0.48 ms, target <= 0.2 ms")
+    if reference is not None:
+        speedup = table["ref_featurize"]["median_ms"] / table["featurize"]["median_ms"]
+        print(f"  featurize speed-up over the frozen reference (median): {speedup:.2f}x")
+    return {
+        "bench": "decision",
+        "scenario": args.scenario,
+        "n": args.n,
+        "seed": args.seed,
+        "clock": args.clock,
+        "weights": "checkpoint" if weights.startswith("shipped") else "random",
+        "snapshots": len(snapshots),
+        "decisions": len(snapshots) * args.repeats,
+        **{f"{key}_{m}": round(v, 4) for key, s in table.items() for m, v in s.items()},
+        **{k: round(v, 3) for k, v in ratios.items()},
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--n", type=int, default=50, help="fleet size")
+    parser.add_argument("--seed", type=int, default=0, help="scenario and episode seed")
+    parser.add_argument("--repeats", type=int, default=5, help="passes over the recorded snapshots")
+    parser.add_argument("--scenario", default="multi_constraint")
+    parser.add_argument("--reference", action="store_true", help="also time the frozen pre-optimisation code")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    args = parser.parse_args()
+    print(json.dumps(run(args)))
+
+
+if __name__ == "__main__":
+    main()
