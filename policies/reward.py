@@ -32,7 +32,9 @@ class RewardConfig(BaseModel):
     cost_scale: float = Field(0.01, ge=0)
     # Chemical power that maps c_energy to 1 (about the fast-cruise draw of the default airframe).
     energy_power_ref_w: float = Field(400.0, gt=0)
-    task_reward: float = 1.0  # per completed task, times (1 + priority) / 2
+    task_reward: float = 1.0  # per completed task, times 1 + priority_weight · (priority − 1)
+    # 0: every task counts the same, as the completion rate does (the metric we are judged on).
+    priority_weight: float = Field(0.0, ge=0)
     task_failed_penalty: float = 1.0  # aborted on a constraint (deadline breached while assigned)
     task_expired_penalty: float = 0.5  # nobody took it; shared by the team
     vehicle_lost_penalty: float = 10.0

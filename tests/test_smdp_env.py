@@ -339,8 +339,9 @@ def test_completed_task_pays_its_vehicle(micro: bool) -> None:
     assert len(credited) == 1, diffs
     t0, d = credited[0]
     assert t0 <= t_done
-    # task_reward · (1 + priority) / 2, discounted from the moment of completion to the step start.
-    assert d == pytest.approx((1 + priority) / 2 * gamma ** (t_done - t0), rel=1e-5)
+    # task_reward · (1 + priority_weight · (priority − 1)), discounted from completion to the step start.
+    weight = 1.0 + RewardConfig().priority_weight * (priority - 1)
+    assert d == pytest.approx(weight * gamma ** (t_done - t0), rel=1e-5)
     paying_step = next(r for (s, r, _) in a if s == t0)
     assert paying_step > 0.0
     # Every other step only costs (running costs are negative).
@@ -386,3 +387,20 @@ def test_info_sizes_the_networks() -> None:
     assert info["n_actions"] == obs.avail.shape[1]
     assert info["state_dim"] == obs.state.shape[0]
     assert math.isfinite(float(obs.obs.sum()))
+
+
+def test_priority_weight_scales_the_task_reward() -> None:
+    gamma, priority = 0.999, 3
+    scen = _one_task_scenario(priority)
+    flat = SmdpEnv(EnvConfig(micro=False, gamma_per_s=gamma), scenario=scen)
+    weighted = SmdpEnv(
+        EnvConfig(micro=False, gamma_per_s=gamma, reward=RewardConfig(priority_weight=0.5)), scenario=scen
+    )
+    total_flat = sum(r for _, r, _ in _play_serve(flat))
+    total_weighted = sum(r for _, r, _ in _play_serve(weighted))
+    t_done = flat.world.vehicles[0].last_done_s
+    assert flat.metrics().tasks_completed == weighted.metrics().tasks_completed == 1
+    # 1 + 0.5 · (3 − 1) = 2 instead of 1: one extra task reward, discounted to its step's start,
+    # so between γ^t_done (a step starting at 0) and 1 (a step starting at completion).
+    extra = total_weighted - total_flat
+    assert gamma**t_done - 1e-9 <= extra <= 1.0 + 1e-9

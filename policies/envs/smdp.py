@@ -18,7 +18,9 @@ Alignment of decision epochs:
 - `fixed` (the AH-MDP ablation): an epoch every `fixed_step_s`; the discount is
   γ per step, the same at every step.
 
-Reward attribution: a completed task pays its vehicle `task_reward · (1 + priority) / 2`,
+Reward attribution: a completed task pays its vehicle
+`task_reward · (1 + priority_weight · (priority − 1))` (priority_weight 0 by default:
+every task counts the same, as the completion rate does),
 a failed one costs its vehicle `task_failed_penalty`, an expired one costs the
 team `task_expired_penalty` (split over live agents), a lost vehicle costs
 `vehicle_lost_penalty`; all discounted from the moment they happen.
@@ -326,7 +328,8 @@ class SmdpEnv:
     def _task_ended(self, task: TaskRT, state: TaskState, t: float) -> None:
         r = self.config.reward
         if state is TaskState.COMPLETED and task.assigned >= 0:
-            self._credit(task.assigned, t, r.task_reward * (1 + task.spec.priority) / 2)
+            weight = 1.0 + r.priority_weight * (task.spec.priority - 1)
+            self._credit(task.assigned, t, r.task_reward * weight)
         elif state is TaskState.FAILED and task.assigned >= 0:
             self._credit(task.assigned, t, -r.task_failed_penalty)
         elif state in (TaskState.EXPIRED, TaskState.FAILED):
