@@ -61,19 +61,30 @@ class AhSmdpPolicy:
         self.agent = agent
         self.features = features
         self.micro = micro
-        self._hidden: dict[str, F32] = {}
+        # The GRU state of each vehicle, as one [N, H] array for the fleet order last seen.
+        self._hidden_ids: tuple[str, ...] = ()
+        self._hidden = np.zeros((0, agent.hidden_dim), dtype=np.float32)
 
     def reset(self, seed: int) -> None:
-        self._hidden = {}
+        self._hidden_ids = ()
+        self._hidden = np.zeros((0, self.agent.hidden_dim), dtype=np.float32)
+
+    def _hidden_for(self, ids: tuple[str, ...]) -> F32:
+        if ids == self._hidden_ids:
+            return self._hidden
+        known = {vid: i for i, vid in enumerate(self._hidden_ids)}
+        out = np.zeros((len(ids), self.agent.hidden_dim), dtype=np.float32)
+        for i, vid in enumerate(ids):
+            j = known.get(vid)
+            if j is not None:
+                out[i] = self._hidden[j]
+        return out
 
     def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
         obs = featurize(snapshot, self.features)
         ids = snapshot.fleet.ids
-        zero = np.zeros(self.agent.hidden_dim, dtype=np.float32)
-        hidden = np.stack([self._hidden.get(vid, zero) for vid in ids])
-        q, new_hidden = self.agent.forward(obs.obs, hidden)
-        for i, vid in enumerate(ids):
-            self._hidden[vid] = new_hidden[i]
+        q, self._hidden = self.agent.forward(obs.obs, self._hidden_for(ids))
+        self._hidden_ids = ids
         slots = select_slots(q, obs, self.features)
         actions = slots_to_actions(slots, obs, ids, snapshot.time_s, self.features)
         if self.micro is None:
