@@ -84,6 +84,9 @@ def register(app: typer.Typer, fail: Fail) -> None:
             int,
             typer.Option("--demo-episodes", help="Warm start: first episodes behave as the greedy policy."),
         ] = 0,
+        updates_per_episode: Annotated[
+            int, typer.Option("--updates-per-episode", help="Macro gradient steps after each episode.")
+        ] = 2,
         threads: Annotated[int, typer.Option("--threads", help="Torch CPU threads.")] = 1,
     ) -> None:
         """Train an AH-SMDP policy in the fast simulator; writes checkpoints and metrics.csv into --out."""
@@ -116,6 +119,7 @@ def register(app: typer.Typer, fail: Fail) -> None:
                 seed=seed,
                 episodes=episodes,
                 demo_episodes=demo_episodes,
+                updates_per_episode=updates_per_episode,
                 torch_threads=threads,
             )
         except ValidationError as e:

@@ -26,7 +26,9 @@ class TrainConfig(BaseModel):
     seed: int = Field(0, ge=0)
     episodes: int = Field(1500, ge=1)
     batch_episodes: int = Field(16, ge=1)
-    updates_per_episode: int = Field(1, ge=0)
+    # Two gradient steps per episode: held-out validation completion 0.83–0.85 with one,
+    # 0.89–0.91 with two, at the same episode budget (docs/training.md).
+    updates_per_episode: int = Field(2, ge=0)
     buffer_episodes: int = Field(800, ge=1)
     lr: float = Field(5e-4, gt=0)
     hidden_dim: int = Field(64, ge=4)
