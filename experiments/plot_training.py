@@ -25,13 +25,13 @@ def moving_average(x: np.ndarray, window: int) -> np.ndarray:
     return np.convolve(x, kernel, mode="valid")
 
 
-def flatten_episode(completion: np.ndarray, window: int = 100, tolerance: float = 0.01) -> int:
-    """First episode after which the moving average stays within `tolerance` of its final value."""
+def flatten_episode(completion: np.ndarray, window: int = 100, tolerance: float = 0.02) -> int:
+    """The first episode at which the moving average comes within `tolerance` of its plateau
+    (the mean of the last 300 episodes' completion)."""
     ma = moving_average(completion, window)
-    final = ma[-1]
-    outside = np.flatnonzero(np.abs(ma - final) > tolerance)
-    first_inside = int(outside[-1] + 1) if outside.size else 0
-    return first_inside + window - 1
+    plateau = float(np.mean(completion[-300:]))
+    reached = np.flatnonzero(ma >= plateau - tolerance)
+    return int(reached[0]) + window - 1 if reached.size else len(completion) - 1
 
 
 def main() -> None:
@@ -41,6 +41,7 @@ def main() -> None:
         "--greedy", type=float, default=None, help="greedy's held-out completion, drawn as a line"
     )
     ap.add_argument("--window", type=int, default=100)
+    ap.add_argument("--validation", type=Path, default=None, help="validation.csv of the same run")
     ap.add_argument("--out", type=Path, default=Path("training-curve.png"))
     a = ap.parse_args()
     with a.csv.open() as f:
@@ -58,6 +59,18 @@ def main() -> None:
     )
     if a.greedy is not None:
         ax1.axhline(a.greedy, color="#d94801", ls="--", label=f"greedy, held-out seeds ({a.greedy:.3f})")
+    if a.validation is not None:
+        with a.validation.open() as f:
+            val = list(csv.DictReader(f))
+        ax1.plot(
+            [int(r["episode"]) for r in val],
+            [float(r["completion_rate"]) for r in val],
+            "o-",
+            color="#54278f",
+            ms=3,
+            lw=1,
+            label="validation, greedy decoding (seeds 900–909)",
+        )
     ax1.axvline(flat, color="grey", ls=":", label=f"flattens ≈ episode {flat}")
     ax1.set_ylabel("completion rate")
     ax1.set_ylim(0, 1)

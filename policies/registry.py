@@ -16,8 +16,9 @@ HEURISTICS: dict[str, Callable[[], Policy]] = {
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 PRETRAINED_POLICY = PRETRAINED_DIR / "ahsmdp-multi_constraint"
 
-# What the demo and the daemon use when no policy is named.
-DEFAULT_POLICY = "greedy"
+# What `uavsched demo` uses when no policy is named: the shipped checkpoint. (The daemon's
+# config keeps `greedy` as its default: an operator opts in to a learned policy.)
+DEFAULT_POLICY = "pretrained"
 
 
 class UnknownPolicyError(LookupError):
@@ -38,6 +39,8 @@ def load(name_or_path: str | Path) -> Policy:
     Raises `UnknownPolicyError` for a name that is neither, and
     `policies.ahsmdp.checkpoint.PolicyLoadError` for a checkpoint that cannot be used."""
     key = str(name_or_path)
+    if key == "pretrained" and not (PRETRAINED_POLICY / "manifest.json").is_file():
+        raise UnknownPolicyError(key)
     factory = HEURISTICS.get(key)
     if factory is not None:
         return factory()
