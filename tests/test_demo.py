@@ -25,16 +25,17 @@ from scheduler.cli import app
 from scheduler.demo import DemoOptions, run_demo
 from scheduler.demo.runner import DemoResult
 
-SCENARIO, N, SEED, SPEEDUP = "multi_constraint", 3, 2, 200.0
+SCENARIO, N, SEED, SPEEDUP = "multi_constraint", 3, 2, 100.0
 # Stated tolerance: the demo's completion rate within 20 points of the fast simulator's for
 # the same scenario, seed and policy. Why so wide: with 15 tasks one task is 6.7 points, and the
 # two worlds are one physics but not one realisation: the mock vehicles draw their own gusts
 # (per vehicle, per physics step) where the simulator draws one per leg, PX4's battery failsafes
-# (RTL, land) take over in the mock and not in the simulator, and at 200× every MAVLink report
-# (5 Hz position, 1 Hz battery) is 40–200 mission seconds apart. Measured on multi_constraint
-# N=3, seeds 0–4 at 200×: differences of −1 to +2 tasks (−6.7 to +13.3 points), mean about 0;
-# this seed (2) in four runs: 0.933, 0.933, 0.867, 0.933 against the simulator's 0.867, so the demo
-# also varies from run to run (its decisions follow wall-clock timing).
+# (RTL, land) take over in the mock and not in the simulator, and at 100× every MAVLink report
+# (5 Hz position, 1 Hz battery) is 20–100 mission seconds apart. Measured with greedy on
+# multi_constraint N=3, seeds 0–4 at 200×: differences of −1 to +2 tasks (−6.7 to +13.3 points);
+# with the shipped policy, seed 2: 1.000 twice at 100× against the simulator's 0.933, but 0.733
+# once at 200× on a machine saturated by two training runs — hence 100× here. The demo also
+# varies from run to run (its decisions follow wall-clock timing).
 # Three tasks' margin still fails a broken chain (no dispatch: 0 %; the simulator: 80–93 %).
 TOLERANCE = 0.20
 DemoRun = tuple[DemoResult, Path, str, list[str]]  # the result, --out, what it printed, threads left
