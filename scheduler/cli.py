@@ -427,7 +427,7 @@ def demo(
     ] = uavsched_demo.DEFAULT_SPEEDUP,
     policy: Annotated[
         str | None,
-        typer.Option("--policy", help="Policy name or checkpoint path (default: the default policy)."),
+        typer.Option("--policy", help="Policy name or checkpoint path (default: pretrained)."),
     ] = None,
     mqtt_url: Annotated[
         str | None, typer.Option("--mqtt", help="Use this broker (mqtt://HOST:PORT), not an embedded one.")
