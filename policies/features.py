@@ -771,8 +771,3 @@ def global_state(snap: FleetSnapshot, free: BoolArray, airborne: BoolArray, busy
         dtype=np.float32,
     )
     return np.concatenate([per_vehicle.reshape(-1), per_station, summary]).astype(np.float32)
-
-
-def slot_distance_order(eta_s: F64) -> F64:
-    """Helper for conflict rules: arrival times with empty slots last (a copy)."""
-    return np.where(np.isfinite(eta_s), eta_s, math.inf)
