@@ -17,12 +17,16 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from policies.interface import SpeedLevel
+
 FloatArray = NDArray[np.float32]
 
 CHECKPOINT_M = 500.0
 MICRO_HOVER_S = 10.0
 # A hover is a short pause: at most this many in a row on one leg, then the mask closes it.
 MAX_HOVERS_PER_LEG = 2
+# A diverted vehicle charges to just past the CC–CV knee, as the macro level's Charge does.
+DIVERT_CHARGE_TARGET_SOC = 0.85
 # Scales that bring the micro features to O(1); the area of every built-in scenario is 4 km.
 DISTANCE_SCALE_M = 4000.0
 TIME_SCALE_S = 600.0
@@ -38,6 +42,15 @@ class MicroAction(IntEnum):
 
 
 N_MICRO_ACTIONS = len(MicroAction)
+
+
+def speed_level(action: MicroAction) -> SpeedLevel:
+    """The airspeed a speed action flies (cruise for anything else)."""
+    if action is MicroAction.ECO:
+        return SpeedLevel.ECO
+    if action is MicroAction.FAST:
+        return SpeedLevel.FAST
+    return SpeedLevel.CRUISE
 
 
 class LegOutcome(StrEnum):

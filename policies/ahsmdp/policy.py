@@ -20,14 +20,12 @@ from mock_vehicle.physics.leg import track_ground_speed_m_s
 from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
 from policies.decode import select_slots, slots_to_actions
 from policies.features import FeatureConfig, featurize
-from policies.interface import FleetSnapshot, MacroAction, Serve, SpeedLevel
+from policies.interface import FleetSnapshot, MacroAction, Serve
 from policies.masking import MaskingConfig, micro_mask
-from policies.micro import LegOutcome, MicroAction, MicroContext, micro_features
+from policies.micro import LegOutcome, MicroAction, MicroContext, micro_features, speed_level
 from policies.reward import RewardConfig
 
 F32 = NDArray[np.float32]
-
-_SPEED_OF = {MicroAction.ECO: SpeedLevel.ECO, MicroAction.FAST: SpeedLevel.FAST}
 
 
 class GreedyMicro:
@@ -120,4 +118,4 @@ class AhSmdpPolicy:
             service_s=task.service_s,
         )
         choice = self.micro.choose(ctx)
-        return Serve(action.task_id, _SPEED_OF.get(choice, SpeedLevel.CRUISE))
+        return Serve(action.task_id, speed_level(choice))

@@ -54,12 +54,14 @@ from policies.interface import (
 )
 from policies.micro import (
     CHECKPOINT_M,
+    DIVERT_CHARGE_TARGET_SOC,
     MAX_HOVERS_PER_LEG,
     MICRO_HOVER_S,
     LegOutcome,
     MicroAction,
     MicroContext,
     MicroHook,
+    speed_level,
 )
 from policies.sim.metrics import EpisodeMetrics
 
@@ -70,7 +72,6 @@ FloatArray = NDArray[np.float64]
 TIME_EPS_S = 1e-6
 # A vehicle asked more often than this at one instant holds until the next epoch.
 MAX_DECISIONS_PER_INSTANT = 4
-_MICRO_SPEEDS = {MicroAction.ECO: SpeedLevel.ECO, MicroAction.FAST: SpeedLevel.FAST}
 
 
 class StepKind(Enum):
@@ -577,9 +578,7 @@ class FleetWorld(abc.ABC):
                 StepKind.HOVER, power_w=self.hover_power_w, until_s=t + MICRO_HOVER_S, micro_hover=True
             )
         v.micro_hovers = 0
-        level = {MicroAction.ECO: SpeedLevel.ECO, MicroAction.FAST: SpeedLevel.FAST}.get(
-            action, SpeedLevel.CRUISE
-        )
+        level = speed_level(action)
         airspeed = self.airspeed_for(level, ue, un)
         if self.ground_speed(ue, un, airspeed, self.wind_e, self.wind_n) <= 0.0:
             airspeed = leg.airspeed_m_s  # the macro level's speed is known to be flyable
@@ -618,7 +617,7 @@ class FleetWorld(abc.ABC):
         nearest = min(
             self.stations, key=lambda s: math.hypot(s.spec.east_m - v.east, s.spec.north_m - v.north)
         )
-        v.plan = deque(self.build_plan(v, Charge(nearest.spec.id, 0.85, SpeedLevel.ECO)))
+        v.plan = deque(self.build_plan(v, Charge(nearest.spec.id, DIVERT_CHARGE_TARGET_SOC, SpeedLevel.ECO)))
 
     # ---- tasks ----
 
