@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import socket
 from collections.abc import AsyncIterator
+from typing import Final
 
 import aiomqtt
 import pytest
@@ -68,6 +69,26 @@ async def collecting(client: aiomqtt.Client) -> AsyncIterator[list[aiomqtt.Messa
             await task
 
 
+SENTINEL: Final = b"sentinel"
+
+
+async def until_sentinel(
+    client: aiomqtt.Client, got: list[aiomqtt.Message], topic: str, timeout_s: float = 5.0
+) -> list[bytes]:
+    """Publish a sentinel on `topic` (which `client` is subscribed to) and wait for it to come back.
+
+    The broker sends a client its messages in order on one connection, so whatever it had for
+    `client` before the sentinel (a duplicate, a stray retained message) has arrived by then:
+    the payloads before the sentinel are all there is, without waiting for a time that only
+    probably suffices."""
+    await client.publish(topic, SENTINEL, qos=1)
+    async with asyncio.timeout(timeout_s):
+        while not any(m.payload == SENTINEL for m in got):
+            await asyncio.sleep(0.01)
+    payloads = [m.payload for m in got]
+    return [p for p in payloads[: payloads.index(SENTINEL)] if isinstance(p, bytes)]
+
+
 async def test_port_zero_picks_a_free_port_and_gives_it_back() -> None:
     async with EmbeddedBroker() as broker:
         assert broker.host == HOST
@@ -125,19 +146,16 @@ async def test_retained_messages_go_to_later_subscribers_and_only_to_them() -> N
         async with aiomqtt.Client(HOST, broker.port, identifier="eb-late") as late:
             await late.subscribe("uavsched/t/vehicles/+/state", qos=1)
             async with collecting(late) as got:
-                async with asyncio.timeout(5.0):
-                    while not got:
-                        await asyncio.sleep(0.01)
-                await asyncio.sleep(0.2)
+                before = await until_sentinel(late, got, "uavsched/t/vehicles/sentinel/state")
             # A client subscribed to something else hears nothing of it (amqtt alone would send
             # every retained message matching any client's filter on connect).
             async with aiomqtt.Client(HOST, broker.port, identifier="eb-other") as other:
                 await other.subscribe("elsewhere/#", qos=1)
                 async with collecting(other) as other_got:
-                    await asyncio.sleep(0.3)
-    assert [m.payload for m in got] == [b'{"soc": 79}']  # the newest one, once
+                    other_before = await until_sentinel(other, other_got, "elsewhere/sentinel")
+    assert before == [b'{"soc": 79}']  # the newest one, once
     assert got[0].retain
-    assert other_got == []
+    assert other_before == []
 
 
 async def test_persistent_session_gets_what_was_sent_while_away() -> None:
@@ -152,9 +170,12 @@ async def test_persistent_session_gets_what_was_sent_while_away() -> None:
         again = bus(broker, "eb-daemon")
         again.subscribe("uavsched/t/tasks/submit", inbox.handler)
         async with again:
-            got = await inbox.wait_for(1)
-            await asyncio.sleep(0.2)
-    assert got == [("uavsched/t/tasks/submit", b"while away")]  # delivered, and once
+            await inbox.wait_for(1)
+            await again.wait_connected()
+            # A later message on the same session comes after any redelivery of the first.
+            assert await again.publish("uavsched/t/tasks/submit", SENTINEL)
+            got = await inbox.wait_for(2)
+    assert got == [("uavsched/t/tasks/submit", b"while away"), ("uavsched/t/tasks/submit", SENTINEL)]
 
 
 async def test_persistent_session_with_aiomqtt_and_a_clean_one_forgets() -> None:
@@ -166,10 +187,11 @@ async def test_persistent_session_with_aiomqtt_and_a_clean_one_forgets() -> None
             await op.publish("q/1", b"queued", qos=1)
         received: dict[str, list[object]] = {}
         for identifier, clean in (("eb-keep", False), ("eb-forget", True)):
-            async with aiomqtt.Client(HOST, broker.port, identifier=identifier, clean_session=clean) as c:
-                async with collecting(c) as got:
-                    await asyncio.sleep(0.3)
-                received[identifier] = [m.payload for m in got]
+            client = aiomqtt.Client(HOST, broker.port, identifier=identifier, clean_session=clean)
+            async with client as c, collecting(c) as got:
+                # The clean session has no subscription left: it needs one to hear the sentinel.
+                await c.subscribe("q/#", qos=1)
+                received[identifier] = await until_sentinel(c, got, "q/sentinel")
     assert received == {"eb-keep": [b"queued"], "eb-forget": []}
 
 
