@@ -185,7 +185,7 @@ async def test_persistent_session_with_aiomqtt_and_a_clean_one_forgets() -> None
                 await c.subscribe("q/#", qos=1)
         async with aiomqtt.Client(HOST, broker.port, identifier="eb-op") as op:
             await op.publish("q/1", b"queued", qos=1)
-        received: dict[str, list[object]] = {}
+        received: dict[str, list[bytes]] = {}
         for identifier, clean in (("eb-keep", False), ("eb-forget", True)):
             client = aiomqtt.Client(HOST, broker.port, identifier=identifier, clean_session=clean)
             async with client as c, collecting(c) as got:
