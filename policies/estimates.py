@@ -63,6 +63,20 @@ class SpecCosts:
     def landing_s(self) -> float:
         return self.cruise_alt_m / self.descent_rate_m_s
 
+    @property
+    def takeoff_j(self) -> float:
+        return self.climb_w * self.cruise_alt_m / self.climb_rate_m_s
+
+    def service_costs(
+        self, service_s: FloatArray, landed: NDArray[np.bool_]
+    ) -> tuple[FloatArray, FloatArray]:
+        """(seconds from arriving over a task to the end of its service, chemical energy in J
+        from arriving over it to being back at cruise altitude) for each task: hovering through
+        the service, or landing, serving with the motors idle and taking off again."""
+        time_s = service_s + np.where(landed, self.landing_s, 0.0)
+        energy_j = np.where(landed, self.landing_j + self.takeoff_j, service_s * self.hover_w)
+        return time_s, energy_j
+
 
 _CACHE: dict[int, tuple[VehicleSpec, SpecCosts]] = {}
 
@@ -94,3 +108,21 @@ def leg_durations_s(
     vg, ok = ground_speed_m_s(de / safe, dn / safe, airspeed, we, wn)
     dur = np.where(dist > 0.0, dist / np.where(ok, vg, 1.0), 0.0)
     return np.where(ok | (dist == 0.0), dur, np.inf), dist
+
+
+def exit_energy_j(
+    from_e: FloatArray,
+    from_n: FloatArray,
+    st_e: FloatArray,
+    st_n: FloatArray,
+    c: SpecCosts,
+    we: float,
+    wn: float,
+) -> FloatArray:
+    """Chemical energy (J) from each point (1-D arrays) to the quickest station at cruise,
+    landing included: the way home every plan keeps in hand (greedy, the solver baselines)."""
+    home_s, _ = leg_durations_s(
+        from_e[:, None], from_n[:, None], st_e[None, :], st_n[None, :], c.cruise_airspeed_m_s, we, wn
+    )
+    exit_j: FloatArray = home_s.min(axis=1) * c.cruise_w + c.landing_j
+    return exit_j

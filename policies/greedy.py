@@ -4,7 +4,8 @@ At each decision epoch, for every free vehicle and open task it computes
 (vectorised, in the mean wind, at cruise airspeed):
 
 - the arrival time: climb to cruise altitude if needed, then the leg;
-- whether the service can end by the deadline, with a margin on travel time;
+- whether the service can end by the deadline, with a margin on travel time
+  (a landed service first lands, then serves with the motors idle);
 - the energy to get there, serve, and still reach the cheapest station and
   land, with a margin for gusts, against the charge above a reserve.
 
@@ -29,7 +30,7 @@ from numpy.typing import NDArray
 
 from mock_vehicle.physics.charging import charge_time_s
 from mock_vehicle.physics.leg import J_PER_WH
-from policies.estimates import SpecCosts, leg_durations_s, spec_costs
+from policies.estimates import SpecCosts, exit_energy_j, leg_durations_s, spec_costs
 from policies.interface import (
     Charge,
     FleetSnapshot,
@@ -84,17 +85,10 @@ class GreedyPolicy:
             tk_n = np.array([t.north_m for t in tasks])
             deadline = np.array([t.deadline_s for t in tasks])
             service = np.array([t.service_s for t in tasks])
+            landed = np.array([t.service_landed for t in tasks], dtype=np.bool_)
+            stay_s, stay_j = c.service_costs(service, landed)
             priority = np.array([t.priority for t in tasks], dtype=np.float64)
-            home_s, _ = leg_durations_s(
-                tk_e[:, None],
-                tk_n[:, None],
-                st_e[None, :],
-                st_n[None, :],
-                c.cruise_airspeed_m_s,
-                we,
-                wn,
-            )
-            exit_j = home_s.min(axis=1) * c.cruise_w + c.landing_j
+            exit_j = exit_energy_j(tk_e, tk_n, st_e, st_n, c, we, wn)
             fe = fleet.east_m[free_idx]
             fn = fleet.north_m[free_idx]
             climb_s = np.maximum(0.0, c.cruise_alt_m - fleet.alt_m[free_idx]) / c.climb_rate_m_s
@@ -113,12 +107,9 @@ class GreedyPolicy:
                 wn,
             )
             arrival = now + climb_s[:, None] + leg_s * cfg.time_margin
-            on_time = arrival + service[None, :] <= deadline[None, :]
+            on_time = arrival + stay_s[None, :] <= deadline[None, :]
             need_j = (
-                climb_s[:, None] * c.climb_w
-                + leg_s * c.cruise_w
-                + service[None, :] * c.hover_w
-                + exit_j[None, :]
+                climb_s[:, None] * c.climb_w + leg_s * c.cruise_w + stay_j[None, :] + exit_j[None, :]
             ) * cfg.energy_margin
             reachable = need_j <= avail_j[:, None]
             feasible = on_time & reachable & np.isfinite(leg_s)
@@ -169,6 +160,14 @@ class GreedyPolicy:
             return Hold()  # nothing to do, or energy-limited with a full pack: charging won't help
         station = self._best_station(snap, v, c, claims)
         return Charge(station.id, self._target(station))
+
+    def idle_action(
+        self, snap: FleetSnapshot, v: VehicleView, energy_limited: bool, claims: dict[str, int]
+    ) -> MacroAction:
+        """Greedy's rule for a free vehicle without a task (charge, top up, land or hold);
+        `claims` counts the charges already sent to each station at this epoch. The solver
+        baselines use it as their charging rule."""
+        return self._idle_action(snap, v, energy_limited, spec_costs(snap.spec), claims)
 
     def _target(self, station: StationView) -> float:
         return 1.0 if station.swap_time_s is not None else self.config.charge_target_soc

@@ -1,0 +1,507 @@
+"""The routing instance every solver baseline shares, built from a `FleetSnapshot`.
+
+A rolling-horizon solver sees, at a decision epoch, a vehicle-routing problem with
+time windows and an energy budget. This module builds it once, solver-independent
+(OR-Tools and PyVRP read the same arrays), and turns a planned route back into the
+`MacroAction` a vehicle starts now.
+
+Nodes, in this order (`RoutingInstance` has the index ranges):
+
+- one **start** per vehicle that is not lost: where and when it is expected free.
+  A free vehicle starts now where it is; a busy one enters the plan when it frees
+  up (`expected_start`): at its task once the service ends, or landed at a station
+  once its charge ends. A policy's own record of what it told each vehicle
+  (`Commitment`) sharpens the estimate for a vehicle in the middle of a service;
+- every open, unassigned **task** (or any task list the caller passes: the clairvoyant
+  plan passes all of the episode's);
+- every **station** (optional recharging visits; a solver may ignore them);
+- one **end** node: every route ends there; the arc into it from a task carries the
+  way home.
+
+Costs come from `policies.estimates`, the same closed forms greedy reasons with, in
+the mean wind, at one planned airspeed (`RoutingConfig.speed`):
+
+- `travel_s[i, j]`: the leg i → j (× `time_margin`), plus the climb to cruise
+  altitude when i is on the ground and the landing when j is a station; arcs into
+  the end take no time;
+- `service_s[i]`: the hover at a task, the charge at a station (from the reserve to
+  the charge target: an upper bound, pad queues not counted), 0 elsewhere;
+- `energy_j[i, j]`: the service at i, the climb, the leg and the landing
+  (× `energy_margin`); into the end from a task, the service there and the way home
+  to the quickest station, landing included (`estimates.exit_energy_j`); from a start
+  or a station into the end, nothing (an empty route asks nothing of a vehicle);
+- `energy_budget_j[k]`: the charge above the reserve (`reserve_soc`) of start k
+  when it frees up; `charge_budget_j[k]`: the same after a charge to the target.
+
+Greedy's margins and reserve are the defaults, so a route that fits its budget
+leaves a vehicle the same way home greedy would insist on.
+
+Time windows are on arrival: a task is `window_open_s` (its release) … `window_close_s`
+(its deadline minus its service, since the simulator aborts a service that cannot end
+by the deadline). A vehicle can only be sent to a released task, so in a schedule it
+leaves for a task no earlier than the release (`schedule_route`); in a rolling-horizon
+instance every task is released already and the two readings agree.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mock_vehicle.physics.charging import charge_time_s
+from mock_vehicle.physics.leg import J_PER_WH
+from policies.estimates import SpecCosts, exit_energy_j, leg_durations_s, spec_costs
+from policies.greedy import GreedyConfig
+from policies.interface import (
+    Charge,
+    FleetSnapshot,
+    Hold,
+    MacroAction,
+    Serve,
+    SpeedLevel,
+    StationView,
+    TaskView,
+    VehicleStatus,
+)
+
+FloatArray = NDArray[np.float64]
+
+_GREEDY = GreedyConfig()
+
+
+@dataclass(frozen=True)
+class RoutingConfig:
+    """Margins, reserve and the planned airspeed (greedy's values by default)."""
+
+    reserve_soc: float = _GREEDY.reserve_soc
+    energy_margin: float = _GREEDY.energy_margin
+    time_margin: float = _GREEDY.time_margin
+    charge_target_soc: float = _GREEDY.charge_target_soc
+    speed: SpeedLevel = SpeedLevel.CRUISE
+
+    def __post_init__(self) -> None:
+        if self.speed is SpeedLevel.ECO:
+            raise ValueError("RoutingConfig.speed: plan legs at cruise or fast (eco depends on the track)")
+        if not 0.0 <= self.reserve_soc < 1.0:
+            raise ValueError(f"RoutingConfig.reserve_soc must be in [0, 1), got {self.reserve_soc}")
+        if self.energy_margin < 1.0 or self.time_margin < 1.0:
+            raise ValueError("RoutingConfig margins must be ≥ 1")
+        if not self.reserve_soc < self.charge_target_soc <= 1.0:
+            raise ValueError("RoutingConfig.charge_target_soc must be in (reserve_soc, 1]")
+
+
+@dataclass(frozen=True)
+class Commitment:
+    """What a policy last told a vehicle, at what time, and when it expects it free again."""
+
+    action: MacroAction
+    issued_s: float
+    free_at_s: float
+
+
+@dataclass(frozen=True)
+class VehicleStart:
+    """Where, when and with what charge a vehicle enters the plan."""
+
+    vehicle_id: str
+    fleet_index: int
+    free: bool  # free now (the plan's first step is started now)
+    time_s: float
+    east_m: float
+    north_m: float
+    alt_m: float
+    soc: float
+    capacity_wh: float
+    station_id: str | None = None  # landed at this station
+
+    @property
+    def on_ground(self) -> bool:
+        return self.alt_m <= 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class RoutingInstance:
+    """One epoch's routing problem; see the module docstring for the node layout and units."""
+
+    time_s: float
+    config: RoutingConfig
+    starts: tuple[VehicleStart, ...]
+    tasks: tuple[TaskView, ...]
+    stations: tuple[StationView, ...]
+    travel_s: FloatArray  # (nodes, nodes); inf where a leg cannot be flown
+    energy_j: FloatArray  # (nodes, nodes)
+    service_s: FloatArray  # (nodes,)
+    window_open_s: FloatArray  # (nodes,) on arrival
+    window_close_s: FloatArray  # (nodes,) on arrival
+    energy_budget_j: FloatArray  # (vehicles,)
+    charge_budget_j: FloatArray  # (vehicles,)
+    station_target_soc: FloatArray  # (stations,) the soc a station visit charges to
+    _task_node: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n_vehicles(self) -> int:
+        return len(self.starts)
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.service_s)
+
+    @property
+    def task_nodes(self) -> range:
+        v = len(self.starts)
+        return range(v, v + len(self.tasks))
+
+    @property
+    def station_nodes(self) -> range:
+        first = len(self.starts) + len(self.tasks)
+        return range(first, first + len(self.stations))
+
+    @property
+    def end_node(self) -> int:
+        return self.n_nodes - 1
+
+    def is_task(self, node: int) -> bool:
+        return node in self.task_nodes
+
+    def is_station(self, node: int) -> bool:
+        return node in self.station_nodes
+
+    def task_of(self, node: int) -> TaskView:
+        return self.tasks[node - len(self.starts)]
+
+    def station_of(self, node: int) -> StationView:
+        return self.stations[node - len(self.starts) - len(self.tasks)]
+
+    def node_of_task(self, task_id: str) -> int:
+        return self._task_node[task_id]
+
+    def start_index(self, vehicle_id: str) -> int | None:
+        for k, s in enumerate(self.starts):
+            if s.vehicle_id == vehicle_id:
+                return k
+        return None
+
+
+# ---------------------------------------------------------------- busy vehicles
+
+
+def _leg_s(
+    c: SpecCosts, e0: float, n0: float, e1: float, n1: float, airspeed: float, we: float, wn: float
+) -> float:
+    dur, _ = leg_durations_s(np.array(e0), np.array(n0), np.array(e1), np.array(n1), airspeed, we, wn)
+    return float(dur)
+
+
+def _speed_of(action: MacroAction | None) -> SpeedLevel:
+    return action.speed if isinstance(action, Serve | Charge) else SpeedLevel.CRUISE
+
+
+def _airspeed_power(c: SpecCosts, level: SpeedLevel) -> tuple[float, float]:
+    if level is SpeedLevel.FAST:
+        return c.max_airspeed_m_s, c.max_w
+    return c.cruise_airspeed_m_s, c.cruise_w  # eco is close to cruise in time; cruise is the estimate
+
+
+def _heading_station(snap: FleetSnapshot, i: int) -> StationView:
+    """The station a vehicle without a task is making for: the one its velocity points at,
+    else (hovering, climbing, landing) the nearest."""
+    f = snap.fleet
+    e, n = float(f.east_m[i]), float(f.north_m[i])
+    ve, vn = float(f.vel_east_m_s[i]), float(f.vel_north_m_s[i])
+    speed = math.hypot(ve, vn)
+
+    def score(s: StationView) -> float:
+        de, dn = s.east_m - e, s.north_m - n
+        dist = math.hypot(de, dn)
+        if speed < 0.5 or dist < 1.0:
+            return dist
+        return -(de * ve + dn * vn) / (dist * speed)  # most aligned first
+
+    return min(snap.stations, key=score)
+
+
+def _pad_wait_s(st: StationView, arrive_s: float) -> float:
+    """Expected wait for a pad at `arrive_s`: none when one is free, else until the
+    pad that frees after the queue ahead (a coarse estimate)."""
+    if st.pads_busy + st.queue_length < st.pads:
+        return 0.0
+    frees = sorted(st.pad_free_at_s)
+    if not frees:
+        return 0.0
+    k = min(st.queue_length, len(frees) - 1)
+    return max(0.0, frees[k] - arrive_s)
+
+
+def expected_start(
+    snap: FleetSnapshot,
+    i: int,
+    config: RoutingConfig,
+    hint: Commitment | None = None,
+) -> VehicleStart | None:
+    """When, where and with what charge vehicle `i` of the snapshot frees up; None if lost."""
+    f = snap.fleet
+    status = f.status[i]
+    if status is VehicleStatus.LOST:
+        return None
+    c = spec_costs(snap.spec)
+    now = snap.time_s
+    vid, cap = f.ids[i], float(f.usable_capacity_wh[i])
+    e, n, alt, soc = float(f.east_m[i]), float(f.north_m[i]), float(f.alt_m[i]), float(f.soc[i])
+    here = f.station_id[i] if alt <= 0.0 else None
+    if bool(f.free[i]):
+        return VehicleStart(vid, i, True, now, e, n, alt, soc, cap, here)
+    we, wn = snap.wind_east_m_s, snap.wind_north_m_s
+    action = hint.action if hint is not None else None
+    cap_j = cap * J_PER_WH
+    task_id = f.task_id[i]
+    if task_id is not None:
+        task = next((t for t in snap.tasks if t.id == task_id), None)
+        if task is not None:
+            return _start_after_task(snap, i, task, c, config, hint)
+    # Not on a task: on the way to a station, landing, queued or charging.
+    if f.station_id[i] is not None:
+        st = snap.station(f.station_id[i])  # type: ignore[arg-type]
+    elif isinstance(action, Charge):
+        st = snap.station(action.station_id)
+    else:
+        st = _heading_station(snap, i)
+    target = (
+        action.target_soc
+        if isinstance(action, Charge)
+        else (1.0 if st.swap_time_s is not None else config.charge_target_soc)
+    )
+    t, used_j = now, 0.0
+    if status is VehicleStatus.LANDING:
+        t += alt / c.descent_rate_m_s
+        used_j += c.land_w * alt / c.descent_rate_m_s
+    elif alt > 0.0:
+        climb_s = max(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
+        airspeed, power_w = _airspeed_power(c, _speed_of(action))
+        leg = _leg_s(c, e, n, st.east_m, st.north_m, airspeed, we, wn)
+        if not math.isfinite(leg):
+            leg = _leg_s(c, e, n, st.east_m, st.north_m, c.max_airspeed_m_s, we, wn)
+        t += climb_s + leg + c.landing_s
+        used_j += climb_s * c.climb_w + leg * power_w + c.landing_j
+    soc_at = max(0.0, soc - used_j / cap_j)
+    if status is not VehicleStatus.CHARGING:
+        t += _pad_wait_s(st, t)
+    if soc_at < target:
+        t += charge_time_s(soc_at, min(target, 0.99) if st.swap_time_s is None else target, cap, st.charger)
+        soc_at = target
+    return VehicleStart(vid, i, False, t, st.east_m, st.north_m, 0.0, soc_at, cap, st.id)
+
+
+def _start_after_task(
+    snap: FleetSnapshot,
+    i: int,
+    task: TaskView,
+    c: SpecCosts,
+    config: RoutingConfig,
+    hint: Commitment | None,
+) -> VehicleStart:
+    f = snap.fleet
+    now = snap.time_s
+    e, n, alt, soc = float(f.east_m[i]), float(f.north_m[i]), float(f.alt_m[i]), float(f.soc[i])
+    cap = float(f.usable_capacity_wh[i])
+    if f.status[i] is VehicleStatus.SERVING:
+        if hint is not None and isinstance(hint.action, Serve) and hint.action.task_id == task.id:
+            # It may have arrived late (gusts): then a tenth of the service is left at least.
+            rest_s = max(hint.free_at_s - now, 0.1 * task.service_s)
+        else:
+            rest_s = task.service_s  # when the service began is unknown: the whole of it
+        t = now + min(rest_s, task.service_s)
+        used_j = (t - now) * c.hover_w
+    else:
+        airspeed, power_w = _airspeed_power(c, _speed_of(hint.action if hint is not None else None))
+        climb_s = max(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
+        leg = _leg_s(c, e, n, task.east_m, task.north_m, airspeed, snap.wind_east_m_s, snap.wind_north_m_s)
+        if not math.isfinite(leg):
+            leg = math.hypot(task.east_m - e, task.north_m - n) / max(
+                1.0, math.hypot(float(f.vel_east_m_s[i]), float(f.vel_north_m_s[i]))
+            )
+        t = now + climb_s + leg + task.service_s
+        used_j = climb_s * c.climb_w + leg * power_w + task.service_s * c.hover_w
+    soc_at = max(0.0, soc - used_j / (cap * J_PER_WH))
+    return VehicleStart(f.ids[i], i, False, t, task.east_m, task.north_m, c.cruise_alt_m, soc_at, cap)
+
+
+# ---------------------------------------------------------------- the instance
+
+
+def build_instance(
+    snap: FleetSnapshot,
+    config: RoutingConfig | None = None,
+    commitments: Mapping[str, Commitment] | None = None,
+    tasks: Sequence[TaskView] | None = None,
+    starts: Sequence[VehicleStart] | None = None,
+) -> RoutingInstance:
+    """The routing problem of this epoch.
+
+    `tasks` defaults to the snapshot's open, unassigned tasks; `starts` to
+    `expected_start` of every vehicle not lost (with `commitments` as hints)."""
+    cfg = config or RoutingConfig()
+    hints = commitments or {}
+    if starts is None:
+        found = (expected_start(snap, i, cfg, hints.get(vid)) for i, vid in enumerate(snap.fleet.ids))
+        starts = [s for s in found if s is not None]
+    if tasks is None:
+        tasks = [t for t in snap.tasks if t.assigned_to is None]
+    return _assemble(snap, cfg, tuple(starts), tuple(tasks))
+
+
+def _assemble(
+    snap: FleetSnapshot, cfg: RoutingConfig, starts: tuple[VehicleStart, ...], tasks: tuple[TaskView, ...]
+) -> RoutingInstance:
+    c = spec_costs(snap.spec)
+    stations = snap.stations
+    nv, nt, ns = len(starts), len(tasks), len(stations)
+    n_real = nv + nt + ns
+    we, wn = snap.wind_east_m_s, snap.wind_north_m_s
+    pe = np.array([s.east_m for s in starts] + [t.east_m for t in tasks] + [s.east_m for s in stations])
+    pn = np.array([s.north_m for s in starts] + [t.north_m for t in tasks] + [s.north_m for s in stations])
+    airspeed, power_w = _airspeed_power(c, cfg.speed)
+    leg_s, _ = leg_durations_s(pe[:, None], pn[:, None], pe[None, :], pn[None, :], airspeed, we, wn)
+    climb_s = np.zeros(n_real)
+    climb_s[:nv] = [max(0.0, c.cruise_alt_m - s.alt_m) / c.climb_rate_m_s for s in starts]
+    climb_s[nv + nt :] = c.cruise_alt_m / c.climb_rate_m_s
+    to_station = np.zeros(n_real, dtype=bool)
+    to_station[nv + nt :] = True
+    moving = leg_s > 0.0  # no climb nor landing for a zero-length arc (i → i, or start at a station)
+    land_s = np.where(to_station[None, :] & moving, c.landing_s, 0.0)
+    land_j = np.where(to_station[None, :] & moving, c.landing_j, 0.0)
+    up_s = np.where(moving, climb_s[:, None], 0.0)
+
+    caps = np.array([s.capacity_wh for s in starts])
+    target = np.array([1.0 if s.swap_time_s is not None else cfg.charge_target_soc for s in stations])
+    cap_ref = float(caps.max()) if nv else snap.spec.battery_capacity_wh
+    service = np.zeros(n_real + 1)
+    service[nv : nv + nt] = [t.service_s for t in tasks]
+    service[nv + nt : n_real] = [
+        charge_time_s(
+            cfg.reserve_soc, min(float(target[k]), 0.99) if s.swap_time_s is None else 1.0, cap_ref, s.charger
+        )
+        for k, s in enumerate(stations)
+    ]
+    hover_j = np.zeros(n_real)
+    hover_j[nv : nv + nt] = service[nv : nv + nt] * c.hover_w
+
+    travel = np.zeros((n_real + 1, n_real + 1))
+    travel[:n_real, :n_real] = leg_s * cfg.time_margin + up_s + land_s
+    energy = np.zeros((n_real + 1, n_real + 1))
+    energy[:n_real, :n_real] = (
+        hover_j[:, None] + up_s * c.climb_w + leg_s * power_w + land_j
+    ) * cfg.energy_margin
+    st_e = np.array([s.east_m for s in stations])
+    st_n = np.array([s.north_m for s in stations])
+    if nt:
+        home = exit_energy_j(pe[nv : nv + nt], pn[nv : nv + nt], st_e, st_n, c, we, wn)
+        energy[nv : nv + nt, n_real] = (hover_j[nv : nv + nt] + home) * cfg.energy_margin
+    np.fill_diagonal(travel, 0.0)
+    np.fill_diagonal(energy, 0.0)
+
+    w_open = np.zeros(n_real + 1)
+    w_close = np.full(n_real + 1, math.inf)
+    w_open[:nv] = w_close[:nv] = [s.time_s for s in starts]
+    w_open[nv : nv + nt] = [t.release_s for t in tasks]
+    w_close[nv : nv + nt] = [t.deadline_s - t.service_s for t in tasks]
+    soc = np.array([s.soc for s in starts])
+    budget = np.maximum(0.0, soc - cfg.reserve_soc) * caps * J_PER_WH
+    charged = np.maximum(0.0, np.maximum(soc, cfg.charge_target_soc) - cfg.reserve_soc) * caps * J_PER_WH
+    return RoutingInstance(
+        time_s=snap.time_s,
+        config=cfg,
+        starts=starts,
+        tasks=tasks,
+        stations=stations,
+        travel_s=travel,
+        energy_j=energy,
+        service_s=service,
+        window_open_s=w_open,
+        window_close_s=w_close,
+        energy_budget_j=budget,
+        charge_budget_j=charged,
+        station_target_soc=target,
+        _task_node={t.id: nv + j for j, t in enumerate(tasks)},
+    )
+
+
+# ---------------------------------------------------------------- reading a route
+
+
+@dataclass(frozen=True)
+class RouteSchedule:
+    """A route flown as planned: arrival at each visit, the energy left above the reserve
+    after it (J, margins included), and what breaks it (empty when feasible)."""
+
+    arrival_s: tuple[float, ...]
+    energy_left_j: tuple[float, ...]
+    end_energy_left_j: float
+    violations: tuple[str, ...]
+
+    @property
+    def feasible(self) -> bool:
+        return not self.violations
+
+
+def schedule_route(inst: RoutingInstance, k: int, route: Sequence[int]) -> RouteSchedule:
+    """Fly start `k`'s route (task and station nodes, start and end excluded) through the
+    instance's matrices: leave each node when its service ends, but not before the next
+    task's release; arrive within the window; a station visit charges to its target."""
+    prev, ready = k, inst.starts[k].time_s
+    left = float(inst.energy_budget_j[k])
+    arrivals: list[float] = []
+    lefts: list[float] = []
+    problems: list[str] = []
+    for node in route:
+        if not (inst.is_task(node) or inst.is_station(node)):
+            problems.append(f"node {node} is neither a task nor a station")
+            break
+        depart = max(ready, float(inst.window_open_s[node]))
+        arrive = depart + float(inst.travel_s[prev, node])
+        left -= float(inst.energy_j[prev, node])
+        if not math.isfinite(arrive):
+            problems.append(f"leg {prev} → {node} cannot be flown")
+        elif arrive > inst.window_close_s[node] + 1e-6:
+            problems.append(f"node {node} reached at {arrive:.0f} s, after its window closes")
+        if left < -1e-6:
+            problems.append(f"node {node}: energy short by {-left:.0f} J")
+        if inst.is_station(node):
+            left = float(inst.charge_budget_j[k])
+        arrivals.append(float(arrive))
+        lefts.append(left)
+        ready = arrive + float(inst.service_s[node])
+        prev = node
+    end_left = left - float(inst.energy_j[prev, inst.end_node])
+    if end_left < -1e-6:
+        problems.append(f"no way home after node {prev}: short by {-end_left:.0f} J")
+    return RouteSchedule(tuple(arrivals), tuple(lefts), end_left, tuple(problems))
+
+
+def first_action(inst: RoutingInstance, route: Sequence[int], speed: SpeedLevel) -> MacroAction | None:
+    """The macro action that starts a route now (None for an empty route: the caller's
+    idle rule applies). A task not yet released is waited for, landed or hovering."""
+    if not route:
+        return None
+    node = route[0]
+    if inst.is_task(node):
+        task = inst.task_of(node)
+        if task.release_s > inst.time_s + 1e-6:
+            return Hold(until_s=task.release_s)
+        return Serve(task.id, speed)
+    if inst.is_station(node):
+        k = node - inst.station_nodes.start
+        return Charge(inst.station_of(node).id, float(inst.station_target_soc[k]), speed)
+    raise ValueError(f"route starts at node {node}, which is neither a task nor a station")
+
+
+def commitment_for(inst: RoutingInstance, k: int, route: Sequence[int], action: MacroAction) -> Commitment:
+    """The record a policy keeps of `action`, sent to start k now: when it expects it free."""
+    free_at = inst.time_s
+    if isinstance(action, Serve | Charge) and route:
+        sched = schedule_route(inst, k, route[:1])
+        free_at = sched.arrival_s[0] + float(inst.service_s[route[0]])
+    return Commitment(action, inst.time_s, free_at)
