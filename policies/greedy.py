@@ -113,7 +113,7 @@ class GreedyPolicy:
             ) * cfg.energy_margin
             reachable = need_j <= avail_j[:, None]
             feasible = on_time & reachable & np.isfinite(leg_s)
-            energy_limited = (on_time & ~reachable).any(axis=1)
+            energy_limited: NDArray[np.bool_] = np.asarray((on_time & ~reachable).any(axis=1))
             # Earliest arrival first; priority and deadline break ties.
             score = np.where(feasible, arrival - 1e-3 * priority[None, :] + 1e-9 * deadline[None, :], np.inf)
             for _ in range(len(free_ids)):
