@@ -13,7 +13,7 @@ publishes `VehicleEvent`s to every `events()` consumer through bounded queues.
 from __future__ import annotations
 
 import asyncio
-import dataclasses
+import functools
 import logging
 import math
 import time
@@ -149,7 +149,7 @@ class Vehicle:
 
     def _update(self, **changes: Any) -> VehicleState:
         old = self._state
-        self._state = dataclasses.replace(old, **changes)
+        self._state = old.evolve(**changes)
         self._changed.set()
         return old
 
@@ -163,7 +163,7 @@ class Vehicle:
             self._update(link_up=True, last_heard_s=now_s)
             self._emit(EventKind.LINK_REGAINED)
         else:
-            self._state = dataclasses.replace(self._state, last_heard_s=now_s)
+            self._state = self._state.evolve(last_heard_s=now_s)
 
     def _check_link(self, now_s: float, timeout_s: float) -> None:
         if self._state.link_up and now_s - self._state.last_heard_s > timeout_s:
@@ -174,9 +174,14 @@ class Vehicle:
 
     def handle(self, msg: MavMessage) -> None:
         """A message from this vehicle (routed by the link)."""
+        self._handle(msg, msg.get_type())
+
+    def _handle(self, msg: MavMessage, kind: str) -> None:
         self.messages_received += 1
-        kind = msg.get_type()
-        if kind == "COMMAND_ACK":
+        handler = _TELEMETRY.get(kind)
+        if handler is not None:
+            handler(self, msg)
+        elif kind == "COMMAND_ACK":
             fut = self._ack_waiters.get(msg.command)
             if fut is not None and not fut.done():
                 fut.set_result(msg)
@@ -188,19 +193,16 @@ class Vehicle:
             for fut in self._param_waiters.pop(name, []):
                 if not fut.done():
                     fut.set_result(msg)
-        handler = _TELEMETRY.get(kind)
-        if handler is not None:
-            handler(self, msg)
-        waiters = self._message_waiters.pop(msg.get_msgId(), None)
-        if waiters:
-            for fut in waiters:
-                if not fut.done():
-                    fut.set_result(msg)
+        if self._message_waiters:
+            waiters = self._message_waiters.pop(msg.get_msgId(), None)
+            if waiters:
+                for fut in waiters:
+                    if not fut.done():
+                        fut.set_result(msg)
 
     def _on_heartbeat(self, msg: MavMessage) -> None:
         armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-        mode = Px4Mode.from_custom_mode(msg.custom_mode)
-        name = mode.label if mode is not None else f"CUSTOM({msg.custom_mode})"
+        name = _mode_name(msg.custom_mode)
         old = self._update(
             armed=armed, mode=name, custom_mode=msg.custom_mode, system_status=msg.system_status
         )
@@ -301,6 +303,14 @@ class Vehicle:
             home_lat_deg=msg.latitude / 1e7,
             home_lon_deg=msg.longitude / 1e7,
             home_alt_amsl_m=msg.altitude / 1000.0,
+        )
+
+    def _on_wind_cov(self, msg: MavMessage) -> None:
+        # PX4's estimator: wind_x/wind_y are the air's velocity north/east (NaN until it knows).
+        self._update(
+            wind_north_m_s=float(msg.wind_x),
+            wind_east_m_s=float(msg.wind_y),
+            wind_var_horiz_m2_s2=float(msg.var_horiz),
         )
 
     def _on_statustext(self, msg: MavMessage) -> None:
@@ -648,6 +658,12 @@ class _MissionTransfer:
         self.vehicle._mission_lock.release()
 
 
+@functools.lru_cache(maxsize=64)
+def _mode_name(custom_mode: int) -> str:
+    mode = Px4Mode.from_custom_mode(custom_mode)
+    return mode.label if mode is not None else f"CUSTOM({custom_mode})"
+
+
 def _mtype(msg: MavMessage) -> int:
     return int(getattr(msg, "mission_type", 0))
 
@@ -663,4 +679,5 @@ _TELEMETRY: dict[str, Callable[[Vehicle, MavMessage], None]] = {
     "MISSION_ITEM_REACHED": Vehicle._on_item_reached,
     "HOME_POSITION": Vehicle._on_home,
     "STATUSTEXT": Vehicle._on_statustext,
+    "WIND_COV": Vehicle._on_wind_cov,
 }

@@ -23,6 +23,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 log = logging.getLogger(__name__)
 
+_BAD_DATA = mavlink2.MAVLink_bad_data
+_UNKNOWN = mavlink2.MAVLink_unknown
+
 # pymavlink's MAVLink_message; pymavlink ships no type information, so Any for mypy.
 MavMessage: TypeAlias = Any
 
@@ -106,33 +109,41 @@ class MavlinkCodec:
         return self._decode(chunk, whole=False)
 
     def _decode(self, datagram: bytes, whole: bool) -> list[MavMessage]:
-        self.stats.bytes_in += len(datagram)
+        # The receive path of every telemetry frame: kept lean (benchmarks/bench_bridge.py).
+        stats = self.stats
+        stats.bytes_in += len(datagram)
         rx = self._rx
+        signing = rx.signing
         if self._signing is not None:
             # pymavlink judges a new stream against this timestamp: without the clock it
             # would take a recorded frame of any age as the start of a stream.
-            rx.signing.timestamp = max(rx.signing.timestamp, _signing_now())
-        rejected_before = rx.signing.reject_count
+            signing.timestamp = max(signing.timestamp, _signing_now())
+        rejected_before = signing.reject_count
         out: list[MavMessage] = []
         try:
-            msgs = rx.parse_buffer(datagram) or []
+            # parse_buffer's loop, without its last call to find nothing more once every byte
+            # is used (one frame per datagram is the rule on UDP).
+            m = rx.parse_char(datagram)
+            while m is not None:
+                # pymavlink hands back an id it does not know as MAVLink_unknown before checking
+                # its CRC or its signature: it is neither verified nor usable, so drop it.
+                cls = type(m)
+                if cls is _BAD_DATA or cls is _UNKNOWN:
+                    stats.bad_frames += 1
+                else:
+                    out.append(m)
+                m = rx.parse_char(b"") if rx.buf else None
         except Exception as err:  # pymavlink can raise on mutated frames; never let it out
             log.debug("undecodable datagram (%d bytes): %s", len(datagram), err)
-            msgs = []
-            self.stats.bad_frames += 1
-        for m in msgs:
-            # pymavlink hands back an id it does not know as MAVLink_unknown before checking
-            # its CRC or its signature: it is neither verified nor usable, so drop it.
-            if m.get_type() == "BAD_DATA" or isinstance(m, mavlink2.MAVLink_unknown):
-                self.stats.bad_frames += 1
-            else:
-                out.append(m)
-        if whole:
-            if rx.buf_len() > 0:
-                self.stats.bad_frames += 1  # a truncated frame: drop it with its datagram
+            stats.bad_frames += 1
+        # pymavlink empties its buffer once every byte is used: anything left is a frame cut
+        # short, dropped with its datagram.
+        if whole and rx.buf:
+            stats.bad_frames += 1
             self._reset_parser()
-        self.stats.rejected_signature += rx.signing.reject_count - rejected_before
-        self.stats.frames_in += len(out)
+        if signing.reject_count != rejected_before:
+            stats.rejected_signature += signing.reject_count - rejected_before
+        stats.frames_in += len(out)
         return out
 
     def _reset_parser(self) -> None:

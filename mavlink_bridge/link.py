@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -42,6 +43,7 @@ M = mavlink2
 Address = tuple[str, int]
 AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
 GCS_TYPES = {M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER}
+UDP_RECEIVE_BUFFER_BYTES = 4 << 20
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,12 @@ class _UdpWire(asyncio.DatagramProtocol):
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            # A fleet's telemetry comes in bursts; the default buffer (~200 KiB) overflows when
+            # the loop is late by a few tens of ms at 200 vehicles. The kernel caps what it grants.
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
 
     def datagram_received(self, data: bytes, addr: tuple[str | object, int]) -> None:
         self.on_datagram(data, (str(addr[0]), int(addr[1])))
@@ -242,12 +250,14 @@ class Link:
 
     def _route(self, msgs: list[MavMessage], addr: Address | None) -> None:
         now = time.monotonic()
+        vehicles = self._vehicles
         for msg in msgs:
             sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-            vehicle = self._vehicles.get(sysid)
+            kind = msg.get_type()
+            vehicle = vehicles.get(sysid)
             if vehicle is None:
                 if (
-                    msg.get_type() == "HEARTBEAT"
+                    kind == "HEARTBEAT"
                     and compid == AUTOPILOT_COMPONENT
                     and msg.type not in GCS_TYPES
                     and msg.autopilot != M.MAV_AUTOPILOT_INVALID
@@ -259,14 +269,14 @@ class Link:
             if compid != vehicle.component_id:
                 self.foreign_messages += 1  # a camera, gimbal… of that system: not the autopilot
                 continue
-            if addr is not None:
+            if addr is not None and self._addresses.get(sysid) != addr:
                 self._addresses[sysid] = addr
-            if msg.get_type() == "HEARTBEAT":
+            if kind == "HEARTBEAT":
                 vehicle._heard(now)
             try:
-                vehicle.handle(msg)
+                vehicle._handle(msg, kind)
             except Exception:
-                log.exception("vehicle %d: failed to handle %s", sysid, msg.get_type())
+                log.exception("vehicle %d: failed to handle %s", sysid, kind)
 
     def _add_vehicle(self, sysid: int, compid: int) -> Vehicle:
         cfg = self.config

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import weakref
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Any
 
 
 class LandedState(StrEnum):
@@ -59,12 +61,30 @@ class VehicleState:
     home_lat_deg: float = math.nan
     home_lon_deg: float = math.nan
     home_alt_amsl_m: float = math.nan
+    # PX4's wind estimate (WIND_COV): the velocity of the air, towards north and east.
+    wind_north_m_s: float = math.nan
+    wind_east_m_s: float = math.nan
+    wind_var_horiz_m2_s2: float = math.nan
     last_heard_s: float = 0.0  # monotonic clock
     link_up: bool = True
 
     @property
     def in_air(self) -> bool:
         return self.landed_state in (LandedState.IN_AIR, LandedState.TAKING_OFF, LandedState.LANDING)
+
+    def evolve(self, **changes: Any) -> VehicleState:
+        """A copy with `changes` (as `dataclasses.replace`, at a tenth of its cost: the
+        receive path makes one per telemetry message)."""
+        if not changes.keys() <= _STATE_FIELDS:
+            raise TypeError(f"VehicleState has no field {sorted(changes.keys() - _STATE_FIELDS)}")
+        new = object.__new__(VehicleState)
+        # One merged dict set in one go: filling the new instance's own dict key by key is
+        # three times slower (frozen: its __setattr__ refuses, so object's is used).
+        object.__setattr__(new, "__dict__", self.__dict__ | changes)
+        return new
+
+
+_STATE_FIELDS = frozenset(f.name for f in dataclasses.fields(VehicleState))
 
 
 class EventKind(StrEnum):

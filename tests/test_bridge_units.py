@@ -25,6 +25,7 @@ from mavlink_bridge import (
     CommandTimeout,
     CommandUnsupported,
     Land,
+    Link,
     LinkError,
     LoiterTime,
     MissionItem,
@@ -35,6 +36,7 @@ from mavlink_bridge import (
     ReturnToLaunch,
     Takeoff,
     VehicleNotFoundError,
+    VehicleState,
     Waypoint,
     connect,
     parse_px4_mode,
@@ -385,3 +387,66 @@ async def test_tcp_link_through_a_relay_to_a_mock_vehicle() -> None:
             assert tcp_chunks > 0
     finally:
         udp_transport.close()
+
+
+# ---- the receive path: state records, WIND_COV, datagrams with several frames ----
+
+
+def _frames(*encode: str, sysid: int = 7) -> list[bytes]:
+    mav = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    builders: dict[str, Any] = {
+        "heartbeat": lambda: mav.heartbeat_encode(2, 12, 129, 67371008, 4),
+        "wind": lambda: mav.wind_cov_encode(1_000_000, 4.5, -2.0, 0.1, 0.36, 0.2, 30.0, 1.0, 1.0),
+        "wind_unknown": lambda: mav.wind_cov_encode(2_000_000, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN),
+        "position": lambda: mav.global_position_int_encode(
+            1, 473977420, 85455940, 518000, 30000, 120, -40, 0, 9000
+        ),
+        "reached": lambda: mav.mission_item_reached_encode(3),
+    }
+    return [builders[name]().pack(mav) for name in encode]
+
+
+def test_wind_cov_reaches_the_vehicle_state() -> None:
+    link = Link("udpin://127.0.0.1:0")  # fed by hand, never opened
+    addr = (HOST, 14550)
+    hb, wind = _frames("heartbeat", "wind")
+    link._on_datagram(hb, addr)
+    (vehicle,) = link.vehicles()
+    assert math.isnan(vehicle.state.wind_north_m_s)  # nothing said yet
+    link._on_datagram(wind, addr)
+    s = vehicle.state
+    # WIND_COV's wind_x / wind_y are north / east (NED).
+    assert (s.wind_north_m_s, s.wind_east_m_s) == pytest.approx((4.5, -2.0))
+    assert s.wind_var_horiz_m2_s2 == pytest.approx(0.36)
+    (unknown,) = _frames("wind_unknown")
+    link._on_datagram(unknown, addr)
+    assert math.isnan(vehicle.state.wind_north_m_s)  # PX4's "not estimated": NaN, as sent
+
+
+def test_one_datagram_with_several_frames_and_a_cut_one() -> None:
+    link = Link("udpin://127.0.0.1:0")
+    addr = (HOST, 14550)
+    hb, pos, reached = _frames("heartbeat", "position", "reached")
+    link._on_datagram(hb + pos + reached, addr)
+    (vehicle,) = link.vehicles()
+    assert vehicle.state.lat_deg == pytest.approx(47.397742)
+    assert vehicle.messages_received == 3
+    assert link.stats.bad_frames == 0
+    link._on_datagram(pos[:-4], addr)  # truncated: dropped with its datagram, counted
+    assert link.stats.bad_frames == 1
+    link._on_datagram(reached, addr)  # the parser starts clean on the next one
+    assert vehicle.messages_received == 4
+    assert link.stats.frames_in == 4
+
+
+def test_vehicle_state_evolve_is_replace() -> None:
+    s = VehicleState(3, lat_deg=1.0, armed=True)
+    changes: dict[str, Any] = {"lat_deg": 2.0, "mode": "AUTO.MISSION", "wind_east_m_s": 1.5}
+    new = s.evolve(**changes)
+    assert new == dataclasses.replace(s, **changes)
+    assert hash(new) == hash(dataclasses.replace(s, **changes))
+    assert s.lat_deg == 1.0  # the old record is untouched
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        new.lat_deg = 5.0  # type: ignore[misc]
+    with pytest.raises(TypeError, match="latitude"):
+        s.evolve(latitude=2.0)
