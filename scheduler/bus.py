@@ -236,6 +236,11 @@ class MqttBus:
         return len(self._outbox)
 
     @property
+    def backlog(self) -> int:
+        """Messages received (and so acknowledged to the broker) that wait for their handler."""
+        return self._inbox.qsize()
+
+    @property
     def last_error(self) -> str | None:
         """Why the last connection failed or was lost, if it did."""
         return self._last_error

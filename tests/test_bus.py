@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import re
 import time
 import uuid
 from collections.abc import AsyncIterator, Callable
@@ -109,11 +110,14 @@ async def test_publishes_while_broker_is_down_are_queued_and_sent_in_order(broke
         assert (pub.pending, pub.counters.publishes_queued, pub.counters.publishes_dropped) == (3, 4, 1)
         await broker.start()
         await inbox.wait_for(3)
-        await asyncio.sleep(0.2)  # nothing else comes
+        # A later publish on the same connection arrives after any duplicate of m1..m3 would.
+        await pub.wait_connected(WAIT_S)
+        assert await pub.publish("q/end", b"end") is True
+        await inbox.wait_for(4)
         assert pub.pending == 0
     # m0 was dropped (queue of 3); the rest arrive once each, in order. The subscriber's
     # persistent session (saved by the broker on stop) keeps them even if it reconnects last.
-    assert inbox.payloads == [b"m1", b"m2", b"m3"]
+    assert inbox.payloads == [b"m1", b"m2", b"m3", b"end"]
     assert pub.counters.reconnects == 1
 
 
@@ -191,15 +195,20 @@ async def test_a_busy_handler_keeps_its_messages_across_a_reconnect(broker: Mqtt
         async with aiomqtt.Client(HOST, broker.port, identifier=cid("other")) as other:
             for body in (b"a", b"b", b"c"):
                 await other.publish("busy/x", body, qos=1)
-        await until(lambda: bus.counters.messages_in >= 1)
-        await asyncio.sleep(0.1)  # let b and c arrive
+        # a is in its handler; b and c are received (acknowledged to the broker) and wait for it.
+        await until(lambda: bus.counters.messages_in == 1 and bus.backlog == 2)
         await broker.stop()
         await until(lambda: not bus.connected)
         release.set()
-        await inbox.wait_for(3)
+        handled_offline = [p for _, p in await inbox.wait_for(3)]
         await broker.start()
         await bus.wait_connected(WAIT_S)
-    assert inbox.payloads == [b"a", b"b", b"c"]
+    # All three were handled from what the bus held, with the broker down.
+    assert handled_offline == [b"a", b"b", b"c"]
+    # QoS 1 is at least once: a broker stopped before an acknowledgement reached it sends that
+    # message again after the restart, so a redelivered b or c may follow; nothing else may.
+    assert inbox.payloads[:3] == [b"a", b"b", b"c"]
+    assert set(inbox.payloads[3:]) <= {b"b", b"c"}
     assert bus.counters.handler_errors == 0
 
 
@@ -243,17 +252,23 @@ async def test_username_and_password(broker: MqttBroker) -> None:
         await pub.publish("auth/ok", b"yes")
         await inbox.wait_for(1)
 
-    start = time.monotonic()
+    # Refused at once, not retried: a retried refusal would count as a connect failure and end
+    # in BusTimeout (or SubmitTimeout) rather than BusAuthError.
+    bad = make_bus(broker.port, "intruder", username="daemon", password="wrong")
     with pytest.raises(BusAuthError) as info:
-        async with make_bus(broker.port, "intruder", username="daemon", password="wrong") as bad:
+        async with bad:
             await bad.wait_connected(WAIT_S)
     assert "Not authorized" in info.value.reason
+    assert (bad.counters.connects, bad.counters.connect_failures) == (0, 0)
+    anonymous = make_bus(broker.port, "anonymous")
     with pytest.raises(BusAuthError):  # anonymous, and not waiting for the connection
-        async with make_bus(broker.port, "anonymous"):
-            await asyncio.sleep(WAIT_S)
+        async with anonymous:
+            await asyncio.sleep(10 * WAIT_S)  # cut short by the refusal
+    assert (anonymous.counters.connects, anonymous.counters.connect_failures) == (0, 0)
     with pytest.raises(BusAuthError):
-        await submit_task(HOST, broker.port, "demo", TASK, username="operator", password="wrong")
-    assert time.monotonic() - start < 1.5  # refused at once, not retried
+        await submit_task(
+            HOST, broker.port, "demo", TASK, username="operator", password="wrong", timeout_s=WAIT_S
+        )
 
 
 # --- submit_task ---------------------------------------------------------------------------------
@@ -297,10 +312,23 @@ async def test_submit_resends_until_answered(broker: MqttBroker) -> None:
 
 async def test_submit_times_out_when_nobody_answers(broker: MqttBroker) -> None:
     start = time.monotonic()
-    expected = r"no status for task 'survey-17' within 1 s \(submitted 4 times\)"
-    with pytest.raises(SubmitTimeout, match=expected):
-        await submit_task(HOST, broker.port, "demo", TASK, timeout_s=1.0, retry_every_s=0.3)
-    assert time.monotonic() - start < 2.0
+    async with fake_daemon(broker.port, "demo", ignore_first=1_000) as seen:
+        with pytest.raises(SubmitTimeout) as info:
+            await submit_task(HOST, broker.port, "demo", TASK, timeout_s=1.0, retry_every_s=0.3)
+        elapsed_s = time.monotonic() - start
+        match = re.fullmatch(
+            r"no status for task 'survey-17' within 1 s \(submitted (\d+) times\); "
+            r"is the daemon of fleet 'demo' running\?",
+            str(info.value),
+        )
+        assert match is not None, str(info.value)
+        sent = int(match.group(1))
+        # It resent while it waited, and says how often: every submit it counts reached the daemon
+        # (one more may have, if the timeout cut its acknowledgement short).
+        await until(lambda: len(seen) >= sent)
+        assert sent <= len(seen) <= sent + 1
+    assert sent >= 2
+    assert elapsed_s >= 1.0  # it did wait the whole timeout
     assert issubclass(SubmitTimeout, TimeoutError)
     assert issubclass(SubmitTimeout, BusError)
 
