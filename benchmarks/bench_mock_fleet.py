@@ -22,21 +22,17 @@ import sys
 import time
 from collections import defaultdict
 
-from mavlink_bridge.codec import MavlinkCodec
-from mock_vehicle.px4.vehicle import DEFAULT_RATES_HZ
+from pymavlink.dialects.v20 import common as mavlink2
 
-NAMES = {
-    0: "HEARTBEAT",
-    1: "SYS_STATUS",
-    2: "SYSTEM_TIME",
-    24: "GPS_RAW_INT",
-    30: "ATTITUDE",
-    33: "GLOBAL_POSITION_INT",
-    42: "MISSION_CURRENT",
-    74: "VFR_HUD",
-    147: "BATTERY_STATUS",
-    245: "EXTENDED_SYS_STATE",
-}
+from mavlink_bridge.codec import MavlinkCodec
+from mock_vehicle.px4.streams import StreamMode, default_rates_hz
+
+DEFAULT_RATES_HZ = default_rates_hz(StreamMode.NORMAL)  # what `uavsched mock` streams on a GCS link
+NAMES = {getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"): name for name in (
+    "HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "GPS_RAW_INT", "ATTITUDE", "ATTITUDE_QUATERNION",
+    "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "MISSION_CURRENT", "VFR_HUD", "BATTERY_STATUS",
+    "EXTENDED_SYS_STATE", "HOME_POSITION", "GPS_GLOBAL_ORIGIN", "SCALED_PRESSURE", "ALTITUDE", "WIND_COV",
+)}  # fmt: skip
 
 
 def cpu_seconds(pid: int) -> float:

@@ -13,12 +13,13 @@ import pytest
 from mavlink_bridge.codec import MavlinkCodec
 
 
-def heard_systems(sock: socket.socket, seconds: float) -> set[int]:
+def heard_systems(sock: socket.socket, expected: set[int], seconds: float) -> set[int]:
+    """The PX4 systems heard until all of `expected` were, or `seconds` passed (start-up under load)."""
     codec = MavlinkCodec(255, 190)
     seen: set[int] = set()
     deadline = time.monotonic() + seconds
     sock.settimeout(0.2)
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and not expected <= seen:
         try:
             data = sock.recv(4096)
         except TimeoutError:
@@ -58,7 +59,7 @@ def test_mock_command_runs_a_fleet_and_stops_cleanly(sig: signal.Signals) -> Non
             text=True,
         )
         try:
-            seen = heard_systems(sock, 4.0)
+            seen = heard_systems(sock, {11, 12, 13}, 30.0)
         finally:
             proc.send_signal(sig)
             out, err = proc.communicate(timeout=10)

@@ -17,6 +17,7 @@ from mavlink_bridge.codec import MavlinkCodec
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.physics import battery_drain_rate_w, fly_leg, forward_power_w, soc_after_charge
 from mock_vehicle.physics.leg import J_PER_WH, sample_leg_duration_s
+from mock_vehicle.px4 import streams
 from mock_vehicle.px4.modes import Px4Mode
 from mock_vehicle.px4.stations import StationRegistry
 from mock_vehicle.px4.vehicle import LandedState, MockVehicle, VehicleSetup
@@ -248,7 +249,7 @@ def test_zero_charge_in_the_air_is_a_crash_and_the_vehicle_goes_silent() -> None
     sent = len(capture.sent)
     v.step(DT)
     v.statustext(M.MAV_SEVERITY_INFO, "anyone there?")
-    v._send(v._heartbeat())
+    v._send(streams.heartbeat(v))
     assert len(capture.sent) == sent  # silent
 
 
@@ -263,8 +264,10 @@ def test_gps_loss_refuses_arming_and_stops_position_reports() -> None:
     v = make()
     v.faults.gps_loss = [(0.0, 100.0)]
     assert v.run_command(M.MAV_CMD_COMPONENT_ARM_DISARM, [1]) == M.MAV_RESULT_DENIED
-    assert v._global_position() is None
-    assert v._gps_raw().fix_type == M.GPS_FIX_TYPE_NO_FIX
+    assert streams.build(v, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT) is None
+    gps = streams.build(v, M.MAVLINK_MSG_ID_GPS_RAW_INT)
+    assert gps is not None
+    assert gps.fix_type == M.GPS_FIX_TYPE_NO_FIX
 
 
 def test_battery_sag_drops_the_charge_at_its_time() -> None:

@@ -9,6 +9,10 @@ everything the vehicle reports about time (SYSTEM_TIME, time_boot_ms) is
 simulated. Altitude changes are flown before horizontal legs, as in the fleet
 simulator, so the two agree on durations and energy.
 
+This module is the flight state machine. What goes on the wire is elsewhere:
+the streams and their rates in `streams.py`, command semantics in
+`commands.py`, the parameter table in `params.py`, missions in `mission.py`.
+
 Behaviour the mock does not have: no preflight auto-disarm, no geofence, no
 orbit, no offboard, no RC; MANUAL/ALTCTL/POSCTL hold position.
 """
@@ -29,68 +33,28 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavlink_bridge.codec import MavlinkCodec, MavMessage, SigningConfig
 from mavlink_bridge.params import decode_param_value, encode_param_value, param_name
 from mavlink_bridge.transport import Address, UdpTransport
-from mock_vehicle.geo import GeoOrigin, deg_to_e7
-from mock_vehicle.physics.battery import (
-    battery_drain_rate_w,
-    discharge_current_a,
-    open_circuit_voltage_v,
-    terminal_voltage_v,
-    usable_capacity_wh,
-)
+from mock_vehicle.geo import GeoOrigin
+from mock_vehicle.physics.battery import battery_drain_rate_w, usable_capacity_wh
 from mock_vehicle.physics.charging import soc_after_charge
 from mock_vehicle.physics.leg import J_PER_WH, track_ground_speed_m_s
 from mock_vehicle.physics.power import forward_power_w, vertical_power_w
 from mock_vehicle.physics.wind import ou_stationary_sample, ou_step
+from mock_vehicle.px4 import commands, streams
 from mock_vehicle.px4.faults import FaultConfig, FaultState
 from mock_vehicle.px4.mission import RELATIVE_FRAMES, MissionServer, StoredItem
 from mock_vehicle.px4.modes import Px4Mode
 from mock_vehicle.px4.params import ParamTable, default_params
+from mock_vehicle.px4.sensors import Attitude, steady_attitude
 from mock_vehicle.px4.stations import PadStation, StationRegistry
+from mock_vehicle.px4.streams import StreamMode, StreamSchedule
 from mock_vehicle.scenarios.model import VehicleSpec, Wind
 
 log = logging.getLogger(__name__)
 
 M = mavlink2
-FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
-UINT16_MAX = 65535
 FULL_SOC = 0.99
-
-SENSORS = (
-    M.MAV_SYS_STATUS_SENSOR_3D_GYRO
-    | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-    | M.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-    | M.MAV_SYS_STATUS_SENSOR_GPS
-    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    | M.MAV_SYS_STATUS_SENSOR_BATTERY
-)
-CAPABILITIES = (
-    M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
-    | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-    | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
-    | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-    | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
-    | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-)
-
-# The fastest a stream may be asked for (Hz): PX4 also caps rates to what the link carries.
-MAX_STREAM_HZ = 50.0
-
-# Telemetry stream defaults (Hz, wall clock), close to PX4's on a UDP link.
-DEFAULT_RATES_HZ: dict[int, float] = {
-    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
-    M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
-    M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
-    M.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
-    M.MAVLINK_MSG_ID_ATTITUDE: 4.0,
-    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
-    M.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
-    M.MAVLINK_MSG_ID_VFR_HUD: 2.0,
-    M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
-    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
-}
+# Messages whose target_component, when set, must be ours (PX4 ignores the others' traffic).
+_AUTOPILOT_COMPONENTS = (0, M.MAV_COMP_ID_AUTOPILOT1)
 
 
 class LandedState:
@@ -120,6 +84,7 @@ class VehicleSetup:
     signing: SigningConfig | None = None
     gcs: Address = ("127.0.0.1", 14550)
     local: Address = ("127.0.0.1", 0)
+    stream_mode: StreamMode = StreamMode.NORMAL
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 254:
@@ -190,17 +155,18 @@ class MockVehicle:
         self.mission_state = M.MISSION_STATE_NO_MISSION
         self._item_timer_s: float | None = None
         self._landed_at_s: float | None = None
-        self._battery_level = 0  # 0 ok, 1 low, 2 critical, 3 emergency
+        self.battery_level = 0  # 0 ok, 1 low, 2 critical, 3 emergency
         self._pad: PadStation | None = None
         self._charging = False
         self._gust = ou_stationary_sample(setup.wind.params, self.rng)
         self._wind_e = setup.wind.mean_east_m_s
         self._wind_n = setup.wind.mean_north_m_s
-        self._rates_hz = dict(DEFAULT_RATES_HZ)
+        self.hold_yaw_deg: float | None = None
+        self.local_origin = (setup.start_east_m, setup.start_north_m)  # PX4's EKF origin: where it booted
+        self.streams = StreamSchedule(setup.stream_mode)
         self._power_cache: dict[float, float] = {}
         self._drain_cache: dict[float, float] = {}
-        self._next_due: dict[int, float] = {}
-        self._boot_unix_s = time.time()
+        self.boot_unix_s = time.time()
         self._transport: UdpTransport | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self.missions = MissionServer(
@@ -218,9 +184,7 @@ class MockVehicle:
         self._transport = await UdpTransport.open(
             self.codec, self._on_message, local=self.setup.local, remote=self.setup.gcs
         )
-        loop = asyncio.get_running_loop()
-        now = loop.time()
-        self._next_due = {mid: now for mid in self._rates_hz}
+        self.streams.start(asyncio.get_running_loop().time())
         self._tasks = [
             asyncio.create_task(self._physics_loop(), name=f"mock{self.sysid}-physics"),
             asyncio.create_task(self._telemetry_loop(), name=f"mock{self.sysid}-telemetry"),
@@ -303,21 +267,22 @@ class MockVehicle:
         if self.crashed:
             return
         kind = msg.get_type()
-        target = getattr(msg, "target_system", None)
-        if target not in (None, 0, self.sysid):
+        if getattr(msg, "target_system", None) not in (None, 0, self.sysid):
             return  # for another vehicle on a shared link
+        if getattr(msg, "target_component", None) not in (None, *_AUTOPILOT_COMPONENTS):
+            return  # for another component of this system (a camera, a gimbal): PX4 ignores it
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(msg)
         elif kind.startswith("MISSION_") and kind != "MISSION_SET_CURRENT":
             self.missions.handle(msg)
         elif kind == "MISSION_SET_CURRENT":
-            self._set_current(msg.seq)
+            self.set_current(msg.seq)
         elif kind.startswith("PARAM_"):
             self._param(msg)
         elif kind == "SET_MODE":
             mode = Px4Mode.from_custom_mode(msg.custom_mode)
             if mode is not None:
-                self._set_mode(mode)
+                self.set_mode(mode)
         elif kind == "PING" and msg.target_system == 0:
             self._send(
                 self.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())
@@ -325,24 +290,17 @@ class MockVehicle:
         elif kind == "TIMESYNC" and msg.tc1 == 0:
             self._send(self.mav.timesync_encode(int(time.monotonic() * 1e9), msg.ts1))
 
-    # ---- commands ----
+    # ---- commands (their meaning: commands.py) ----
 
     def _command(self, msg: MavMessage) -> None:
         cmd = msg.command
         self.counters.commands += 1
-        p = [msg.param1, msg.param2, msg.param3, msg.param4]
-        if msg.get_type() == "COMMAND_INT":
-            lat = msg.x / 1e7 if msg.x != 0 else math.nan
-            lon = msg.y / 1e7 if msg.y != 0 else math.nan
-            z, frame = msg.z, msg.frame
-        else:
-            lat, lon, z, frame = msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL
         follow_up: list[MavMessage] = []
         if self.faults.take_deny():
             result = M.MAV_RESULT_DENIED
         else:
             try:
-                result = self._run_command(cmd, p, lat, lon, z, frame, follow_up)
+                result = commands.execute(self, cmd, commands.decode(msg), follow_up)
             except (ValueError, ArithmeticError) as err:  # a malformed parameter: answer, don't die
                 log.warning("%s: command %d failed: %s", self.setup.name, cmd, err)
                 result = M.MAV_RESULT_FAILED
@@ -370,117 +328,22 @@ class MockVehicle:
 
         For tests and embedding; no COMMAND_ACK is sent. Missing params are NaN.
         """
-        p = [*params, *([math.nan] * 4)][:4]
         follow_up: list[MavMessage] = []
-        result = self._run_command(cmd, p, lat_deg, lon_deg, z_m, frame, follow_up)
+        args = commands.CommandArgs.of(params, lat_deg, lon_deg, z_m, frame)
+        result = commands.execute(self, cmd, args, follow_up)
         for m in follow_up:
             self._send(m)
         return result
 
-    def _run_command(
-        self,
-        cmd: int,
-        p: list[float],
-        lat: float,
-        lon: float,
-        z: float,
-        frame: int,
-        follow_up: list[MavMessage],
-    ) -> int:
-        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            return self._arm(p[0] >= 0.5, _as_int(p[1]) == FORCE_MAGIC)
-        if cmd == M.MAV_CMD_DO_SET_MODE:
-            mode = Px4Mode.from_main_sub(_as_int(p[1]), _as_int(p[2]))
-            if mode is None:
-                return M.MAV_RESULT_UNSUPPORTED
-            return self._set_mode(mode)
-        if cmd == M.MAV_CMD_NAV_TAKEOFF:
-            if not self.armed:
-                self.statustext(M.MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed")
-                return M.MAV_RESULT_DENIED
-            if math.isfinite(z):
-                self.takeoff_alt_m = max(1.0, z - self.geo.alt_m)
-            else:
-                self.takeoff_alt_m = self.params["MIS_TAKEOFF_ALT"]
-            return self._set_mode(Px4Mode.TAKEOFF)
-        if cmd == M.MAV_CMD_NAV_LAND:
-            return self._set_mode(Px4Mode.LAND)
-        if cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            return self._set_mode(Px4Mode.RTL)
-        if cmd == M.MAV_CMD_NAV_LOITER_UNLIM:
-            return self._set_mode(Px4Mode.HOLD)
-        if cmd == M.MAV_CMD_DO_REPOSITION:
-            if not (self.armed and self.airborne):
-                return M.MAV_RESULT_DENIED
-            east, north = self.east_m, self.north_m
-            if math.isfinite(lat) and math.isfinite(lon):
-                east, north, _ = self.geo.to_local(lat, lon)
-            up = self.up_m
-            if math.isfinite(z):
-                up = z if frame in RELATIVE_FRAMES else z - self.geo.alt_m
-            if math.isfinite(p[0]) and p[0] > 0.0:
-                self.speed_m_s = min(p[0], self.params["MPC_XY_VEL_MAX"])
-            self._set_mode(Px4Mode.HOLD)
-            self.hold_target = (east, north, max(1.0, up))
-            return M.MAV_RESULT_ACCEPTED
-        if cmd == M.MAV_CMD_DO_CHANGE_SPEED:
-            speed = p[1]
-            if speed == -1.0 or (math.isnan(speed)):
-                return M.MAV_RESULT_ACCEPTED
-            if speed == -2.0:
-                self.speed_m_s = self.params["MPC_XY_CRUISE"]
-                return M.MAV_RESULT_ACCEPTED
-            if not 0.0 < speed <= self.params["MPC_XY_VEL_MAX"]:
-                return M.MAV_RESULT_DENIED
-            self.speed_m_s = speed
-            return M.MAV_RESULT_ACCEPTED
-        if cmd == M.MAV_CMD_MISSION_START:
-            if not self.missions.mission:
-                return M.MAV_RESULT_DENIED
-            first = _as_int(p[0], 0)
-            if 0 <= first < len(self.missions.mission):
-                self._set_current(first)
-            return self._set_mode(Px4Mode.MISSION)
-        if cmd == M.MAV_CMD_DO_SET_MISSION_CURRENT:
-            return M.MAV_RESULT_ACCEPTED if self._set_current(_as_int(p[0], -1)) else M.MAV_RESULT_DENIED
-        if cmd in (
-            M.MAV_CMD_REQUEST_MESSAGE,
-            M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
-            M.MAV_CMD_GET_HOME_POSITION,
-        ):
-            msg_id = {
-                M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
-                M.MAV_CMD_GET_HOME_POSITION: M.MAVLINK_MSG_ID_HOME_POSITION,
-            }.get(cmd, _as_int(p[0], -1))
-            built = self._build(msg_id)
-            if built is None:
-                return M.MAV_RESULT_DENIED
-            follow_up.append(built)
-            return M.MAV_RESULT_ACCEPTED
-        if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            msg_id = _as_int(p[0], -1)
-            if self._build(msg_id) is None:
-                return M.MAV_RESULT_DENIED
-            interval_us = p[1] if math.isfinite(p[1]) else 0.0  # NaN/unset: the default rate
-            if interval_us < 0:
-                self._rates_hz.pop(msg_id, None)
-            elif interval_us == 0:
-                if msg_id in DEFAULT_RATES_HZ:
-                    self._rates_hz[msg_id] = DEFAULT_RATES_HZ[msg_id]
-                else:
-                    self._rates_hz.pop(msg_id, None)
-            else:
-                self._rates_hz[msg_id] = min(MAX_STREAM_HZ, 1e6 / interval_us)
-                self._next_due[msg_id] = asyncio.get_running_loop().time()
-            return M.MAV_RESULT_ACCEPTED
-        return M.MAV_RESULT_UNSUPPORTED
+    def set_message_interval(self, msg_id: int, interval_us: float) -> None:
+        self.streams.set_interval(msg_id, interval_us, asyncio.get_running_loop().time())
 
-    def _arm(self, arm: bool, force: bool) -> int:
+    def arm(self, arm: bool, force: bool) -> int:
         if not arm:
             if self.airborne and not force:
                 self.statustext(M.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
                 return M.MAV_RESULT_DENIED
-            self._disarm("commanded")
+            self._disarm("external command")
             return M.MAV_RESULT_ACCEPTED
         if self.armed:
             return M.MAV_RESULT_ACCEPTED
@@ -497,16 +360,34 @@ class MockVehicle:
         self._landed_at_s = None
         self._leave_pad()
         self._event("armed")
-        self._send(self._heartbeat())  # say it now: a take-off report may follow before the next 1 Hz one
+        self.statustext(M.MAV_SEVERITY_INFO, "Armed by external command")
+        # Say it now: a take-off report may follow before the next 1 Hz heartbeat.
+        self._send(streams.heartbeat(self))
         return M.MAV_RESULT_ACCEPTED
 
     def _disarm(self, why: str) -> None:
         if self.armed:
             self.armed = False
             self._event(f"disarmed ({why})")
-            self._send(self._heartbeat())
+            self.statustext(M.MAV_SEVERITY_INFO, f"Disarmed by {why}")
+            self._send(streams.heartbeat(self))
 
-    def _set_mode(self, mode: Px4Mode) -> int:
+    def takeoff(self, alt_m: float) -> int:
+        """Climb to alt_m above home (AUTO.TAKEOFF), then hold."""
+        self.takeoff_alt_m = alt_m
+        result = self.set_mode(Px4Mode.TAKEOFF)
+        if result == M.MAV_RESULT_ACCEPTED and not self.airborne:
+            self.statustext(M.MAV_SEVERITY_INFO, f"Takeoff to {alt_m:.1f} meters above home")
+        return result
+
+    def reposition(self, target: tuple[float, float, float], yaw_deg: float | None) -> int:
+        """Hold, then fly to target (east, north, up) and face yaw_deg there (None: the track's)."""
+        self.set_mode(Px4Mode.HOLD)
+        self.hold_target = target
+        self.hold_yaw_deg = yaw_deg
+        return M.MAV_RESULT_ACCEPTED
+
+    def set_mode(self, mode: Px4Mode) -> int:
         if mode is Px4Mode.OFFBOARD:
             return M.MAV_RESULT_DENIED  # no setpoint stream in the mock
         if mode is Px4Mode.MISSION and not self.missions.mission:
@@ -528,7 +409,11 @@ class MockVehicle:
         if mode is not self.mode:
             self.mode = mode
             self._event(f"mode {mode.label}")
-            self._send(self._heartbeat())
+            if self.airborne and mode is Px4Mode.LAND:
+                self.statustext(M.MAV_SEVERITY_INFO, "Landing at current position")
+            elif self.airborne and mode is Px4Mode.RTL:
+                self.statustext(M.MAV_SEVERITY_INFO, "RTL: return to home")
+            self._send(streams.heartbeat(self))
         return M.MAV_RESULT_ACCEPTED
 
     # ---- missions ----
@@ -543,7 +428,7 @@ class MockVehicle:
             self.mission_state = M.MISSION_STATE_ACTIVE
         self._send_mission_current()
 
-    def _set_current(self, seq: int) -> bool:
+    def set_current(self, seq: int) -> bool:
         if not 0 <= seq < len(self.missions.mission):
             return False
         self.mission_seq = seq
@@ -556,7 +441,7 @@ class MockVehicle:
         return True
 
     def _send_mission_current(self) -> None:
-        built = self._build(M.MAVLINK_MSG_ID_MISSION_CURRENT)
+        built = streams.build(self, M.MAVLINK_MSG_ID_MISSION_CURRENT)
         if built is not None:
             self._send(built)
 
@@ -605,21 +490,46 @@ class MockVehicle:
                 by_index = self.params.by_index(msg.param_index)
                 name = by_index.name if by_index is not None else ""
             reply = self._param_value(name)
-            if reply is not None:
+            if reply is None:
+                self._param_error(msg, name, msg.param_index if msg.param_index >= 0 else -1)
+            else:
                 self._send(reply)
         elif kind == "PARAM_SET":
-            name = param_name(msg.param_id)
-            known = self.params.get(name)
-            if known is None:
-                return  # unknown: PX4 stays silent
-            value = decode_param_value(msg.param_value, known.param_type)
-            if math.isfinite(value):
-                self.params.set(name, value)
-                self._param_changed(name)
-            # a NaN or infinite value is refused: the echo carries the value kept
-            reply = self._param_value(name)
-            if reply is not None:
-                self._send(reply)
+            self._param_set(msg)
+
+    def _param_set(self, msg: MavMessage) -> None:
+        name = param_name(msg.param_id)
+        known = self.params.get(name)
+        if known is None:
+            self._param_error(msg, name, -1)
+            return
+        if msg.param_type != known.param_type:
+            # PX4 logs a type mismatch and answers nothing; the client times out (MAVSDK: WRONG_TYPE
+            # is its own check, against the type it read).
+            log.warning("%s: PARAM_SET %s with type %d, not %d", self.setup.name, name, msg.param_type,
+                        known.param_type)  # fmt: skip
+            return
+        value = decode_param_value(msg.param_value, known.param_type)
+        if math.isfinite(value):
+            self.params.set(name, value)
+            self._param_changed(name)
+        # a NaN or infinite value is refused: the echo carries the value kept
+        reply = self._param_value(name)
+        if reply is not None:
+            self._send(reply)
+
+    def _param_error(self, msg: MavMessage, name: str, index: int) -> None:
+        """An unknown parameter: PX4 answers PARAM_ERROR DOES_NOT_EXIST to the asker (and logs it)."""
+        log.info("%s: unknown parameter %r (index %d)", self.setup.name, name, index)
+        self._send(
+            self.mav.param_error_encode(
+                msg.get_srcSystem(),
+                msg.get_srcComponent(),
+                name.encode()[:16],
+                index,
+                M.MAV_PARAM_ERROR_DOES_NOT_EXIST,
+            )
+        )
 
     def _param_changed(self, name: str) -> None:
         if name == "MPC_XY_CRUISE":
@@ -655,7 +565,7 @@ class MockVehicle:
         if self.landed_state != landed_before and not self.crashed:
             # Report take-off and touch-down at once, not at the next 1 Hz report, so
             # clients see them in the order they happened (before an auto-disarm).
-            self._send(self._extended_sys_state())
+            self._send(streams.extended_sys_state(self))
 
     def _step(self, dt_s: float) -> None:
         self.sim_time_s += dt_s
@@ -674,7 +584,7 @@ class MockVehicle:
         else:
             self._on_ground(dt_s)
         if self.power_w > 0.0:
-            drain_w = self._drain_w(self.power_w)
+            drain_w = self.drain_w(self.power_w)
             self.soc -= drain_w * dt_s / (self.capacity_wh * J_PER_WH)
             self.energy_wh += drain_w * dt_s / J_PER_WH
             # Charge drawn at the pack's nominal voltage (what BATTERY_STATUS reports as consumed).
@@ -690,7 +600,7 @@ class MockVehicle:
             if self._climb_to(self.takeoff_alt_m, dt):
                 self.landed_state = LandedState.IN_AIR
                 self._event(f"took off to {self.takeoff_alt_m:.0f} m")
-                self._set_mode(Px4Mode.HOLD)
+                self.set_mode(Px4Mode.HOLD)
         elif mode is Px4Mode.LAND:
             self._descend_and_land(dt)
         elif mode is Px4Mode.RTL:
@@ -700,7 +610,8 @@ class MockVehicle:
         elif not self.airborne:
             pass  # armed on the ground, waiting
         elif self.hold_target is not None:
-            self._go_to(self.hold_target, dt, 1.0)
+            if self._go_to(self.hold_target, dt, 1.0) and self.hold_yaw_deg is not None:
+                self.heading_deg = self.hold_yaw_deg % 360.0  # DO_REPOSITION's yaw, once there
         else:
             self._hover()
         if not self.airborne and self.armed:
@@ -713,7 +624,7 @@ class MockVehicle:
             p = self._power_cache[airspeed_m_s] = float(forward_power_w(airspeed_m_s, self.rotor))
         return p
 
-    def _drain_w(self, power_w: float) -> float:
+    def drain_w(self, power_w: float) -> float:
         d = self._drain_cache.get(power_w)
         if d is None:
             if len(self._drain_cache) > 256:
@@ -742,6 +653,7 @@ class MockVehicle:
         if err > 0 and not self.airborne:
             rate = self.params["MPC_TKO_SPEED"]
             self.landed_state = LandedState.TAKEOFF
+            self.statustext(M.MAV_SEVERITY_INFO, "Takeoff detected")
             self._landed_at_s = None
         move = min(abs(err), rate * dt)
         vz = math.copysign(move / dt, err)
@@ -798,6 +710,7 @@ class MockVehicle:
             self.landed_state = LandedState.ON_GROUND
             self._landed_at_s = self.sim_time_s
             self._event("landed")
+            self.statustext(M.MAV_SEVERITY_INFO, "Landing detected")
             return True
         return False
 
@@ -890,7 +803,7 @@ class MockVehicle:
         if self.soc >= FULL_SOC:
             self._event(f"charged on {self._pad.spec.id}")
             self._leave_pad()
-            self._battery_level = 0
+            self.battery_level = 0
 
     def _leave_pad(self) -> None:
         if self._stations is not None:
@@ -913,11 +826,11 @@ class MockVehicle:
             self.params["BAT_EMERGEN_THR"],
         )
         level = 3 if self.soc <= emerg else 2 if self.soc <= crit else 1 if self.soc <= low else 0
-        if level <= self._battery_level:
-            if level < self._battery_level and level == 0:
-                self._battery_level = 0
+        if level <= self.battery_level:
+            if level < self.battery_level and level == 0:
+                self.battery_level = 0
             return
-        self._battery_level = level
+        self.battery_level = level
         action = int(self.params["COM_LOW_BAT_ACT"])
         if level == 1:
             self.statustext(M.MAV_SEVERITY_WARNING, "Low battery level! Return advised")
@@ -932,9 +845,11 @@ class MockVehicle:
         if not self.airborne or not self.armed:
             return
         if action == 2 or (action == 3 and level == 3):
-            self._set_mode(Px4Mode.LAND)
+            self.statustext(M.MAV_SEVERITY_CRITICAL, "Failsafe activated: landing")
+            self.set_mode(Px4Mode.LAND)
         elif action == 3 and level == 2 and self.mode is not Px4Mode.LAND:
-            self._set_mode(Px4Mode.RTL)
+            self.statustext(M.MAV_SEVERITY_CRITICAL, "Failsafe activated: returning to launch")
+            self.set_mode(Px4Mode.RTL)
 
     def _crash(self, why: str) -> None:
         self.statustext(M.MAV_SEVERITY_EMERGENCY, f"Vehicle crashed: {why}")
@@ -944,260 +859,45 @@ class MockVehicle:
         self.crashed = True  # silent from now on
         self._leave_pad()
 
-    # ---- telemetry ----
+    # ---- telemetry (what each message holds: streams.py) ----
 
     def statustext(self, severity: int, text: str) -> None:
         self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
 
     async def _telemetry_loop(self) -> None:
         loop = asyncio.get_running_loop()
+        sent = self.counters.telemetry_sent
         while True:
-            now = loop.time()
-            wake = now + 0.2
-            for msg_id, hz in list(self._rates_hz.items()):
-                if hz <= 0.0:
-                    continue
-                due = self._next_due.get(msg_id, now)
-                if due <= now:
-                    built = self._build(msg_id)
-                    if built is not None:
-                        self._send(built)
-                        self.counters.telemetry_sent[msg_id] = self.counters.telemetry_sent.get(msg_id, 0) + 1
-                    # Keep the schedule (no drift); skip ahead if we fell far behind.
-                    due = due + 1.0 / hz
-                    if due < now:
-                        due = now + 1.0 / hz
-                    self._next_due[msg_id] = due
-                wake = min(wake, due)
+            due, wake = self.streams.due(loop.time())
+            for msg_id in due:
+                built = streams.build(self, msg_id)
+                if built is not None:
+                    self._send(built)
+                    sent[msg_id] = sent.get(msg_id, 0) + 1
             if self.crashed:
                 return
             await asyncio.sleep(max(0.0, wake - loop.time()))
 
-    def _build(self, msg_id: int) -> MavMessage | None:
-        builder = _BUILDERS.get(msg_id)
-        return None if builder is None else builder(self)
-
-    def _time_boot_ms(self) -> int:
-        return int(self.sim_time_s * 1000.0) & 0xFFFFFFFF
-
-    def _geodetic(self) -> tuple[float, float, float]:
+    def geodetic(self) -> tuple[float, float, float]:
+        """(lat_deg, lon_deg, alt_m AMSL) now."""
         return self.geo.to_geodetic(self.east_m, self.north_m, self.up_m)
 
-    def _base_mode(self) -> int:
-        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.armed:
-            base |= M.MAV_MODE_FLAG_SAFETY_ARMED
-        if self.mode.is_auto:
-            base |= (
-                M.MAV_MODE_FLAG_AUTO_ENABLED
-                | M.MAV_MODE_FLAG_GUIDED_ENABLED
-                | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-            )
-        else:
-            base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-        return base
+    def wind_ne_m_s(self) -> tuple[float, float]:
+        """The wind at the vehicle now (north, east): the scenario's mean plus its gust."""
+        return self._wind_n + float(self._gust[1]), self._wind_e + float(self._gust[0])
 
-    def _system_status(self) -> int:
-        if self._battery_level >= 3:
-            return M.MAV_STATE_EMERGENCY
-        if self._battery_level == 2:
-            return M.MAV_STATE_CRITICAL
-        return M.MAV_STATE_ACTIVE if self.airborne else M.MAV_STATE_STANDBY
+    def air_velocity_ne_m_s(self) -> tuple[float, float]:
+        """Velocity through the air (north, east): ground velocity less the wind."""
+        wind_n, wind_e = self.wind_ne_m_s()
+        return self.vel_north_m_s - wind_n, self.vel_east_m_s - wind_e
 
-    def _heartbeat(self) -> MavMessage:
-        return self.mav.heartbeat_encode(
-            M.MAV_TYPE_QUADROTOR,
-            M.MAV_AUTOPILOT_PX4,
-            self._base_mode(),
-            self.mode.custom_mode,
-            self._system_status(),
-        )
-
-    def _sys_status(self) -> MavMessage:
-        health = SENSORS
-        if self.faults.gps_lost(self.sim_time_s):
-            health &= ~M.MAV_SYS_STATUS_SENSOR_GPS
-        armable = (
-            not self.crashed
-            and self.soc >= self.params["BAT_LOW_THR"]
-            and not self.faults.gps_lost(self.sim_time_s)
-        )
-        if armable:
-            health |= M.MAV_SYS_STATUS_PREARM_CHECK
-        volts, amps = self._battery_now()
-        return self.mav.sys_status_encode(
-            SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK,
-            SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK,
-            health,
-            100,
-            int(volts * 1000),
-            int(amps * 100),
-            max(0, min(100, round(self.soc * 100))),
-            0,
-            0,
-            0,
-            0,
-            0,
-            0,
-        )
-
-    def _battery_now(self) -> tuple[float, float]:
-        soc = max(self.soc, 0.0)
-        if self.power_w <= 0.0:
-            return float(open_circuit_voltage_v(soc, self.battery)), 0.0
-        v_oc = float(open_circuit_voltage_v(soc, self.battery))
-        return terminal_voltage_v(soc, self.power_w, self.battery), float(
-            discharge_current_a(self.power_w, v_oc, self.battery)
-        )
-
-    def _battery_status(self) -> MavMessage:
-        volts, amps = self._battery_now()
-        cells = self.battery.cells_in_series
-        cell_mv = int(volts * 1000 / cells)
-        voltages = [cell_mv] * min(cells, 10) + [UINT16_MAX] * (10 - min(cells, 10))
-        drain = self._drain_w(self.power_w) if self.power_w > 0 else 0.0
-        remaining_s = int(max(self.soc, 0.0) * self.capacity_wh * J_PER_WH / drain) if drain > 0 else 0
-        if self._charging:
-            state = M.MAV_BATTERY_CHARGE_STATE_CHARGING
-        else:
-            state = {
-                0: M.MAV_BATTERY_CHARGE_STATE_OK,
-                1: M.MAV_BATTERY_CHARGE_STATE_LOW,
-                2: M.MAV_BATTERY_CHARGE_STATE_CRITICAL,
-                3: M.MAV_BATTERY_CHARGE_STATE_EMERGENCY,
-            }[self._battery_level]
-        return self.mav.battery_status_encode(
-            0,
-            M.MAV_BATTERY_FUNCTION_ALL,
-            M.MAV_BATTERY_TYPE_LIPO,
-            32767,
-            voltages,
-            int(amps * 100),
-            int(self.charge_consumed_mah),
-            int(self.energy_wh * J_PER_WH / 100.0),
-            max(0, min(100, round(self.soc * 100))),
-            remaining_s,
-            state,
-        )
-
-    def _global_position(self) -> MavMessage | None:
-        if self.faults.gps_lost(self.sim_time_s):
-            return None
-        lat, lon, alt = self._geodetic()
-        hdg = int(self.heading_deg * 100) % 36000 if (self.vel_east_m_s or self.vel_north_m_s) else UINT16_MAX
-        return self.mav.global_position_int_encode(
-            self._time_boot_ms(),
-            deg_to_e7(lat),
-            deg_to_e7(lon),
-            int(alt * 1000),
-            int(self.up_m * 1000),
-            int(self.vel_north_m_s * 100),
-            int(self.vel_east_m_s * 100),
-            int(-self.vel_up_m_s * 100),
-            hdg,
-        )
-
-    def _gps_raw(self) -> MavMessage:
-        lost = self.faults.gps_lost(self.sim_time_s)
-        lat, lon, alt = self._geodetic()
-        speed = math.hypot(self.vel_east_m_s, self.vel_north_m_s)
-        return self.mav.gps_raw_int_encode(
-            int(self.sim_time_s * 1e6),
-            M.GPS_FIX_TYPE_NO_FIX if lost else M.GPS_FIX_TYPE_3D_FIX,
-            0 if lost else deg_to_e7(lat),
-            0 if lost else deg_to_e7(lon),
-            0 if lost else int(alt * 1000),
-            UINT16_MAX if lost else 80,
-            UINT16_MAX if lost else 120,
-            int(speed * 100),
-            int(self.heading_deg * 100) % 36000,
-            0 if lost else 14,
-        )
-
-    def _home_position(self) -> MavMessage | None:
-        if self.faults.gps_lost(self.sim_time_s):
-            return None
-        lat, lon, alt = self.geo.to_geodetic(self.home[0], self.home[1], 0.0)
-        return self.mav.home_position_encode(
-            deg_to_e7(lat),
-            deg_to_e7(lon),
-            int(alt * 1000),
-            0.0,
-            0.0,
-            0.0,
-            [1.0, 0.0, 0.0, 0.0],
-            0.0,
-            0.0,
-            0.0,
-        )
-
-    def _mission_current(self) -> MavMessage:
-        total = len(self.missions.mission)
-        return self.mav.mission_current_encode(
-            self.mission_seq if total else 0,
-            total,
-            self.mission_state,
-            1 if self.mode is Px4Mode.MISSION else 2,
-        )
-
-    def _autopilot_version(self) -> MavMessage:
-        return self.mav.autopilot_version_encode(
-            CAPABILITIES,
-            (1 << 24) | (15 << 16) | (0 << 8) | 255,  # 1.15.0 release
-            0,
-            0,
-            0,
-            [0] * 8,
-            [0] * 8,
-            [0] * 8,
-            0,
-            0,
-            0x55AF_0000_0000_0000 | self.sysid,
-        )
-
-    def _extended_sys_state(self) -> MavMessage:
-        return self.mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
-
-    def _system_time(self) -> MavMessage:
-        return self.mav.system_time_encode(
-            int((self._boot_unix_s + self.sim_time_s) * 1e6), self._time_boot_ms()
-        )
-
-    def _attitude(self) -> MavMessage:
-        yaw = math.radians(self.heading_deg)
-        yaw = yaw - 2 * math.pi if yaw > math.pi else yaw
-        return self.mav.attitude_encode(self._time_boot_ms(), 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
-
-    def _vfr_hud(self) -> MavMessage:
-        ground = math.hypot(self.vel_east_m_s, self.vel_north_m_s)
-        airspeed = self.speed_m_s if ground > 0.0 else 0.0
-        throttle = int(min(100.0, self.power_w / (2.0 * self.rotor.hover_power_w) * 100.0))
-        _, _, alt = self._geodetic()
-        return self.mav.vfr_hud_encode(
-            airspeed, ground, int(self.heading_deg), throttle, alt, self.vel_up_m_s
-        )
-
-
-def _as_int(value: float, default: int = 0) -> int:
-    """A command parameter as an integer; NaN (unset, as clients send it) gives the default."""
-    return int(value) if math.isfinite(value) else default
+    def attitude(self) -> Attitude:
+        """Level on the ground; in the air, tilted to balance weight and drag (sensors.py)."""
+        if not self.airborne:
+            return Attitude(0.0, 0.0, math.radians(self.heading_deg))
+        air_n, air_e = self.air_velocity_ne_m_s()
+        return steady_attitude(air_n, air_e, self.heading_deg, self.rotor)
 
 
 def _is_nav(cmd: int) -> bool:
     return cmd < M.MAV_CMD_NAV_LAST
-
-
-_BUILDERS: dict[int, Callable[[MockVehicle], MavMessage | None]] = {
-    M.MAVLINK_MSG_ID_HEARTBEAT: MockVehicle._heartbeat,
-    M.MAVLINK_MSG_ID_SYS_STATUS: MockVehicle._sys_status,
-    M.MAVLINK_MSG_ID_SYSTEM_TIME: MockVehicle._system_time,
-    M.MAVLINK_MSG_ID_GPS_RAW_INT: MockVehicle._gps_raw,
-    M.MAVLINK_MSG_ID_ATTITUDE: MockVehicle._attitude,
-    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: MockVehicle._global_position,
-    M.MAVLINK_MSG_ID_MISSION_CURRENT: MockVehicle._mission_current,
-    M.MAVLINK_MSG_ID_VFR_HUD: MockVehicle._vfr_hud,
-    M.MAVLINK_MSG_ID_BATTERY_STATUS: MockVehicle._battery_status,
-    M.MAVLINK_MSG_ID_HOME_POSITION: MockVehicle._home_position,
-    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: MockVehicle._extended_sys_state,
-    M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: MockVehicle._autopilot_version,
-}

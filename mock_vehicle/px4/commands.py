@@ -1,0 +1,216 @@
+"""MAV_CMD semantics as PX4 applies them: what each command means, and what "not given" is.
+
+A field a client leaves out keeps the vehicle's current value, as in PX4's
+`mavlink_receiver` and navigator: NaN in a COMMAND_LONG parameter, and
+INT32_MAX in COMMAND_INT's x / y (QGroundControl's "change altitude" is a
+DO_REPOSITION with x = y = INT32_MAX: same place, new altitude). A COMMAND_INT
+with x = y = 0 is also read as "no position" — no client means the Gulf of
+Guinea. The flight state machine in `vehicle.py` carries the commands out.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Final
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavlink_bridge.codec import MavMessage
+from mock_vehicle.px4 import streams
+from mock_vehicle.px4.mission import RELATIVE_FRAMES
+from mock_vehicle.px4.modes import Px4Mode
+
+if TYPE_CHECKING:
+    from mock_vehicle.px4.vehicle import MockVehicle
+
+log = logging.getLogger(__name__)
+
+M = mavlink2
+INT32_MAX: Final = 2**31 - 1
+FORCE_MAGIC: Final = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
+
+
+@dataclass(frozen=True)
+class CommandArgs:
+    """A command's arguments with "not given" as NaN: p1…p4, then position and frame."""
+
+    params: tuple[float, float, float, float]
+    lat_deg: float = math.nan
+    lon_deg: float = math.nan
+    z_m: float = math.nan
+    frame: int = M.MAV_FRAME_GLOBAL
+
+    @property
+    def has_position(self) -> bool:
+        return math.isfinite(self.lat_deg) and math.isfinite(self.lon_deg)
+
+    @classmethod
+    def of(
+        cls,
+        params: Sequence[float] = (),
+        lat_deg: float = math.nan,
+        lon_deg: float = math.nan,
+        z_m: float = math.nan,
+        frame: int = M.MAV_FRAME_GLOBAL,
+    ) -> CommandArgs:
+        p = [*params, *([math.nan] * 4)][:4]
+        return cls((p[0], p[1], p[2], p[3]), lat_deg, lon_deg, z_m, frame)
+
+
+def _coordinate_e7(value: int) -> float:
+    return math.nan if value == INT32_MAX else value / 1e7
+
+
+def decode(msg: MavMessage) -> CommandArgs:
+    """The arguments of a COMMAND_LONG or COMMAND_INT."""
+    p = (msg.param1, msg.param2, msg.param3, msg.param4)
+    if msg.get_type() == "COMMAND_INT":
+        lat, lon = _coordinate_e7(msg.x), _coordinate_e7(msg.y)
+        if msg.x == 0 and msg.y == 0:
+            lat = lon = math.nan
+        return CommandArgs(p, lat, lon, msg.z, msg.frame)
+    return CommandArgs(p, msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL)
+
+
+def as_int(value: float, default: int = 0) -> int:
+    """A command parameter as an integer; NaN (unset, as clients send it) gives the default."""
+    return int(value) if math.isfinite(value) else default
+
+
+Handler = Callable[["MockVehicle", CommandArgs, list[MavMessage]], int]
+
+
+def execute(v: MockVehicle, cmd: int, args: CommandArgs, follow_up: list[MavMessage]) -> int:
+    """Carry out one command; the MAV_RESULT. Messages to send after the ACK go to follow_up."""
+    handler = _HANDLERS.get(cmd)
+    if handler is None:
+        return M.MAV_RESULT_UNSUPPORTED
+    return handler(v, args, follow_up)
+
+
+def _arm(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    return v.arm(a.params[0] >= 0.5, as_int(a.params[1]) == FORCE_MAGIC)
+
+
+def _set_mode(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    mode = Px4Mode.from_main_sub(as_int(a.params[1]), as_int(a.params[2]))
+    return M.MAV_RESULT_UNSUPPORTED if mode is None else v.set_mode(mode)
+
+
+def _takeoff(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    if not v.armed:
+        v.statustext(M.MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed")
+        return M.MAV_RESULT_DENIED
+    minimum = v.params["MIS_TAKEOFF_ALT"]
+    if math.isfinite(a.z_m):
+        alt = a.z_m if a.frame in RELATIVE_FRAMES else a.z_m - v.geo.alt_m
+        if alt < minimum:
+            # PX4's navigator raises a take-off below MIS_TAKEOFF_ALT to it, and says so.
+            v.statustext(M.MAV_SEVERITY_CRITICAL, f"Using minimum takeoff altitude: {minimum:.2f} m")
+            alt = minimum
+    else:
+        alt = minimum
+    return v.takeoff(alt)
+
+
+def _land(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    return v.set_mode(Px4Mode.LAND)
+
+
+def _rtl(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    return v.set_mode(Px4Mode.RTL)
+
+
+def _loiter(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    return v.set_mode(Px4Mode.HOLD)
+
+
+def _reposition(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    """DO_REPOSITION: each of position and altitude given or kept; p1 ground speed (< 0: keep)."""
+    if not (v.armed and v.airborne):
+        return M.MAV_RESULT_DENIED
+    east, north, up = v.east_m, v.north_m, v.up_m  # PX4: what is not given is where it is now
+    if a.has_position:
+        east, north = v.geo.to_local(a.lat_deg, a.lon_deg)[:2]
+    if math.isfinite(a.z_m):
+        up = a.z_m if a.frame in RELATIVE_FRAMES else a.z_m - v.geo.alt_m
+    speed = a.params[0]
+    if math.isfinite(speed) and speed > 0.0:
+        v.speed_m_s = min(speed, v.params["MPC_XY_VEL_MAX"])
+    yaw = a.params[3]
+    return v.reposition((east, north, max(1.0, up)), yaw if math.isfinite(yaw) else None)
+
+
+def _change_speed(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    speed = a.params[1]
+    if speed == -1.0 or math.isnan(speed):
+        return M.MAV_RESULT_ACCEPTED  # no change
+    if speed == -2.0:
+        v.speed_m_s = v.params["MPC_XY_CRUISE"]
+        return M.MAV_RESULT_ACCEPTED
+    if not 0.0 < speed <= v.params["MPC_XY_VEL_MAX"]:
+        return M.MAV_RESULT_DENIED
+    v.speed_m_s = speed
+    return M.MAV_RESULT_ACCEPTED
+
+
+def _mission_start(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    if not v.missions.mission:
+        return M.MAV_RESULT_DENIED
+    first = as_int(a.params[0], 0)
+    if 0 <= first < len(v.missions.mission):
+        v.set_current(first)
+    return v.set_mode(Px4Mode.MISSION)
+
+
+def _set_mission_current(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    return M.MAV_RESULT_ACCEPTED if v.set_current(as_int(a.params[0], -1)) else M.MAV_RESULT_DENIED
+
+
+def _send_once(v: MockVehicle, msg_id: int, follow_up: list[MavMessage]) -> int:
+    built = streams.build(v, msg_id)
+    if built is None:
+        return M.MAV_RESULT_DENIED
+    follow_up.append(built)
+    return M.MAV_RESULT_ACCEPTED
+
+
+def _request_message(v: MockVehicle, a: CommandArgs, follow_up: list[MavMessage]) -> int:
+    return _send_once(v, as_int(a.params[0], -1), follow_up)
+
+
+def _capabilities(v: MockVehicle, a: CommandArgs, follow_up: list[MavMessage]) -> int:
+    return _send_once(v, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, follow_up)
+
+
+def _home(v: MockVehicle, a: CommandArgs, follow_up: list[MavMessage]) -> int:
+    return _send_once(v, M.MAVLINK_MSG_ID_HOME_POSITION, follow_up)
+
+
+def _message_interval(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+    msg_id = as_int(a.params[0], -1)
+    if not streams.can_build(msg_id):
+        return M.MAV_RESULT_DENIED
+    v.set_message_interval(msg_id, a.params[1])
+    return M.MAV_RESULT_ACCEPTED
+
+
+_HANDLERS: Final[dict[int, Handler]] = {
+    M.MAV_CMD_COMPONENT_ARM_DISARM: _arm,
+    M.MAV_CMD_DO_SET_MODE: _set_mode,
+    M.MAV_CMD_NAV_TAKEOFF: _takeoff,
+    M.MAV_CMD_NAV_LAND: _land,
+    M.MAV_CMD_NAV_RETURN_TO_LAUNCH: _rtl,
+    M.MAV_CMD_NAV_LOITER_UNLIM: _loiter,
+    M.MAV_CMD_DO_REPOSITION: _reposition,
+    M.MAV_CMD_DO_CHANGE_SPEED: _change_speed,
+    M.MAV_CMD_MISSION_START: _mission_start,
+    M.MAV_CMD_DO_SET_MISSION_CURRENT: _set_mission_current,
+    M.MAV_CMD_REQUEST_MESSAGE: _request_message,
+    M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _capabilities,
+    M.MAV_CMD_GET_HOME_POSITION: _home,
+    M.MAV_CMD_SET_MESSAGE_INTERVAL: _message_interval,
+}
