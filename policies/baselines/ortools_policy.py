@@ -1,0 +1,406 @@
+"""`ortools`: a rolling-horizon vehicle-routing plan with OR-Tools, re-solved at decision epochs.
+
+At an epoch the policy builds the shared routing instance (`policies.baselines.routing`:
+every vehicle enters at its expected free time and place, open unassigned tasks with
+their windows, legs in the mean wind at the planned airspeed, the way home with
+greedy's reserve and margins) and solves a VRPTW with OR-Tools' routing library:
+
+- a **time** dimension: arrival within [release, deadline − service]; waiting allowed;
+- an **energy** dimension: each vehicle's budget is its charge above the reserve when it
+  frees up; the arc into the end carries the last service and the way home, so every
+  planned route keeps that way home in hand;
+- a **disjunction** per task with a drop penalty far above any route cost, so the
+  solver serves as many tasks as it can and only then minimises the arc cost
+  (`cost=time`: flight time, the default; `cost=energy`: chemical energy);
+- **charging** by greedy's rule (`charge=rule`, the default): a vehicle whose plan is
+  empty charges when energy is what keeps it from an open task, tops up at a station
+  with a free pad, lands when airborne with nothing to do. `charge=visits` instead lets
+  the solver put station visits inside a route (copies of each station node; a visit's
+  slack on the energy dimension resets the charge to the target, its service is the
+  charge time from the reserve, pad queues are not modelled); the clairvoyant plan uses
+  the same model.
+
+Only the first step of each free vehicle's route is started (Serve, or Charge for a
+planned station visit); busy vehicles' routes reserve tasks for them without being
+sent. Speed (`speed=`): `cruise` plans and flies at cruise; `fast` plans and flies at
+maximum airspeed; `slack` plans at cruise and flies a leg fast when the first task's
+slack at cruise (latest arrival − planned arrival) is under `fast_slack` seconds.
+
+Re-solving: the solve is skipped (the previous routes are reused) when neither the open
+unassigned tasks nor the free vehicles changed since the last one; otherwise the last
+plan, restricted to what still exists, warm-starts the search. Each solve runs guided
+local search for `limit` seconds at most (`ortools:limit=0.5`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from ortools.constraint_solver import pywrapcp, routing_enums_pb2
+
+from policies.baselines.options import check_known, get_choice, get_float, get_int
+from policies.baselines.routing import (
+    Commitment,
+    RoutingConfig,
+    RoutingInstance,
+    build_instance,
+    commitment_for,
+    first_action,
+    schedule_route,
+)
+from policies.greedy import GreedyConfig, GreedyPolicy
+from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel
+
+# Integer units of the OR-Tools dimensions.
+TIME_UNIT_S = 1.0
+ENERGY_UNIT_J = 10.0
+DROP_PENALTY = 10_000_000
+_BIG_TIME = 10_000_000
+
+
+@dataclass(frozen=True)
+class OrtoolsConfig:
+    """How the policy plans; every field is an option of `make_policy`."""
+
+    limit_s: float = 0.2
+    speed: str = "cruise"  # cruise | fast | slack
+    fast_slack_s: float = 60.0
+    cost: str = "time"  # time | energy
+    charge: str = "rule"  # rule | visits
+    station_copies: int = 2  # per vehicle and station, with charge=visits
+    routing: RoutingConfig = field(default_factory=RoutingConfig)
+
+
+@dataclass(frozen=True)
+class SolvedPlan:
+    """The routes of a solve, one per start (instance node indices, start and end left out)."""
+
+    routes: tuple[tuple[int, ...], ...]
+    objective: int
+    dropped: tuple[int, ...]
+
+
+class RoutingModel:
+    """One OR-Tools model of a `RoutingInstance`: nodes, dimensions, penalties, search."""
+
+    def __init__(
+        self,
+        inst: RoutingInstance,
+        cost: str = "time",
+        station_copies: int = 0,
+        task_open_s: Sequence[float] | None = None,
+    ) -> None:
+        self.inst = inst
+        # Model nodes: the instance's starts and tasks, `station_copies` copies of each
+        # station per vehicle, then the end.
+        nv = inst.n_vehicles
+        nodes = list(range(inst.station_nodes.start))
+        copies = station_copies * nv
+        for s in inst.station_nodes:
+            nodes.extend([s] * copies)
+        nodes.append(inst.end_node)
+        self.node_map = np.array(nodes, dtype=np.int64)
+        n = len(nodes)
+        self.manager = pywrapcp.RoutingIndexManager(n, nv, list(range(nv)), [n - 1] * nv)
+        self.routing = pywrapcp.RoutingModel(self.manager)
+        m = self.node_map
+        travel = inst.travel_s[np.ix_(m, m)]
+        service = inst.service_s[m]
+        t_int = np.where(
+            np.isfinite(travel), np.ceil((travel + service[:, None]) / TIME_UNIT_S), _BIG_TIME
+        ).astype(np.int64)
+        e_int = np.ceil(inst.energy_j[np.ix_(m, m)] / ENERGY_UNIT_J).astype(np.int64)
+        self._energy_cost = e_int.tolist()  # before the station refill: arc costs stay ≥ 0
+        self.is_station = np.array([inst.is_station(int(x)) for x in m])
+        big_e = int(math.ceil(float(inst.charge_budget_j.max(initial=0.0)) / ENERGY_UNIT_J)) + 1
+        if self.is_station.any():
+            e_int[self.is_station, :] -= big_e  # the slack at a station refills the budget
+        self._time = t_int.tolist()
+        self._energy = e_int.tolist()
+        self._add_dimensions(cost, big_e, task_open_s)
+
+    def _transit(self, table: list[list[int]]) -> int:
+        mgr = self.manager
+
+        def cb(i: int, j: int) -> int:
+            return table[mgr.IndexToNode(i)][mgr.IndexToNode(j)]
+
+        return self.routing.RegisterTransitCallback(cb)
+
+    def _add_dimensions(self, cost: str, big_e: int, task_open_s: Sequence[float] | None) -> None:
+        inst, routing, mgr = self.inst, self.routing, self.manager
+        t_cb = self._transit(self._time)
+        e_cb = self._transit(self._energy)
+        routing.SetArcCostEvaluatorOfAllVehicles(t_cb if cost == "time" else self._transit(self._energy_cost))
+        now = inst.time_s
+        horizon = int(
+            max(
+                float(np.nanmax(np.where(np.isfinite(inst.window_close_s), inst.window_close_s, now))) - now,
+                0,
+            )
+            + 4 * 3600
+        )
+        routing.AddDimension(t_cb, horizon, horizon, False, "time")
+        time_dim = routing.GetDimensionOrDie("time")
+        has_station = bool(self.is_station.any())
+        routing.AddDimensionWithVehicleCapacity(
+            e_cb,
+            big_e if has_station else 0,
+            [
+                int(b // ENERGY_UNIT_J)
+                for b in (inst.charge_budget_j if has_station else inst.energy_budget_j)
+            ],
+            False,
+            "energy",
+        )
+        energy_dim = routing.GetDimensionOrDie("energy")
+        for k in range(inst.n_vehicles):
+            start = routing.Start(k)
+            t0 = int(round(inst.starts[k].time_s - now))
+            time_dim.CumulVar(start).SetRange(t0, t0)
+            used0 = (
+                int(math.ceil((inst.charge_budget_j[k] - inst.energy_budget_j[k]) / ENERGY_UNIT_J))
+                if has_station
+                else 0
+            )
+            energy_dim.CumulVar(start).SetRange(used0, used0)
+            if has_station:
+                energy_dim.SlackVar(start).SetValue(0)
+        opens = inst.window_open_s if task_open_s is None else None
+        for pos, node in enumerate(self.node_map[:-1]):
+            node = int(node)
+            if node < inst.n_vehicles:
+                continue
+            index = mgr.NodeToIndex(pos)
+            if inst.is_task(node):
+                j = node - inst.n_vehicles
+                lo = float(opens[node]) if opens is not None else float(task_open_s[j])  # type: ignore[index]
+                hi = float(inst.window_close_s[node])
+                lo_i = max(0, int(math.ceil(lo - now)))
+                hi_i = int(math.floor(hi - now))
+                if hi_i < lo_i:
+                    routing.AddDisjunction([index], DROP_PENALTY)
+                    routing.solver().Add(routing.ActiveVar(index) == 0)
+                    continue
+                time_dim.CumulVar(index).SetRange(lo_i, hi_i)
+                routing.AddDisjunction([index], DROP_PENALTY)
+                energy_dim.SlackVar(index).SetValue(0)
+            else:  # a station copy: optional, free to skip
+                routing.AddDisjunction([index], 0)
+        self.time_dim, self.energy_dim = time_dim, energy_dim
+
+    def solve(self, limit_s: float, initial: Sequence[Sequence[int]] | None = None) -> SolvedPlan | None:
+        params = pywrapcp.DefaultRoutingSearchParameters()
+        params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PARALLEL_CHEAPEST_INSERTION
+        params.local_search_metaheuristic = routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH
+        params.time_limit.FromMilliseconds(max(1, int(limit_s * 1000)))
+        routing = self.routing
+        solution = None
+        if initial:
+            routing.CloseModelWithParameters(params)
+            start = routing.ReadAssignmentFromRoutes(self._model_routes(initial), True)
+            if start is not None:
+                solution = routing.SolveFromAssignmentWithParameters(start, params)
+        if solution is None:
+            solution = routing.SolveWithParameters(params)
+        if solution is None:
+            return None
+        routes: list[tuple[int, ...]] = []
+        for k in range(self.inst.n_vehicles):
+            index = routing.Start(k)
+            visits: list[int] = []
+            index = solution.Value(routing.NextVar(index))
+            while not routing.IsEnd(index):
+                visits.append(int(self.node_map[self.manager.IndexToNode(index)]))
+                index = solution.Value(routing.NextVar(index))
+            routes.append(tuple(visits))
+        served = {x for r in routes for x in r}
+        dropped = tuple(j for j in self.inst.task_nodes if j not in served)
+        return SolvedPlan(tuple(routes), int(solution.ObjectiveValue()), dropped)
+
+    def _model_routes(self, routes: Sequence[Sequence[int]]) -> list[list[int]]:
+        """Instance-node routes as model-node routes (station visits take free copies in turn)."""
+        free_copies: dict[int, list[int]] = {}
+        for pos, node in enumerate(self.node_map[:-1]):
+            if self.is_station[pos]:
+                free_copies.setdefault(int(node), []).append(pos)
+        out = []
+        for route in routes:
+            model_route = []
+            for node in route:
+                if self.inst.is_station(node):
+                    pool = free_copies.get(node)
+                    if pool:
+                        model_route.append(pool.pop())
+                else:
+                    model_route.append(node)
+            out.append(model_route)
+        return out
+
+
+def solve_instance(
+    inst: RoutingInstance,
+    limit_s: float,
+    cost: str = "time",
+    station_copies: int = 0,
+    initial: Sequence[Sequence[int]] | None = None,
+) -> SolvedPlan | None:
+    """Solve once; None when OR-Tools finds no solution (it always can: every task may drop)."""
+    return RoutingModel(inst, cost, station_copies).solve(limit_s, initial)
+
+
+class OrtoolsPolicy:
+    """The rolling-horizon OR-Tools dispatcher (see the module docstring)."""
+
+    name = "ortools"
+
+    def __init__(self, config: OrtoolsConfig | None = None) -> None:
+        self.config = config or OrtoolsConfig()
+        plan_speed = SpeedLevel.FAST if self.config.speed == "fast" else SpeedLevel.CRUISE
+        self.routing_config = replace(self.config.routing, speed=plan_speed)
+        self.greedy = GreedyPolicy(
+            GreedyConfig(
+                reserve_soc=self.routing_config.reserve_soc,
+                energy_margin=self.routing_config.energy_margin,
+                time_margin=self.routing_config.time_margin,
+                charge_target_soc=self.routing_config.charge_target_soc,
+            )
+        )
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self.commitments: dict[str, Commitment] = {}
+        self._plan: dict[str, tuple[str, ...]] = {}  # vehicle id -> planned task / station ids
+        self._key: tuple[frozenset[str], frozenset[str]] | None = None
+        self.solves = 0
+
+    def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
+        if not snapshot.fleet.free.any():
+            return {}
+        inst = build_instance(snapshot, self.routing_config, self.commitments)
+        routes = self._routes(inst)
+        actions: dict[str, MacroAction] = {}
+        claims: dict[str, int] = {}
+        for k, start in enumerate(inst.starts):
+            if not start.free:
+                continue
+            action = first_action(inst, routes[k], self._speed(inst, k, routes[k]))
+            if action is None:
+                view = snapshot.vehicle(start.vehicle_id)
+                action = self.greedy.idle_action(snapshot, view, self._energy_limited(inst, k), claims)
+                if isinstance(action, Charge):
+                    claims[action.station_id] = claims.get(action.station_id, 0) + 1
+            actions[start.vehicle_id] = action
+            if isinstance(action, Serve | Charge):
+                self.commitments[start.vehicle_id] = (
+                    commitment_for(inst, k, routes[k], action)
+                    if isinstance(action, Serve)
+                    else Commitment(action, inst.time_s, inst.time_s)
+                )
+        return actions
+
+    def _routes(self, inst: RoutingInstance) -> list[tuple[int, ...]]:
+        key = (
+            frozenset(t.id for t in inst.tasks),
+            frozenset(s.vehicle_id for s in inst.starts if s.free),
+        )
+        if key != self._key or not self._plan:
+            previous = self._previous_routes(inst)
+            plan = None
+            if inst.tasks:
+                plan = solve_instance(
+                    inst,
+                    self.config.limit_s,
+                    self.config.cost,
+                    self.config.station_copies if self.config.charge == "visits" else 0,
+                    previous,
+                )
+                self.solves += 1
+            routes = list(plan.routes) if plan is not None else [() for _ in inst.starts]
+            self._plan = {s.vehicle_id: self._ids(inst, r) for s, r in zip(inst.starts, routes, strict=True)}
+            self._key = key
+            return routes
+        return self._previous_routes(inst)
+
+    @staticmethod
+    def _ids(inst: RoutingInstance, route: Sequence[int]) -> tuple[str, ...]:
+        return tuple(inst.task_of(x).id if inst.is_task(x) else "@" + inst.station_of(x).id for x in route)
+
+    def _previous_routes(self, inst: RoutingInstance) -> list[tuple[int, ...]]:
+        """The last plan in this instance's node numbers, without what no longer exists."""
+        station_node = {s.id: inst.station_nodes.start + i for i, s in enumerate(inst.stations)}
+        task_ids = {t.id for t in inst.tasks}
+        out = []
+        for s in inst.starts:
+            route = []
+            for item in self._plan.get(s.vehicle_id, ()):
+                if item.startswith("@"):
+                    if item[1:] in station_node:
+                        route.append(station_node[item[1:]])
+                elif item in task_ids:
+                    route.append(inst.node_of_task(item))
+            out.append(tuple(route))
+        return out
+
+    def _speed(self, inst: RoutingInstance, k: int, route: Sequence[int]) -> SpeedLevel:
+        if self.config.speed == "fast":
+            return SpeedLevel.FAST
+        if self.config.speed == "cruise" or not route or not inst.is_task(route[0]):
+            return SpeedLevel.CRUISE
+        sched = schedule_route(inst, k, route[:1])
+        slack = float(inst.window_close_s[route[0]]) - sched.arrival_s[0]
+        return SpeedLevel.FAST if slack < self.config.fast_slack_s else SpeedLevel.CRUISE
+
+    @staticmethod
+    def _energy_limited(inst: RoutingInstance, k: int) -> bool:
+        """Greedy's test: some open task could be reached on time but not within the charge."""
+        tasks = np.asarray(inst.task_nodes, dtype=np.int64)
+        if tasks.size == 0:
+            return False
+        start = inst.starts[k]
+        on_time = start.time_s + inst.travel_s[k, tasks] <= inst.window_close_s[tasks]
+        need = inst.energy_j[k, tasks] + inst.energy_j[tasks, inst.end_node]
+        return bool((on_time & (need > inst.energy_budget_j[k])).any())
+
+
+OPTIONS = (
+    "limit",
+    "speed",
+    "fast_slack",
+    "cost",
+    "charge",
+    "copies",
+    "reserve",
+    "energy_margin",
+    "time_margin",
+)
+
+
+def config_from_options(options: Mapping[str, str], policy: str = "ortools") -> OrtoolsConfig:
+    check_known(options, OPTIONS, policy)
+    base = OrtoolsConfig()
+    r = base.routing
+    routing = RoutingConfig(
+        reserve_soc=get_float(options, "reserve", r.reserve_soc, min_value=0.0, max_value=0.5),
+        energy_margin=get_float(options, "energy_margin", r.energy_margin, min_value=1.0, max_value=3.0),
+        time_margin=get_float(options, "time_margin", r.time_margin, min_value=1.0, max_value=3.0),
+        charge_target_soc=r.charge_target_soc,
+    )
+    return OrtoolsConfig(
+        limit_s=get_float(options, "limit", base.limit_s, min_value=0.01, max_value=600.0),
+        speed=get_choice(options, "speed", base.speed, ("cruise", "fast", "slack")),
+        fast_slack_s=get_float(options, "fast_slack", base.fast_slack_s, min_value=0.0),
+        cost=get_choice(options, "cost", base.cost, ("time", "energy")),
+        charge=get_choice(options, "charge", base.charge, ("rule", "visits")),
+        station_copies=get_int(options, "copies", base.station_copies, min_value=1),
+        routing=routing,
+    )
+
+
+def make_policy(options: Mapping[str, str]) -> OrtoolsPolicy:
+    """`ortools[:limit=S,speed=cruise|fast|slack,fast_slack=S,cost=time|energy,charge=rule|visits,
+    copies=K,reserve=SOC,energy_margin=X,time_margin=X]`."""
+    return OrtoolsPolicy(config_from_options(options))
