@@ -553,9 +553,12 @@ def featurize(snap: FleetSnapshot, cfg: FeatureConfig) -> Observation:
             arrival = arrive_all[:, :n_open]
             flyable = finite[0, :, :n_open] & finite[1, :, :n_open]
             travel_j = energy_all[:, :n_open] * cfg.energy_margin
-            need_j = travel_j + (service * c.hover_w + exit_j) * cfg.energy_margin
+            stay_s, stay_j = c.service_costs(
+                service, np.fromiter((t.service_landed for t in open_tasks), np.bool_, n_open)
+            )
+            need_j = travel_j + (stay_j + exit_j) * cfg.energy_margin
             if cfg.masking:
-                on_time = start_s + fast_s + service <= deadline
+                on_time = start_s + fast_s + stay_s <= deadline
                 reach = need_j <= avail_j[:, None]
                 arrive_ok = soc[:, None] - travel_j / cap_j[:, None] >= cfg.arrival_soc_floor
                 feasible = on_time & reach & arrive_ok & flyable

@@ -100,6 +100,9 @@ class TaskView:
     service_s: float
     priority: int
     assigned_to: str | None = None
+    # True: the vehicle lands for the service and serves with the motors idle
+    # (Task.service_mode "landed"); False: it hovers through the service.
+    service_landed: bool = False
 
 
 @dataclass(frozen=True, slots=True)

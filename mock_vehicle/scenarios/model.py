@@ -8,7 +8,7 @@ Positions are local ENU metres around `origin`.
 from __future__ import annotations
 
 from functools import cached_property
-from typing import Annotated, Self
+from typing import Annotated, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -133,8 +133,15 @@ class Wind(_Model):
         return WindParams(**self.model_dump())
 
 
+ServiceMode = Literal["hover", "landed"]
+
+
 class Task(_Model):
-    """A place to hover at for `service_s`, released at `release_s`; done if service ends by `deadline_s`."""
+    """A place to serve for `service_s`, released at `release_s`; done if service ends by `deadline_s`.
+
+    `service_mode` "hover" serves hovering at `alt_m`; "landed" lands on the spot, serves with
+    the motors idle (no propulsion power) and leaves with a fresh take-off.
+    """
 
     id: Annotated[str, Field(min_length=1)]
     east_m: float
@@ -144,6 +151,7 @@ class Task(_Model):
     deadline_s: NonNegFloat
     service_s: NonNegFloat
     priority: Annotated[int, Field(ge=1, le=5)] = 1
+    service_mode: ServiceMode = "hover"
 
     @model_validator(mode="after")
     def _window(self) -> Self:

@@ -7,8 +7,9 @@ vehicle in the middle of a step is read, and how a step is cut short.
 
 Rules (documented in docs/simulator.md):
 - A macro action becomes a plan of steps: climb to cruise altitude when
-  below it, cruise, then serve (Serve) or land and charge (Charge); Hold
-  hovers (airborne) or waits (landed).
+  below it, cruise, then serve (Serve: hovering, or for a task whose
+  service_mode is "landed" land and serve with the motors idle) or land and
+  charge (Charge); Hold hovers (airborne) or waits (landed).
 - A decision epoch happens when a vehicle becomes free, a task is released,
   or a Hold's `until_s` passes; every free vehicle (idle or holding) is asked.
 - Conflicts: actions are applied in the snapshot's vehicle order; a task
@@ -129,6 +130,7 @@ class TaskRT:
             spec.deadline_s,
             spec.service_s,
             spec.priority,
+            service_landed=spec.service_mode == "landed",
         )
 
 
@@ -347,10 +349,19 @@ class FleetWorld(abc.ABC):
             task = self.tasks[ti]
             if task.state is not TaskState.OPEN:
                 raise InvalidActionError(f"task {action.task_id!r} is {task.state.name.lower()}, not open")
-            steps.append(self._climb_step(v.alt))
-            steps.append(self._cruise_step(v, task.spec.east_m, task.spec.north_m, action.speed))
-            self._mark_micro(steps[-1])
-            steps.append(Step(StepKind.SERVE, task.spec.service_s, self.hover_power_w))
+            landed = task.spec.service_mode == "landed"
+            cruise = self._cruise_step(v, task.spec.east_m, task.spec.north_m, action.speed)
+            if cruise is not None or v.airborne or not landed:
+                steps.append(self._climb_step(v.alt))
+                steps.append(cruise)
+                self._mark_micro(steps[-1])
+            if landed:
+                # Land on the spot, serve with the motors idle; the next plan takes off.
+                if cruise is not None or v.airborne:
+                    steps.append(self._land_step(self.spec.cruise_alt_m))
+                steps.append(Step(StepKind.SERVE, task.spec.service_s, 0.0))
+            else:
+                steps.append(Step(StepKind.SERVE, task.spec.service_s, self.hover_power_w))
         elif isinstance(action, Charge):
             si = self.station_index.get(action.station_id)
             if si is None:
@@ -596,9 +607,8 @@ class FleetWorld(abc.ABC):
     def _end_micro_leg(self, v: VehicleRT, t: float, next_step: Step) -> None:
         v.micro_on = False
         if self.micro is not None:
-            arrived = (
-                LegOutcome.ARRIVED_TASK if next_step.kind is StepKind.SERVE else LegOutcome.ARRIVED_STATION
-            )
+            # A landed service's leg ends in a landing: the task, not the vehicle, tells which.
+            arrived = LegOutcome.ARRIVED_TASK if v.task >= 0 else LegOutcome.ARRIVED_STATION
             self.micro.leg_ended(v.idx, t, arrived)
 
     def _divert_to_charge(self, v: VehicleRT, t: float) -> None:
