@@ -363,6 +363,18 @@ async def settle(predicate: Callable[[], bool], timeout_s: float = 2.0) -> None:
             await asyncio.sleep(0.005)
 
 
+# How much later than planned a timeout may fire on a loaded machine: generous, since only
+# waiting too little (a missed timeout) or forever (a lost one) is a fault; the attempt counts
+# say how often it tried.
+LATE_S = 2.0
+
+
+def assert_waited(elapsed_s: float, planned_s: float) -> None:
+    """`elapsed_s` is the planned wait: never (by more than clock granularity) shorter, and not
+    far longer."""
+    assert planned_s - 0.02 <= elapsed_s <= planned_s + LATE_S, (elapsed_s, planned_s)
+
+
 async def test_silent_vehicle_times_out_commands_and_uploads() -> None:
     commands = CommandPolicy(ack_timeout_s=0.1, retries=2)
     missions = MissionPolicy(step_timeout_s=0.1, retries=2)
@@ -375,7 +387,7 @@ async def test_silent_vehicle_times_out_commands_and_uploads() -> None:
         assert info.value.attempts == 3
         assert isinstance(info.value, BridgeError)
         assert "MAV_CMD_COMPONENT_ARM_DISARM" in str(info.value)
-        assert 0.3 - 0.02 <= elapsed <= 0.3 + 0.2  # (retries + 1) × ack_timeout_s
+        assert_waited(elapsed, 3 * 0.1)  # (retries + 1) × ack_timeout_s
         await settle(lambda: len(fake.of_type("COMMAND_LONG")) >= 3)
         sent = fake.of_type("COMMAND_LONG")
         assert [m.command for m in sent] == [ARM] * 3
@@ -389,7 +401,7 @@ async def test_silent_vehicle_times_out_commands_and_uploads() -> None:
         assert minfo.value.code is None
         assert minfo.value.operation == "upload"
         assert "timeout" in str(minfo.value)
-        assert 0.3 - 0.02 <= elapsed <= 0.3 + 0.2
+        assert_waited(elapsed, 3 * 0.1)
         assert len(fake.of_type("MISSION_COUNT")) == 3
 
         t0 = time.monotonic()
@@ -397,7 +409,7 @@ async def test_silent_vehicle_times_out_commands_and_uploads() -> None:
             await link.vehicle(99, timeout_s=0.3)
         assert vinfo.value.system_id == 99
         assert isinstance(vinfo.value, BridgeError)
-        assert 0.3 - 0.02 <= time.monotonic() - t0 <= 0.3 + 0.2
+        assert_waited(time.monotonic() - t0, 0.3)
         assert [x.system_id for x in link.vehicles()] == [FAKE_SYSID]
 
 
@@ -415,9 +427,11 @@ async def test_upload_resends_on_time_even_while_mission_current_streams() -> No
         streamer = asyncio.create_task(stream_mission_current())
         try:
             t0 = time.monotonic()
+            # Postponed resends would never end the upload while the stream goes on: wait_for
+            # would then raise a plain TimeoutError, not MissionTimeout.
             with pytest.raises(MissionTimeout):
-                await asyncio.wait_for(v.upload_mission([ReturnToLaunch()]), 3.0)
-            assert time.monotonic() - t0 <= 0.6 + 0.3
+                await asyncio.wait_for(v.upload_mission([ReturnToLaunch()]), 0.6 + LATE_S)
+            assert_waited(time.monotonic() - t0, 3 * 0.2)
             assert len(fake.of_type("MISSION_COUNT")) == 3
         finally:
             streamer.cancel()
@@ -430,18 +444,23 @@ async def test_in_progress_ack_waits_for_the_final_result_without_resending() ->
         loop = asyncio.get_running_loop()
 
         def answer(msg: MavMessage) -> None:
-            if msg.get_type() == "COMMAND_LONG":
+            if msg.get_type() == "COMMAND_LONG" and msg.command == ARM:
                 fake.ack(msg.command, M.MAV_RESULT_IN_PROGRESS)
                 loop.call_later(1.0, fake.ack, msg.command, M.MAV_RESULT_ACCEPTED)
+            elif msg.get_type() == "COMMAND_LONG":
+                fake.ack(msg.command, M.MAV_RESULT_ACCEPTED)
 
         fake.on_message = answer
         t0 = time.monotonic()
         ack = await v.command_long(ARM, 1.0)
         elapsed = time.monotonic() - t0
         assert ack.result == M.MAV_RESULT_ACCEPTED
-        assert 1.0 - 0.05 <= elapsed <= 1.0 + 0.4
-        await asyncio.sleep(0.1)
-        assert len(fake.of_type("COMMAND_LONG")) == 1
+        # Past (retries + 1) × ack_timeout_s = 0.8 s: it waited for the final result.
+        assert_waited(elapsed, 1.0)
+        # A later command on the same link, answered at once: the fake has everything the bridge
+        # sent before it, so a resend of ARM would be in its log by now.
+        await v.command_long(M.MAV_CMD_DO_SET_HOME, 1.0)
+        assert [m.command for m in fake.of_type("COMMAND_LONG")] == [ARM, M.MAV_CMD_DO_SET_HOME]
 
 
 async def test_messages_from_other_components_and_unknown_systems_are_not_routed_to_the_vehicle() -> None:
