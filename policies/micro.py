@@ -17,6 +17,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from mock_vehicle.physics.leg import eco_airspeed_m_s, track_ground_speed_m_s
+from mock_vehicle.scenarios.model import VehicleSpec
 from policies.interface import SpeedLevel
 
 FloatArray = NDArray[np.float32]
@@ -51,6 +53,24 @@ def speed_level(action: MicroAction) -> SpeedLevel:
     if action is MicroAction.FAST:
         return SpeedLevel.FAST
     return SpeedLevel.CRUISE
+
+
+def level_airspeed_m_s(
+    level: SpeedLevel,
+    track_east: float,
+    track_north: float,
+    wind_east_m_s: float,
+    wind_north_m_s: float,
+    spec: VehicleSpec,
+) -> float:
+    """The airspeed a speed level flies on a track (eco: the best range for the wind on it)."""
+    if level is SpeedLevel.CRUISE:
+        return spec.cruise_airspeed_m_s
+    if level is SpeedLevel.FAST:
+        return spec.max_airspeed_m_s
+    return eco_airspeed_m_s(
+        (track_east, track_north), (wind_east_m_s, wind_north_m_s), spec.max_airspeed_m_s, spec.rotorcraft
+    )  # fmt: skip
 
 
 class LegOutcome(StrEnum):
@@ -99,6 +119,55 @@ class MicroContext:
         return self.deadline_s - self.time_s - self.remaining_m / ground_speed_m_s - self.service_s
 
 
+def micro_context(
+    *,
+    vehicle: int,
+    time_s: float,
+    east_m: float,
+    north_m: float,
+    target_east_m: float,
+    target_north_m: float,
+    soc: float,
+    wind_east_m_s: float,
+    wind_north_m_s: float,
+    spec: VehicleSpec,
+    on_charge_leg: bool,
+    release_s: float = math.nan,
+    deadline_s: float = math.nan,
+    service_s: float = 0.0,
+    hovers_on_leg: int = 0,
+) -> MicroContext | None:
+    """What a vehicle at (east, north) on its way to the target knows at a checkpoint: the one
+    way to build it, for the simulators and the daemon alike (the daemon from telemetry). None
+    when it is at the target already."""
+    de, dn = target_east_m - east_m, target_north_m - north_m
+    dist = math.hypot(de, dn)
+    if dist < 1e-6:
+        return None
+    ue, un = de / dist, dn / dist
+    return MicroContext(
+        vehicle=vehicle,
+        time_s=time_s,
+        remaining_m=dist,
+        track_east=ue,
+        track_north=un,
+        soc=soc,
+        on_charge_leg=on_charge_leg,
+        wind_east_m_s=wind_east_m_s,
+        wind_north_m_s=wind_north_m_s,
+        cruise_ground_speed_m_s=track_ground_speed_m_s(
+            ue, un, spec.cruise_airspeed_m_s, wind_east_m_s, wind_north_m_s
+        ),
+        fast_ground_speed_m_s=track_ground_speed_m_s(
+            ue, un, spec.max_airspeed_m_s, wind_east_m_s, wind_north_m_s
+        ),
+        release_s=release_s,
+        deadline_s=deadline_s,
+        service_s=service_s,
+        hovers_on_leg=hovers_on_leg,
+    )
+
+
 MICRO_OBS_DIM = 9
 
 
@@ -134,3 +203,19 @@ class MicroHook(Protocol):
     def choose(self, ctx: MicroContext) -> MicroAction: ...
 
     def leg_ended(self, vehicle: int, time_s: float, outcome: LegOutcome) -> None: ...
+
+
+class CountingMicro:
+    """A `MicroHook` that counts the choices of the one it wraps, by action (`counts`)."""
+
+    def __init__(self, inner: MicroHook) -> None:
+        self.inner = inner
+        self.counts: dict[str, int] = {a.name.lower(): 0 for a in MicroAction}
+
+    def choose(self, ctx: MicroContext) -> MicroAction:
+        action = self.inner.choose(ctx)
+        self.counts[action.name.lower()] += 1
+        return action
+
+    def leg_ended(self, vehicle: int, time_s: float, outcome: LegOutcome) -> None:
+        self.inner.leg_ended(vehicle, time_s, outcome)

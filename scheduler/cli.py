@@ -221,6 +221,16 @@ def mock(
         Path | None,
         typer.Option("--faults-file", help="YAML: fault settings for all vehicles, or per system id."),
     ] = None,
+    port_per_vehicle: Annotated[
+        bool,
+        typer.Option(
+            "--port-per-vehicle",
+            help="Vehicle i sends to the --gcs port + i (as SITL instance i to 14540 + i).",
+        ),
+    ] = False,
+    mavlink_mode: Annotated[
+        str, typer.Option("--mavlink-mode", help="PX4 link mode, its streams and rates: normal or onboard.")
+    ] = "normal",
 ) -> None:
     """Run PX4-like mock vehicles on MAVLink until Ctrl-C (SITL without SITL)."""
     import asyncio
@@ -228,11 +238,15 @@ def mock(
 
     from mavlink_bridge.transport import TransportError, UdpAddress
     from mock_vehicle.px4.fleet import MockFleet, load_signing_key
+    from mock_vehicle.px4.streams import StreamMode
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     if scenario_name is None and scenario_file is None:
         scenario_name, n = "baseline", n or (count or 1)
     scenario = _resolve_scenario(scenario_name, n, seed, scenario_file)
+    modes = [m.value for m in StreamMode]
+    if mavlink_mode not in modes:
+        raise _fail(f"--mavlink-mode must be one of {', '.join(modes)}, not {mavlink_mode!r}")
     try:
         gcs_addr = UdpAddress.parse(gcs).pair
         key = load_signing_key(signing_key_file) if signing_key_file is not None else None
@@ -247,6 +261,8 @@ def mock(
             signing_key=key,
             faults=faults,
             on_event=lambda name, text: out.print(f"{name}: {escape(text)}", highlight=False),
+            port_per_vehicle=port_per_vehicle,
+            stream_mode=StreamMode(mavlink_mode),
         )
     except (TransportError, ValueError, OSError) as e:
         raise _fail(str(e)) from e
@@ -259,8 +275,10 @@ def mock(
         async with fleet:
             for v in fleet.vehicles:
                 host, port = v.local_address
+                to_host, to_port = v.setup.gcs
                 out.print(
-                    f"{v.setup.name}: system id {v.sysid} on udp://{host}:{port} -> {gcs}", highlight=False
+                    f"{v.setup.name}: system id {v.sysid} on udp://{host}:{port} -> udp://{to_host}:{to_port}",
+                    highlight=False,
                 )
             await stop.wait()
         out.print("stopped", highlight=False)

@@ -4,25 +4,24 @@ The agent network runs once per decision for every vehicle (the GRU's hidden
 state is kept per vehicle id, so the policy runs at any fleet size); slots are
 decoded greedily with the conflict rule of `policies.decode`. The micro level,
 when the checkpoint has one, is exposed as `micro` (a `MicroHook`): the
-simulators fly legs checkpoint by checkpoint with it; the daemon uses its
-choice at the start of a leg as the macro action's speed.
+simulators and the daemon (`scheduler/micro_exec.py`) fly legs checkpoint by
+checkpoint with it; its choice at the start of a leg is also the macro
+action's speed.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import NDArray
 
-from mock_vehicle.physics.leg import track_ground_speed_m_s
 from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
 from policies.decode import select_slots, slots_to_actions
 from policies.features import FeatureConfig, featurize
 from policies.interface import FleetSnapshot, MacroAction, Serve
 from policies.masking import MaskingConfig, micro_mask
-from policies.micro import LegOutcome, MicroAction, MicroContext, micro_features, speed_level
+from policies.micro import LegOutcome, MicroAction, MicroContext, micro_context, micro_features, speed_level
 from policies.reward import RewardConfig
 
 F32 = NDArray[np.float32]
@@ -95,27 +94,23 @@ class AhSmdpPolicy:
             return action
         v = snap.vehicle(vid)
         task = snap.task(action.task_id)
-        de, dn = task.east_m - v.east_m, task.north_m - v.north_m
-        dist = math.hypot(de, dn)
-        if dist < 1.0:
-            return action
-        ue, un = de / dist, dn / dist
-        we, wn = snap.wind_east_m_s, snap.wind_north_m_s
-        ctx = MicroContext(
+        ctx = micro_context(
             vehicle=0,
             time_s=snap.time_s,
-            remaining_m=dist,
-            track_east=ue,
-            track_north=un,
+            east_m=v.east_m,
+            north_m=v.north_m,
+            target_east_m=task.east_m,
+            target_north_m=task.north_m,
             soc=v.soc,
+            wind_east_m_s=snap.wind_east_m_s,
+            wind_north_m_s=snap.wind_north_m_s,
+            spec=snap.spec,
             on_charge_leg=False,
-            wind_east_m_s=we,
-            wind_north_m_s=wn,
-            cruise_ground_speed_m_s=track_ground_speed_m_s(ue, un, snap.spec.cruise_airspeed_m_s, we, wn),
-            fast_ground_speed_m_s=track_ground_speed_m_s(ue, un, snap.spec.max_airspeed_m_s, we, wn),
             release_s=task.release_s,
             deadline_s=task.deadline_s,
             service_s=task.service_s,
         )
+        if ctx is None or ctx.remaining_m < 1.0:
+            return action
         choice = self.micro.choose(ctx)
         return Serve(action.task_id, speed_level(choice))

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from mock_vehicle.physics.battery import battery_drain_rate_w, usable_capacity_wh
 from mock_vehicle.physics.charging import charge_time_s
-from mock_vehicle.physics.leg import J_PER_WH, eco_airspeed_m_s, track_ground_speed_m_s
+from mock_vehicle.physics.leg import J_PER_WH, track_ground_speed_m_s
 from mock_vehicle.physics.power import forward_power_w, vertical_power_w
 from mock_vehicle.scenarios.model import Scenario, Station, Task
 from policies.interface import (
@@ -60,8 +60,9 @@ from policies.micro import (
     MICRO_HOVER_S,
     LegOutcome,
     MicroAction,
-    MicroContext,
     MicroHook,
+    level_airspeed_m_s,
+    micro_context,
     speed_level,
 )
 from policies.sim.metrics import EpisodeMetrics
@@ -300,11 +301,7 @@ class FleetWorld(abc.ABC):
         return track_ground_speed_m_s(de, dn, airspeed, we, wn)
 
     def airspeed_for(self, level: SpeedLevel, de: float, dn: float) -> float:
-        if level is SpeedLevel.CRUISE:
-            return self.spec.cruise_airspeed_m_s
-        if level is SpeedLevel.FAST:
-            return self.spec.max_airspeed_m_s
-        return eco_airspeed_m_s((de, dn), (self.wind_e, self.wind_n), self.spec.max_airspeed_m_s, self.rotor)
+        return level_airspeed_m_s(level, de, dn, self.wind_e, self.wind_n, self.spec)
 
     def _station_at(self, east: float, north: float) -> int:
         for s in self.stations:
@@ -547,34 +544,28 @@ class FleetWorld(abc.ABC):
         micro = self.micro
         if micro is None:  # pragma: no cover - guarded by the caller
             return leg
-        de, dn = leg.target_east_m - v.east, leg.target_north_m - v.north
-        dist = math.hypot(de, dn)
-        if dist < 1e-6:
-            return replace(leg, micro_leg=False)
-        ue, un = de / dist, dn / dist
         on_charge_leg = v.task < 0
         task = self.tasks[v.task].spec if v.task >= 0 else None
-        ctx = MicroContext(
+        ctx = micro_context(
             vehicle=v.idx,
             time_s=t,
-            remaining_m=dist,
-            track_east=ue,
-            track_north=un,
+            east_m=v.east,
+            north_m=v.north,
+            target_east_m=leg.target_east_m,
+            target_north_m=leg.target_north_m,
             soc=v.soc,
-            on_charge_leg=on_charge_leg,
             wind_east_m_s=self.wind_e,
             wind_north_m_s=self.wind_n,
-            cruise_ground_speed_m_s=self.ground_speed(
-                ue, un, self.spec.cruise_airspeed_m_s, self.wind_e, self.wind_n
-            ),
-            fast_ground_speed_m_s=self.ground_speed(
-                ue, un, self.spec.max_airspeed_m_s, self.wind_e, self.wind_n
-            ),
+            spec=self.spec,
+            on_charge_leg=on_charge_leg,
             release_s=task.release_s if task is not None else math.nan,
             deadline_s=task.deadline_s if task is not None else math.nan,
             service_s=task.service_s if task is not None else 0.0,
             hovers_on_leg=v.micro_hovers if v.micro_on else 0,
         )
+        if ctx is None:
+            return replace(leg, micro_leg=False)
+        dist, ue, un = ctx.remaining_m, ctx.track_east, ctx.track_north
         if not v.micro_on:
             v.micro_hovers = 0
         v.micro_on = True
