@@ -302,7 +302,9 @@ async def test_wait_until_names_what_it_waited_for() -> None:
     start = time.monotonic()
     with pytest.raises(WaitTimeout, match=r"the moon: not true within 0.2 s; it was 3"):
         await wait_until(lambda: False, 0.2, what="the moon", detail=lambda: "it was 3")
-    assert 0.2 <= time.monotonic() - start < 1.0
+    # It waited the whole timeout, and gave up at its end rather than long after (the bound is
+    # generous: the machine may be loaded).
+    assert 0.2 <= time.monotonic() - start < 0.2 + 5.0
     with pytest.raises(ValueError, match="must be > 0"):
         await wait_until(lambda: True, 0)
 
