@@ -316,10 +316,11 @@ def run(
             await daemon.wait_stopped()
 
     from scheduler.bus import BusAuthError
+    from scheduler.store import StoreError
 
     try:
         asyncio.run(main())
-    except (UnknownPolicyError, BusAuthError) as e:
+    except (UnknownPolicyError, BusAuthError, StoreError) as e:
         raise _fail(str(e)) from e
 
 
@@ -402,7 +403,7 @@ def status(
 ) -> None:
     """The task table from the daemon's store (safe while the daemon runs)."""
     from scheduler.config import ConfigError, load_config
-    from scheduler.store import TaskStore
+    from scheduler.store import StoreError, TaskStore
 
     try:
         cfg = load_config(config_path)
@@ -410,9 +411,12 @@ def status(
         raise _fail(str(e)) from e
     if not Path(cfg.store_path).exists():
         raise _fail(f"{cfg.store_path}: no store yet (has the daemon run?)")
-    with TaskStore.open(cfg.store_path) as store:
-        tasks = store.tasks()
-        counts = store.counts()
+    try:
+        with TaskStore.open(cfg.store_path) as store:
+            tasks = store.tasks()
+            counts = store.counts()
+    except StoreError as e:
+        raise _fail(str(e)) from e
     if as_json:
         rows = [
             {"id": t.id, "state": str(t.state), "vehicle": t.vehicle_id, "reason": t.reason} for t in tasks

@@ -43,6 +43,7 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    PrivateAttr,
     SecretStr,
     ValidationError,
     ValidationInfo,
@@ -63,6 +64,7 @@ from mock_vehicle.scenarios.model import Station, VehicleSpec
 
 ENV_PREFIX = "UAVSCHED_"
 ENV_NESTED_DELIMITER = "__"
+MIN_PASSPHRASE_CHARS = 12  # a passphrase is hashed into the key: a short one is guessable offline
 MAVLINK_SCHEMES = ("udpin", "udp", "udpout", "tcp", "serial")
 MQTT_DEFAULT_PORTS = {"mqtt": 1883, "mqtts": 8883}
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"]
@@ -160,6 +162,7 @@ class VehicleEntry(_Model):
     state_of_health: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0
     signing_key_file: ExistingFile | None = None
     signing_key: SecretStr | None = None
+    _key_read: bytes | None = PrivateAttr(default=None)  # the key file's key, read once
 
     @field_validator("url")
     @classmethod
@@ -199,26 +202,47 @@ class VehicleEntry(_Model):
     def signing_key_bytes(self) -> bytes | None:
         """The 32-byte MAVLink signing key, or None for an unsigned link.
 
-        A key file holds 32 raw bytes, 64 hex digits, or a passphrase (hashed with
-        SHA-256); raises `ConfigError` when it cannot be read or is empty.
+        A key file holds 32 raw bytes, 64 hex digits, or a passphrase of at least
+        `MIN_PASSPHRASE_CHARS` characters (hashed with SHA-256); it must not be readable
+        or writable by other users. Read once (later calls give the same bytes); raises
+        `ConfigError` when it cannot be read, is empty, too short or too open.
         """
         if self.signing_key is not None:
             return bytes.fromhex(self.signing_key.get_secret_value())
         if self.signing_key_file is None:
             return None
-        from mock_vehicle.px4.fleet import load_signing_key  # heavy import: only when needed
+        if self._key_read is None:
+            self._key_read = _read_signing_key(self.signing_key_file)
+        return self._key_read
 
-        path = self.signing_key_file
-        try:
-            return load_signing_key(path)
-        except OSError as err:
-            raise ConfigError(f"{path}: cannot read signing key file: {err.strerror or err}") from err
-        except UnicodeDecodeError:
+
+def _read_signing_key(path: Path) -> bytes:
+    from mock_vehicle.px4.fleet import load_signing_key  # heavy import: only when needed
+
+    try:
+        mode = path.stat().st_mode
+        if mode & 0o006:
             raise ConfigError(
-                f"{path}: signing key file is neither 32 raw bytes, 64 hex digits nor a UTF-8 passphrase"
-            ) from None
-        except ValueError as err:
-            raise ConfigError(str(err)) from err
+                f"{path}: signing key file is open to other users (mode {mode & 0o777:o}); chmod 600 it"
+            )
+        raw = path.read_bytes()
+        key = load_signing_key(path)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read signing key file: {err.strerror or err}") from err
+    except UnicodeDecodeError:
+        raise ConfigError(
+            f"{path}: signing key file is neither 32 raw bytes, 64 hex digits nor a UTF-8 passphrase"
+        ) from None
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+    text = raw.decode("utf-8", errors="replace").strip()
+    is_key = len(raw) == 32 or (len(text) == 64 and _HEX_KEY_RE.fullmatch(text) is not None)
+    if not is_key and len(text) < MIN_PASSPHRASE_CHARS:
+        raise ConfigError(
+            f"{path}: signing passphrase is {len(text)} characters; use at least {MIN_PASSPHRASE_CHARS} "
+            "(or a 32-byte key: 64 hex digits)"
+        )
+    return key
 
 
 class StationEntry(_Model):
@@ -376,6 +400,9 @@ class DaemonConfig(BaseSettings):
     vehicle_spec: VehicleSpec = VehicleSpec()
     thresholds: ThresholdsConfig = ThresholdsConfig()
     watchdog_s: PositiveFloat = 5.0
+    # Intake limits: beyond them a submission is answered `rejected` (overloaded), never dropped.
+    max_pending_submissions: Annotated[int, Field(ge=1)] = 5000  # parsed, waiting for the store
+    max_open_tasks: Annotated[int, Field(ge=1)] = 5000  # accepted and not yet finished
     log_level: Annotated[LogLevel, BeforeValidator(_upper)] = "INFO"
     log_format: Literal["text", "json"] = "text"  # json: one object per line, for log shippers
 

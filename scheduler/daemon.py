@@ -12,9 +12,22 @@ watchdog; it expires late tasks, applies the safety supervisor, builds a
 `FleetSnapshot` exactly as the simulators do, asks the policy for the free
 vehicles, and turns each macro action into a mission it uploads and starts.
 
-Time: the mission clock is (unix now − the store's epoch) × `time_scale`
+Time: the mission clock is (unix time − the store's epoch) × `time_scale`
 seconds, so deadlines and durations run on the vehicles' time (the mock's
-speedup in tests) and survive a restart.
+speedup in tests) and survive a restart. The wall clock is read once, at
+start; from then on the clock runs on `time.monotonic()`, so a step of the
+system clock (NTP, an operator) moves no deadline.
+
+Intake: a submission is parsed and checked on the event loop (a duplicate of
+a stored id is answered with its status first, whatever the resubmission
+says), then waits in a bounded intake queue; one writer commits everything
+waiting in one transaction, in a worker thread, and only then answers
+`accepted`. A full queue, too many open tasks, or a store that cannot write
+are answered `rejected` with the reason: nothing is dropped unanswered.
+
+Store trouble: a change of state the store cannot write (disk full) is kept
+in memory, acted on, and written (then published) as soon as the store takes
+writes again; the daemon stays up.
 """
 
 from __future__ import annotations
@@ -25,7 +38,7 @@ import logging
 import math
 import time
 from collections.abc import Coroutine, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import mavlink_bridge as mb
@@ -52,18 +65,33 @@ from scheduler.mqtt_api import (
     PayloadError,
     TaskRejectedMsg,
     TaskStatusMsg,
+    TaskSubmit,
     Topics,
     VehicleStateMsg,
     parse_cancel,
     parse_submit,
 )
-from scheduler.store import InvalidTransitionError, NewTask, StoredTask, TaskState, TaskStore
+from scheduler.store import (
+    ALLOWED_TRANSITIONS,
+    InvalidTransitionError,
+    NewTask,
+    StoredTask,
+    StoreError,
+    StoreWriteError,
+    TaskState,
+    TaskStore,
+)
 from scheduler.supervisor import OverrideKind, StationFacts, VehicleFacts, safety_override
 
 log = logging.getLogger(__name__)
 
 NEAR_M = 8.0  # within this of a target, a vehicle is there
 CRUISE_ALT_M = 30.0
+INTAKE_BATCH_MAX = 500  # submissions per store transaction
+MISSION_STATE_NO_MISSION = 1
+MISSION_STATE_NOT_STARTED = 2
+MISSION_STATE_ACTIVE = 3
+MISSION_STATE_COMPLETE = 5
 TERMINAL = {TaskState.COMPLETED, TaskState.FAILED, TaskState.EXPIRED, TaskState.CANCELLED}
 
 
@@ -114,6 +142,8 @@ class Daemon:
         self.geo = config.geo()
         self.store = TaskStore.open(config.store_path)
         self.epoch_unix = self.store.epoch_unix()
+        # The wall clock once; then the monotonic clock (a clock step must not move deadlines).
+        self._clock_anchor = (time.time() - self.epoch_unix, time.monotonic())
         self.vehicles = {e.id: TrackedVehicle(e) for e in config.vehicles}
         self.stations = {s.id: (s, *config.to_local(s.lat_deg, s.lon_deg)) for s in config.stations}
         self._wake = asyncio.Event()
@@ -137,11 +167,21 @@ class Daemon:
         self.reaction_s: list[float] = []  # event → next mission upload, wall seconds
         # One publisher drains this in order, so a task's statuses never overtake each other.
         self._outbox: asyncio.Queue[tuple[str, object, bool]] = asyncio.Queue()
+        # Checked submissions waiting for the store's next transaction, by id (in arrival order).
+        self._intake: dict[str, NewTask] = {}
+        self._intake_ready = asyncio.Event()
+        self._open_count = len(self.store.open_tasks())
+        # Changes of state the store could not write yet (disk full): applied in memory, written
+        # (and published) in order once it can. `_unwritten` is each task's state as we see it.
+        self._unwritten: dict[str, StoredTask] = {}
+        self._unwritten_log: list[tuple[str, TaskState, str | None, str | None, float]] = []
+        self.intake_counts: dict[str, int] = {"accepted": 0, "duplicate": 0, "rejected": 0, "overloaded": 0}
 
     # ---- clock ----
 
     def mission_now(self) -> float:
-        return (time.time() - self.epoch_unix) * self.config.time_scale
+        offset_s, mono0 = self._clock_anchor
+        return (offset_s + time.monotonic() - mono0) * self.config.time_scale
 
     def wall_seconds(self, mission_s: float) -> float:
         return mission_s / self.config.time_scale
@@ -172,6 +212,7 @@ class Daemon:
         for tv in self.vehicles.values():
             self._spawn(self._attach(tv), f"attach-{tv.id}")
         self._publisher_task = self._group.create_task(self._publisher(), name="publisher")
+        self._spawn(self._intake_writer(), "intake")
         self._spawn(self._dispatch_loop(), "dispatcher")
         self._spawn(self._watchdog(), "watchdog")
         return self
@@ -229,13 +270,17 @@ class Daemon:
         log.info("vehicle %s attached", tv.id)
         try:
             await self._recover(tv)
+        except Exception:  # the vehicle must still be served: log it, carry on without recovery
+            log.exception("vehicle %s: recovery after a restart failed", tv.id)
         finally:
             tv.recovering = False
         self._wake.set()
         async for event in tv.vehicle.events():
             if event.kind is mb.EventKind.LINK_REGAINED and tv.reason == "link lost":
                 tv.reason = None
-            if event.kind in (mb.EventKind.MISSION_COMPLETE, mb.EventKind.LANDED):
+            if event.kind is mb.EventKind.MISSION_COMPLETE and (tv.job is None or tv.job.kind == "serve"):
+                # A served task's end. A charge flight's end is not: the charge job ends later,
+                # when the pack is full enough (stamped when that job ends).
                 tv.last_event_s = event.time_s
             if event.kind in _WAKING_EVENTS:
                 self._wake.set()
@@ -244,14 +289,16 @@ class Daemon:
 
     async def _recover(self, tv: TrackedVehicle) -> None:
         """After a restart: keep following a task this vehicle is still flying, finish one it
-        completed while we were away, release any other."""
+        completed while we were away, fly again one it had not started, release any other."""
         vehicle = tv.vehicle
         if vehicle is None:
             return
-        mine = [t for t in self.store.open_tasks() if t.vehicle_id == tv.id and t.state != TaskState.ACCEPTED]
+        mine = [t for t in self._open_tasks() if t.vehicle_id == tv.id and t.state != TaskState.ACCEPTED]
         if not mine:
             return
-        task = mine[0]
+        task, others = mine[0], mine[1:]
+        for other in others:  # one vehicle flies one task: any other it held goes back
+            self._release(other, "its vehicle had another task when the daemon restarted")
         try:
             items = await vehicle.download_mission()
         except mb.BridgeError as err:
@@ -262,11 +309,46 @@ class Daemon:
             return
         await self._wait_fresh_state(vehicle)
         state = vehicle.state
-        if state.mission_state == 5:  # MISSION_STATE_COMPLETE: done while we were away
-            self._set_state(task, TaskState.COMPLETED, tv.id, "completed while the daemon was down")
+        if state.mission_state == MISSION_STATE_COMPLETE:
+            self._finish_while_away(tv, task)
+            return
+        if state.mission_state != MISSION_STATE_ACTIVE or not state.armed:
+            # Uploaded but not started (killed in between), paused, or landed: fly it afresh.
+            log.info("vehicle %s: task %s was not under way after a restart; starting it", tv.id, task.id)
+            self._start_job(tv, Job("serve", task_id=task.id))
             return
         log.info("vehicle %s: resuming task %s after a restart", tv.id, task.id)
         self._start_job(tv, Job("serve", task_id=task.id), resume=True)
+
+    def _finish_while_away(self, tv: TrackedVehicle, task: StoredTask) -> None:
+        """The vehicle completed this task's mission while the daemon was down: completed if the
+        service ended by the deadline, as far as the store's history can tell, else failed."""
+        now = self.mission_now()
+        arrived_s = next(
+            (
+                e.mission_s
+                for e in reversed(self.store.history(task.id))
+                if e.state is TaskState.IN_PROGRESS and e.vehicle_id == tv.id
+            ),
+            None,
+        )
+        if now <= task.deadline_s:
+            on_time, why = True, "completed while the daemon was down"
+        elif arrived_s is not None and arrived_s + task.service_s <= task.deadline_s:
+            on_time, why = True, "completed while the daemon was down, before its deadline"
+        elif arrived_s is not None:
+            on_time, why = False, "service ended after the deadline, while the daemon was down"
+        else:
+            on_time, why = (
+                False,
+                (
+                    "its mission ended while the daemon was down and past the deadline; when it ended, "
+                    "and so whether on time, is not known"
+                ),
+            )
+        if task.state is TaskState.ASSIGNED:  # the store's path to completed goes through in_progress
+            task = self._set_state(task, TaskState.IN_PROGRESS, tv.id, "reached while the daemon was down")
+        self._set_state(task, TaskState.COMPLETED if on_time else TaskState.FAILED, tv.id, why)
 
     async def _wait_fresh_state(self, vehicle: mb.Vehicle) -> None:
         with contextlib.suppress(TimeoutError):
@@ -279,37 +361,89 @@ class Daemon:
         try:
             req = parse_submit(payload)
         except PayloadError as err:
-            self._reject(err.task_id, err.reason, topic)
+            note = f"; this resubmission: {err.reason}"
+            if err.task_id is None or not self._answer_known(err.task_id, note):
+                self._reject(err.task_id, err.reason, topic)
             return
-        if not self.config.contains(req.lat, req.lon):
-            self._reject(req.id, f"({req.lat}, {req.lon}) is outside the operating area")
+        if self._answer_known(req.id):
             return
-        if req.deadline is not None:
-            deadline_s = (req.deadline - self.epoch_unix) * self.config.time_scale
-        else:
-            deadline_s = now + float(req.deadline_in_s or 0.0)
-        if deadline_s <= now:
-            self._reject(req.id, "the deadline is in the past")
+        reason = self._refusal(req, now)
+        if reason is not None:
+            self._reject(req.id, reason)
             return
-        if deadline_s < now + req.service_s:
-            self._reject(req.id, "the deadline leaves less time than the service takes")
-            return
-        existing = self.store.get(req.id)
-        if existing is not None:
-            self._publish_status(existing, note="duplicate submission; the task was stored before")
-            return
+        deadline_s = self._deadline_s(req, now)
         east, north = self.config.to_local(req.lat, req.lon)
-        stored, created = self.store.submit(
-            NewTask(
-                req.id, req.lat, req.lon, req.alt, east, north, now, deadline_s, req.service_s, req.priority
-            )
+        self._intake[req.id] = NewTask(
+            req.id, req.lat, req.lon, req.alt, east, north, now, deadline_s, req.service_s, req.priority
         )
-        self._publish_status(stored)
-        if created:
-            self._wake.set()
+        self._intake_ready.set()
+
+    def _answer_known(self, task_id: str, note: str = "") -> bool:
+        """Answer a submission of an id we already have with its status; False for a new id."""
+        if task_id in self._intake:  # answered when the burst it waits in is committed
+            self.intake_counts["duplicate"] += 1
+            return True
+        existing = self._get(task_id)
+        if existing is None:
+            return False
+        self.intake_counts["duplicate"] += 1
+        self._publish_status(existing, note=f"duplicate submission; the task was stored before{note}")
+        return True
+
+    def _deadline_s(self, req: TaskSubmit, now: float) -> float:
+        if req.deadline is not None:  # absolute: as far ahead of now as the client's clock says
+            return now + (req.deadline - time.time()) * self.config.time_scale
+        return now + float(req.deadline_in_s or 0.0)
+
+    def _refusal(self, req: TaskSubmit, now: float) -> str | None:
+        """Why a new, well-formed submission cannot be taken, or None."""
+        if not self.config.contains(req.lat, req.lon):
+            return f"({req.lat}, {req.lon}) is outside the operating area"
+        deadline_s = self._deadline_s(req, now)
+        if not math.isfinite(deadline_s):
+            return "the deadline is not a finite time"
+        if deadline_s <= now:
+            return "the deadline is in the past"
+        if deadline_s < now + req.service_s:
+            return "the deadline leaves less time than the service takes"
+        cfg = self.config
+        if len(self._intake) >= cfg.max_pending_submissions:
+            self.intake_counts["overloaded"] += 1
+            return f"overloaded: {len(self._intake)} submissions wait for the store; submit again later"
+        if self._open_count + len(self._intake) >= cfg.max_open_tasks:
+            self.intake_counts["overloaded"] += 1
+            return f"overloaded: the fleet has {cfg.max_open_tasks} open tasks, its limit; submit again later"
+        return None
+
+    async def _intake_writer(self) -> None:
+        """Commit what waits in the intake, a burst per transaction (off the loop), then answer."""
+        while True:
+            await self._intake_ready.wait()
+            self._intake_ready.clear()
+            while self._intake:
+                batch = list(self._intake.values())[:INTAKE_BATCH_MAX]
+                try:
+                    results = await asyncio.to_thread(
+                        self.store.submit_many, batch, mission_s=self.mission_now()
+                    )
+                except Exception as err:  # whatever it is, every submitter hears why
+                    why = err.reason if isinstance(err, StoreWriteError) else str(err)
+                    log.error("task store refused %d submissions: %s", len(batch), err)
+                    for task in batch:
+                        del self._intake[task.id]
+                        self._reject(task.id, f"the task store cannot take new work now ({why})")
+                    continue
+                for stored, created in results:
+                    self._intake.pop(stored.id, None)
+                    if created:
+                        self._open_count += 1
+                        self.intake_counts["accepted"] += 1
+                    self._publish_status(stored)
+                self._wake.set()
 
     def _reject(self, task_id: str | None, reason: str, source_topic: str = "") -> None:
         log.info("rejected %s: %s", task_id or "<unreadable>", reason)
+        self.intake_counts["rejected"] += 1
         if task_id:
             msg: object = TaskStatusMsg(
                 id=task_id,
@@ -332,7 +466,7 @@ class Daemon:
         except PayloadError as err:
             self._reject(err.task_id, err.reason, topic)
             return
-        task = self.store.get(req.id)
+        task = self._get(req.id)
         if task is None:
             self._reject(req.id, "no such task")
             return
@@ -352,16 +486,74 @@ class Daemon:
     def _set_state(
         self, task: StoredTask, state: TaskState, vehicle_id: str | None, reason: str | None
     ) -> StoredTask:
-        try:
-            updated = self.store.transition(
-                task.id, state, vehicle_id=vehicle_id, reason=reason, mission_s=self.mission_now()
-            )
-        except InvalidTransitionError as err:
+        """Move `task` (as the caller last saw it) to `state`: written, then published."""
+        current = self._get(task.id) or task
+        if current.state != task.state:
             # Two paths raced for one task (e.g. a deadline and a job ending): the first won.
-            log.warning("%s", err)
-            return self.store.get(task.id) or task
-        self._publish_status(updated)
+            log.info("task %s: %s → %s dropped, it is %s by now", task.id, task.state, state, current.state)
+            return current
+        mission_s = self.mission_now()
+        if task.id not in self._unwritten:
+            try:
+                updated = self.store.transition(
+                    task.id, state, vehicle_id=vehicle_id, reason=reason, mission_s=mission_s
+                )
+            except InvalidTransitionError as err:  # not a race (checked above): a bug, say so
+                log.error("refused change of state: %s", err)
+                return current
+            except StoreWriteError as err:
+                log.error("task %s: cannot record %s yet, kept in memory: %s", task.id, state, err)
+            else:
+                self._publish_status(updated)
+                return updated
+        return self._keep_unwritten(current, state, vehicle_id, reason, mission_s)
+
+    def _keep_unwritten(
+        self,
+        current: StoredTask,
+        state: TaskState,
+        vehicle_id: str | None,
+        reason: str | None,
+        mission_s: float,
+    ) -> StoredTask:
+        if state not in ALLOWED_TRANSITIONS[current.state]:
+            log.error("refused change of state: task %s: %s → %s", current.id, current.state, state)
+            return current
+        vehicle = None if state is TaskState.ACCEPTED else (vehicle_id or current.vehicle_id)
+        updated = replace(current, state=state, vehicle_id=vehicle, reason=reason)
+        self._unwritten[current.id] = updated
+        self._unwritten_log.append((current.id, state, vehicle_id, reason, mission_s))
         return updated
+
+    def _write_unwritten(self) -> None:
+        """Write, in order, the changes of state the store refused before; publish each once written."""
+        while self._unwritten_log:
+            task_id, state, vehicle_id, reason, mission_s = self._unwritten_log[0]
+            try:
+                updated = self.store.transition(
+                    task_id, state, vehicle_id=vehicle_id, reason=reason, mission_s=mission_s
+                )
+            except StoreWriteError:
+                return  # still full: the next dispatch pass tries again
+            except StoreError as err:
+                log.error("dropping an unwritable change of state: %s", err)
+                updated = None
+            self._unwritten_log.pop(0)
+            if not any(entry[0] == task_id for entry in self._unwritten_log):
+                self._unwritten.pop(task_id, None)
+            if updated is not None:
+                self._publish_status(updated)
+        log.debug("every change of state is in the store")
+
+    def _get(self, task_id: str) -> StoredTask | None:
+        """The task as the daemon sees it: the store's, or a change not written yet."""
+        return self._unwritten.get(task_id) or self.store.get(task_id)
+
+    def _open_tasks(self) -> list[StoredTask]:
+        # A task still in the intake may be committed but not yet answered `accepted`: not
+        # open before that answer is out, so its `assigned` cannot overtake it.
+        tasks = [self._unwritten.get(t.id, t) for t in self.store.open_tasks() if t.id not in self._intake]
+        return [t for t in tasks if t.state not in TERMINAL]
 
     def _publish_status(self, task: StoredTask, note: str | None = None) -> None:
         msg = TaskStatusMsg(
@@ -375,7 +567,7 @@ class Daemon:
         self._post(self.topics.status(task.id), msg)
 
     def _release(self, task: StoredTask, reason: str) -> None:
-        current = self.store.get(task.id)
+        current = self._get(task.id)
         if current is not None and current.state in (TaskState.ASSIGNED, TaskState.IN_PROGRESS):
             self._set_state(current, TaskState.ACCEPTED, None, reason)
 
@@ -426,6 +618,8 @@ class Daemon:
 
     async def dispatch_once(self) -> None:
         now = self.mission_now()
+        if self._unwritten_log:
+            self._write_unwritten()
         self._expire(now)
         self._supervise()
         for tv in self.vehicles.values():
@@ -443,7 +637,7 @@ class Daemon:
             if isinstance(action, Serve):
                 if action.task_id in taken:
                     continue
-                task = self.store.get(action.task_id)
+                task = self._get(action.task_id)
                 if task is None or task.state != TaskState.ACCEPTED:
                     continue
                 taken.add(action.task_id)
@@ -467,7 +661,9 @@ class Daemon:
         )
 
     def _expire(self, now: float) -> None:
-        for task in self.store.open_tasks():
+        open_tasks = self._open_tasks()
+        self._open_count = len(open_tasks)
+        for task in open_tasks:
             if task.deadline_s > now:
                 continue
             if task.state == TaskState.ACCEPTED:
@@ -608,7 +804,7 @@ class Daemon:
             TaskView(
                 t.id, t.east_m, t.north_m, t.release_s, t.deadline_s, t.service_s, t.priority, t.vehicle_id
             )
-            for t in self.store.open_tasks()
+            for t in self._open_tasks()
         )
         facts = {f.id: f for f in self._station_facts()}
         stations = tuple(
@@ -652,7 +848,7 @@ class Daemon:
         if job.task is not None and job.task is not asyncio.current_task():
             job.task.cancel()
         if release_reason is not None and job.task_id is not None:
-            task = self.store.get(job.task_id)
+            task = self._get(job.task_id)
             if task is not None:
                 self._release(task, release_reason)
 
@@ -689,6 +885,8 @@ class Daemon:
             if task is not None:
                 self._release(task, f"vehicle {tv.id}: internal error")
         finally:
+            if job.kind == "charge":
+                tv.last_event_s = time.monotonic()
             if tv.job is job:
                 tv.job = None
             self._wake.set()
@@ -699,7 +897,7 @@ class Daemon:
     async def _serve(
         self, tv: TrackedVehicle, v: mb.Vehicle, job: Job, speed: SpeedLevel, resume: bool
     ) -> None:
-        task = self.store.get(job.task_id or "")
+        task = self._get(job.task_id or "")
         if task is None:
             raise JobAborted("task vanished")
         lat, lon, alt = self._task_target(task)
@@ -724,30 +922,48 @@ class Daemon:
             e, n = self.config.to_local(s.lat_deg, s.lon_deg)
             return math.hypot(e - east, n - north) <= NEAR_M and s.in_air
 
+        watch = MissionWatch()
         try:
             await v.wait_until(
-                lambda s: there(s) or s.mission_state == 5 or not s.link_up, max(deadline_wall, 0.1)
+                lambda s: watch.off_mission(s) is not None
+                or there(s)
+                or s.mission_state == MISSION_STATE_COMPLETE
+                or not s.link_up,
+                max(deadline_wall, 0.1),
             )
         except TimeoutError:
             raise JobAborted("deadline passed on the way", fail_task=True) from None
-        if not v.state.link_up:
-            raise JobAborted("link lost")
+        self._check_flying(v, watch)
         current = self._held_by(task.id, tv)
         if current is not None and current.state == TaskState.ASSIGNED:
             self._set_state(current, TaskState.IN_PROGRESS, tv.id, None)
         deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
         try:
-            await v.wait_until(lambda s: s.mission_state == 5 or not s.link_up, max(deadline_wall, 0.1))
+            await v.wait_until(
+                lambda s: watch.off_mission(s) is not None
+                or s.mission_state == MISSION_STATE_COMPLETE
+                or not s.link_up,
+                max(deadline_wall, 0.1),
+            )
         except TimeoutError:
             raise JobAborted("deadline passed during the service", fail_task=True) from None
-        if not v.state.link_up:
-            raise JobAborted("link lost")
+        self._check_flying(v, watch)
         current = self._held_by(task.id, tv)
         if current is not None and current.state == TaskState.IN_PROGRESS:
             if self.mission_now() <= task.deadline_s + 1e-6:
                 self._set_state(current, TaskState.COMPLETED, tv.id, None)
             else:
                 self._set_state(current, TaskState.FAILED, tv.id, "service ended after the deadline")
+
+    @staticmethod
+    def _check_flying(v: mb.Vehicle, watch: MissionWatch) -> None:
+        """Raise `JobAborted` (the task goes back to the pool) unless the vehicle is still on
+        our mission with its link up."""
+        if not v.state.link_up:
+            raise JobAborted("link lost")
+        why = watch.off_mission(v.state)
+        if why is not None:
+            raise JobAborted(why)
 
     async def _charge(self, tv: TrackedVehicle, v: mb.Vehicle, job: Job) -> None:
         st, east, north = self.stations[job.station_id or ""]
@@ -778,7 +994,7 @@ class Daemon:
 
     def _held_by(self, task_id: str, tv: TrackedVehicle) -> StoredTask | None:
         """The task if this vehicle still holds it (it may have been released and handed on)."""
-        task = self.store.get(task_id)
+        task = self._get(task_id)
         if task is None or task.vehicle_id != tv.id or task.state in TERMINAL or tv.job is None:
             return None
         return task
@@ -794,6 +1010,30 @@ class Daemon:
             return
         with contextlib.suppress(mb.BridgeError):
             await tv.vehicle.hold()
+
+
+@dataclass
+class MissionWatch:
+    """Whether a vehicle still flies the mission we started: once we have seen it under way
+    (MISSION_CURRENT active), a different item count (replaced from another ground station,
+    or cleared by a reboot) or a mission back at not-started (PX4 after a reboot keeps the
+    mission but starts it over, disarmed) means it is not ours any more."""
+
+    total: int | None = None  # the mission's item count, once seen under way
+
+    def off_mission(self, s: mb.VehicleState) -> str | None:
+        if self.total is None:
+            if s.mission_state == MISSION_STATE_ACTIVE and s.mission_total > 0:
+                self.total = s.mission_total
+            return None
+        if s.mission_total != self.total:
+            return (
+                f"the vehicle's mission changed under it ({s.mission_total} items, ours had "
+                f"{self.total}): replaced elsewhere, or the vehicle rebooted"
+            )
+        if s.mission_state in (MISSION_STATE_NO_MISSION, MISSION_STATE_NOT_STARTED):
+            return "the vehicle's mission was reset (the vehicle rebooted?)"
+        return None
 
 
 def _mission_serves(items: list[mb.MissionItem], task: StoredTask) -> bool:

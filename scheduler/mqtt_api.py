@@ -27,6 +27,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from pydantic_core import ErrorDetails
 
 MAX_PAYLOAD_BYTES: Final = 16384
+MAX_DEADLINE_UNIX: Final = 4_102_444_800.0  # 2100-01-01: later is a typo or an attack, not a plan
+MAX_DEADLINE_IN_S: Final = 31_536_000.0  # a year of mission time
 TOPIC_ROOT: Final = "uavsched"
 
 ID_PATTERN: Final = r"^[A-Za-z0-9_.-]{1,64}$"
@@ -141,9 +143,12 @@ class TaskSubmit(_Payload):
     lat: Lat
     lon: Lon
     alt: Annotated[float, Field(ge=1, le=500, description="Metres above the home position")] = 30.0
-    deadline: Annotated[float | None, Field(gt=0, description="Unix time, seconds")] = None
+    deadline: Annotated[
+        float | None, Field(gt=0, le=MAX_DEADLINE_UNIX, description="Unix time, seconds (before 2100)")
+    ] = None
     deadline_in_s: Annotated[
-        float | None, Field(gt=0, description="Mission seconds after the daemon receives the task")
+        float | None,
+        Field(gt=0, le=MAX_DEADLINE_IN_S, description="Mission seconds after the daemon receives the task"),
     ] = None
     service_s: Annotated[float, Field(ge=0, le=3600, description="Seconds spent at the point")] = 0.0
     priority: Annotated[int, Field(ge=1, le=5, description="1 (lowest) to 5 (highest)")] = 1
@@ -280,6 +285,8 @@ def _parse(model: type[_M], payload: bytes) -> _M:
         data = json.loads(payload, parse_constant=_reject_constant)
     except UnicodeDecodeError:
         raise PayloadError("not valid JSON: the payload is not UTF-8 text") from None
+    except RecursionError:  # a few KiB of "[[[[…" is enough to exhaust the parser's stack
+        raise PayloadError("not valid JSON: nested too deeply") from None
     except ValueError as exc:  # json.JSONDecodeError and the NaN refusal
         raise PayloadError(f"not valid JSON: {exc}") from None
     if not isinstance(data, dict):

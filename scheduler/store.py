@@ -10,11 +10,17 @@ kill -9 (and a power cut). A change is one transaction: a task is never half
 stored, and each change of state is a row in `task_events` with its wall-clock
 and mission time.
 
-The calls are synchronous stdlib `sqlite3`: a commit is well under a
-millisecond on a local disk (an fsync more with FULL), so the daemon calls them
-straight from its event loop, from that one thread (the connection refuses
-other threads). Other processes may read the file meanwhile (WAL readers never
-block the writer); only this store should write it.
+The calls are synchronous stdlib `sqlite3`, serialised by one lock, so the
+daemon may call them from its event loop and from a worker thread (it commits
+bursts of submissions there with `submit_many`: one transaction, one fsync,
+for the whole burst). Other processes may read the file meanwhile (WAL readers
+never block the writer); only this store should write it.
+
+Failures: a write that cannot be made (disk full, a size cap reached with
+`limit_size`, an I/O error) raises `StoreWriteError` and leaves the store as it
+was, still readable; the next write is tried afresh, so the store recovers by
+itself once space returns. A file that is not a task store, or a corrupt one,
+is refused at `open` with one `StoreError` naming the file.
 
 Times: `release_s`, `deadline_s` and an event's `mission_s` are mission
 seconds, counted from the mission epoch (`epoch_unix()`, kept in the store so
@@ -24,10 +30,12 @@ a restarted daemon keeps its clock); `created_unix`, `updated_unix` and
 
 from __future__ import annotations
 
+import math
 import sqlite3
+import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -84,6 +92,15 @@ ALLOWED_TRANSITIONS: Mapping[TaskState, frozenset[TaskState]] = {
 
 class StoreError(Exception):
     """The store cannot be opened or used."""
+
+
+class StoreWriteError(StoreError):
+    """A write the store could not make (disk full, size cap, I/O error); nothing was changed.
+    `reason` is SQLite's, for the client (e.g. "database or disk is full")."""
+
+    def __init__(self, message: str, reason: str) -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 class UnknownTaskError(StoreError, LookupError):
@@ -254,13 +271,15 @@ class TaskStore:
         self.path = path
         self._clock = clock
         self._epoch: float | None = None
+        self._lock = threading.RLock()
 
     @classmethod
     def open(cls, path: Path | str, *, clock: Callable[[], float] = time.time) -> TaskStore:
         """Open (creating if needed) the store at `path`; `clock` gives wall-clock Unix seconds."""
         p = Path(path)
         try:
-            conn = sqlite3.connect(p, isolation_level=None)  # autocommit: transactions are explicit
+            # autocommit: transactions are explicit; any thread, serialised by the store's lock
+            conn = sqlite3.connect(p, isolation_level=None, check_same_thread=False)
         except sqlite3.Error as err:
             raise StoreError(f"{p}: cannot open task store: {err}") from err
         conn.row_factory = sqlite3.Row
@@ -278,6 +297,9 @@ class TaskStore:
     def _setup(self) -> None:
         conn = self._db
         conn.execute("PRAGMA busy_timeout = 5000")
+        check = str(conn.execute("PRAGMA quick_check(1)").fetchone()[0])
+        if check != "ok":
+            raise StoreError(f"{self.path}: the task store is corrupt ({check}); restore it from a backup")
         mode = str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]).lower()
         if mode != "wal":
             raise StoreError(f"{self.path}: the task store needs WAL mode, SQLite gave {mode!r}")
@@ -323,29 +345,38 @@ class TaskStore:
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
         """One write transaction: the write lock up front (IMMEDIATE), committed on exit."""
-        db = self._db
-        try:
-            db.execute("BEGIN IMMEDIATE")
-        except sqlite3.Error as err:
-            raise StoreError(f"{self.path}: cannot write the task store: {err}") from err
-        try:
-            yield db
-        except BaseException as err:
-            if db.in_transaction:
+        with self._lock:
+            db = self._db
+            try:
+                db.execute("BEGIN IMMEDIATE")
+            except sqlite3.Error as err:
+                raise StoreWriteError(f"{self.path}: cannot write the task store: {err}", str(err)) from err
+            try:
+                yield db
+            except BaseException as err:
+                self._rollback(db)
+                if isinstance(err, sqlite3.IntegrityError):
+                    raise StoreError(f"{self.path}: task store write failed: {err}") from err
+                if isinstance(err, sqlite3.Error):
+                    raise StoreWriteError(f"{self.path}: task store write failed: {err}", str(err)) from err
+                raise
+            try:
+                db.execute("COMMIT")
+            except sqlite3.Error as err:
+                self._rollback(db)
+                raise StoreWriteError(f"{self.path}: task store commit failed: {err}", str(err)) from err
+
+    @staticmethod
+    def _rollback(db: sqlite3.Connection) -> None:
+        # SQLite may have rolled back already (e.g. on SQLITE_FULL); a failing ROLLBACK changes nothing.
+        if db.in_transaction:
+            with suppress(sqlite3.Error):
                 db.execute("ROLLBACK")
-            if isinstance(err, sqlite3.Error):
-                raise StoreError(f"{self.path}: task store write failed: {err}") from err
-            raise
-        try:
-            db.execute("COMMIT")
-        except sqlite3.Error as err:
-            if db.in_transaction:
-                db.execute("ROLLBACK")
-            raise StoreError(f"{self.path}: task store commit failed: {err}") from err
 
     def _rows(self, sql: str, params: tuple[Any, ...] = ()) -> list[sqlite3.Row]:
         try:
-            return self._db.execute(sql, params).fetchall()
+            with self._lock:
+                return self._db.execute(sql, params).fetchall()
         except sqlite3.Error as err:
             raise StoreError(f"{self.path}: cannot read the task store: {err}") from err
 
@@ -372,33 +403,56 @@ class TaskStore:
         nothing, whatever the new fields say (compare with `as_new_task()` to tell).
         `mission_s` is the mission time recorded on the `accepted` event.
         """
+        return self.submit_many([task], mission_s=mission_s)[0]
+
+    def submit_many(
+        self, tasks: Sequence[NewTask], *, mission_s: float | None = None
+    ) -> list[tuple[StoredTask, bool]]:
+        """`submit` for a burst: all in one transaction (one fsync), all or none.
+
+        One (task, created) per input, in order; an id given twice is created once.
+        Raises `StoreWriteError` when the burst cannot be written (nothing is stored then).
+        """
         now = float(self._clock())
+        out: list[tuple[StoredTask, bool]] = []
         with self._transaction() as db:
-            row = db.execute(f"SELECT {_TASK_COLUMNS} FROM tasks WHERE id = ?", (task.id,)).fetchone()
-            if row is not None:
-                return _task_from_row(row), False
-            db.execute(
-                f"INSERT INTO tasks ({_TASK_COLUMNS}) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, NULL, NULL, ?, ?)",
-                (
-                    task.id,
-                    task.lat_deg,
-                    task.lon_deg,
-                    task.alt_m,
-                    task.east_m,
-                    task.north_m,
-                    task.release_s,
-                    task.deadline_s,
-                    task.service_s,
-                    task.priority,
-                    TaskState.ACCEPTED.value,
-                    now,
-                    now,
-                ),
-            )
-            self._record(db, task.id, TaskState.ACCEPTED, None, None, now, mission_s)
-            stored = self._get(db, task.id)
-        return stored, True
+            for task in tasks:
+                row = db.execute(f"SELECT {_TASK_COLUMNS} FROM tasks WHERE id = ?", (task.id,)).fetchone()
+                if row is not None:
+                    out.append((_task_from_row(row), False))
+                    continue
+                db.execute(
+                    f"INSERT INTO tasks ({_TASK_COLUMNS}) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, NULL, NULL, ?, ?)",
+                    (
+                        task.id,
+                        task.lat_deg,
+                        task.lon_deg,
+                        task.alt_m,
+                        task.east_m,
+                        task.north_m,
+                        task.release_s,
+                        task.deadline_s,
+                        task.service_s,
+                        task.priority,
+                        TaskState.ACCEPTED.value,
+                        now,
+                        now,
+                    ),
+                )
+                self._record(db, task.id, TaskState.ACCEPTED, None, None, now, mission_s)
+                out.append((self._get(db, task.id), True))
+        return out
+
+    def limit_size(self, max_bytes: int | None) -> None:
+        """Cap the database file at about `max_bytes` (None: SQLite's own limit), a quota:
+        writes that would grow it further raise `StoreWriteError`, as on a full disk.
+        A cap below the current size holds the store at its current size."""
+        with self._lock:
+            db = self._db
+            page_size = int(db.execute("PRAGMA page_size").fetchone()[0])
+            pages = 0xFFFFFFFE if max_bytes is None else max(1, math.ceil(max_bytes / page_size))
+            db.execute(f"PRAGMA max_page_count = {int(pages)}")
 
     def transition(
         self,

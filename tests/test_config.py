@@ -440,6 +440,7 @@ def test_empty_password_file_fails_at_load(tmp_path: Path) -> None:
 )
 def test_signing_key_file(tmp_path: Path, content: bytes, expected: bytes) -> None:
     (tmp_path / "fleet.key").write_bytes(content)
+    (tmp_path / "fleet.key").chmod(0o600)
     config = _load(tmp_path, _with("vehicles.2.signing_key_file", "fleet.key"))
     assert config.vehicles[2].signing_key_file == tmp_path / "fleet.key"
     assert config.vehicles[2].signing_key_bytes() == expected
@@ -447,6 +448,7 @@ def test_signing_key_file(tmp_path: Path, content: bytes, expected: bytes) -> No
 
 def test_empty_signing_key_file_fails_at_load(tmp_path: Path) -> None:
     (tmp_path / "fleet.key").write_bytes(b"   \n")
+    (tmp_path / "fleet.key").chmod(0o600)
     message = _error(tmp_path, _with("vehicles.2.signing_key_file", "fleet.key"))
     assert "vehicles.2.signing_key_file: " in message
     assert "empty signing key file" in message
@@ -454,6 +456,7 @@ def test_empty_signing_key_file_fails_at_load(tmp_path: Path) -> None:
 
 def test_vehicles_on_one_link_share_its_signing_key(tmp_path: Path) -> None:
     (tmp_path / "fleet.key").write_text(HEX_KEY, encoding="utf-8")
+    (tmp_path / "fleet.key").chmod(0o600)
     data = _with("vehicles.0.signing_key_file", "fleet.key")
     assert "vehicles.1: vehicles on udpin://127.0.0.1:14601 must share one signing key" in _error(
         tmp_path, data

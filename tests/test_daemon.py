@@ -189,11 +189,14 @@ async def test_a_critical_battery_sends_the_vehicle_to_charge_whatever_the_polic
     await wait_until(lambda: not mock.airborne and mock.charging, 60.0, what="landed and charging")
     assert not mock.crashed
     station = next(
-        st
-        for st in mock_fleet.scenario.stations
-        if math.hypot(st.east_m - mock.east_m, st.north_m - mock.north_m) < 6.0
+        (
+            st
+            for st in mock_fleet.scenario.stations
+            if math.hypot(st.east_m - mock.east_m, st.north_m - mock.north_m) < 6.0
+        ),
+        None,
     )
-    assert station is not None
+    assert station is not None, f"landed at ({mock.east_m:.0f}, {mock.north_m:.0f}), at no station"
 
 
 def start_daemon_process(config_path: Path) -> Any:
@@ -238,7 +241,7 @@ async def test_kill_9_and_restart_loses_no_task_and_serves_none_twice(
         await log.wait_for(lambda: any(log.last(i) == "in_progress" for i in ids), 60.0)
         proc.send_signal(_signal.SIGKILL)
         await asyncio.to_thread(proc.wait, 10)  # not on the loop: an embedded broker runs there
-        accepted_before = {i for i in ids if log.states(i)}
+        first_answers = {i: log.states(i)[0] for i in ids}  # every id answered before the kill
         proc = start_daemon_process(cfg_path)
         await log.wait_terminal(ids, timeout_s=180.0)
     finally:
@@ -246,7 +249,7 @@ async def test_kill_9_and_restart_loses_no_task_and_serves_none_twice(
         # Off the loop: the daemon sends what it has queued before it exits, and an embedded
         # broker, on this loop, must be there to take it.
         await asyncio.to_thread(proc.wait, 20)
-    assert accepted_before == set(ids)
+    assert first_answers == dict.fromkeys(ids, "accepted")
     for task_id in ids:
         states = log.states(task_id)
         check_sequence(states)
