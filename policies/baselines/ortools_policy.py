@@ -126,9 +126,9 @@ class RoutingModel:
         mgr = self.manager
 
         def cb(i: int, j: int) -> int:
-            return table[mgr.IndexToNode(i)][mgr.IndexToNode(j)]
+            return table[int(mgr.IndexToNode(i))][int(mgr.IndexToNode(j))]
 
-        return self.routing.RegisterTransitCallback(cb)
+        return int(self.routing.RegisterTransitCallback(cb))
 
     def _add_dimensions(self, cost: str, big_e: int, task_open_s: Sequence[float] | None) -> None:
         inst, routing, mgr = self.inst, self.routing, self.manager
