@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mock_vehicle.physics.charging import ChargerParams
-from mock_vehicle.scenarios.model import VehicleSpec
+from mock_vehicle.scenarios.model import Scenario, VehicleSpec
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -242,3 +242,14 @@ class Policy(Protocol):
     def reset(self, seed: int) -> None: ...
 
     def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]: ...
+
+
+@runtime_checkable
+class ClairvoyantPolicy(Protocol):
+    """A policy that is shown the whole episode before it starts (the `oracle` baseline).
+
+    When a policy has `plan_episode`, the simulator calls it once per episode, after
+    `reset` and before the first decision, with the scenario: every task, released
+    or not. Online policies do not have it and never see the future."""
+
+    def plan_episode(self, scenario: Scenario) -> None: ...

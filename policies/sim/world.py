@@ -42,6 +42,7 @@ from mock_vehicle.physics.power import forward_power_w, vertical_power_w
 from mock_vehicle.scenarios.model import Scenario, Station, Task
 from policies.interface import (
     Charge,
+    ClairvoyantPolicy,
     FleetArrays,
     FleetSnapshot,
     Hold,
@@ -786,6 +787,8 @@ class FleetWorld(abc.ABC):
         """Play the episode to its end and return its metrics."""
         started = time.perf_counter()
         self.policy.reset(self.seed)
+        if isinstance(self.policy, ClairvoyantPolicy):
+            self.policy.plan_episode(self.scenario)  # the oracle only: it sees every task now
         for v in self.vehicles:
             self._next_step(v, 0.0)  # every vehicle starts free, idle where it stands
         end = self._run()
