@@ -19,6 +19,8 @@ from mock_vehicle.scenarios import (
     save_scenario,
     scenario_from_text,
 )
+from policies.registry import load
+from policies.sim import EventSimulator
 from scheduler.cli import app
 
 BUILTINS = ("baseline", "multi_constraint", "temporal")
@@ -127,16 +129,17 @@ def test_simulate_json_has_sane_metrics(baseline_run: dict[str, Any]) -> None:
         "event",
     )
     assert m["tasks_total"] == 40
-    assert 0 <= m["tasks_completed"] <= m["tasks_total"]
-    for rate in ("completion_rate", "failure_rate"):
-        assert 0.0 <= m[rate] <= 1.0
+    # The numbers are the simulator's for that scenario, policy and seed, run here directly.
+    direct = _without_wall(EventSimulator(generate("baseline", 10, 1), load("greedy"), 1).run().as_dict())
+    assert {k: m[k] for k in direct} == direct
     assert m["completion_rate"] == pytest.approx(m["tasks_completed"] / m["tasks_total"])
-    assert m["completion_rate"] + m["failure_rate"] <= 1.0 + 1e-12
-    assert m["makespan_s"] >= 0.0
+    # Greedy on baseline does real work: a run that completed nothing or spent no energy would
+    # match a broken simulator as well.
+    assert m["tasks_completed"] > 0
     assert m["energy_wh"] > 0.0
-    assert 0 <= m["vehicles_lost"] <= 10
-    assert m["decisions"] > 0
-    assert m["wall_s"] >= 0.0
+    assert m["decisions"] >= m["tasks_completed"]
+    assert isinstance(m["wall_s"], float)
+    assert m["wall_s"] > 0.0
 
 
 def test_simulate_is_deterministic(baseline_run: dict[str, Any]) -> None:
