@@ -343,7 +343,7 @@ class MockVehicle:
             if self.airborne and not force:
                 self.statustext(M.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
                 return M.MAV_RESULT_DENIED
-            self._disarm("external command")
+            self._disarm("commanded", "Disarmed by external command")
             return M.MAV_RESULT_ACCEPTED
         if self.armed:
             return M.MAV_RESULT_ACCEPTED
@@ -365,11 +365,11 @@ class MockVehicle:
         self._send(streams.heartbeat(self))
         return M.MAV_RESULT_ACCEPTED
 
-    def _disarm(self, why: str) -> None:
+    def _disarm(self, why: str, text: str) -> None:
         if self.armed:
             self.armed = False
             self._event(f"disarmed ({why})")
-            self.statustext(M.MAV_SEVERITY_INFO, f"Disarmed by {why}")
+            self.statustext(M.MAV_SEVERITY_INFO, text)
             self._send(streams.heartbeat(self))
 
     def takeoff(self, alt_m: float) -> int:
@@ -636,7 +636,7 @@ class MockVehicle:
         if self._landed_at_s is None:
             return
         if self.sim_time_s - self._landed_at_s >= self.params["COM_DISARM_LAND"]:
-            self._disarm("landed")
+            self._disarm("landed", "Disarmed by landing")
             self._landed_at_s = None
 
     def _hover(self) -> None:
