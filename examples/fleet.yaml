@@ -2,14 +2,14 @@
 # Every field can be overridden from the environment: UAVSCHED_<FIELD>, nested with "__",
 # e.g. UAVSCHED_MQTT__PASSWORD=..., UAVSCHED_TIME_SCALE=10. Relative paths are relative to this file.
 fleet_id: demo
-origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}   # south-west corner of the area
+origin: {lat_deg: 47.379752869, lon_deg: 8.519109348, alt_m: 488.0}   # south-west corner of the area
 area: {width_m: 4000.0, height_m: 4000.0}
 vehicles:
   # PX4 SITL instance i talks to udp port 14540+i; `uavsched mock` sends to the port you give it.
   - {id: uav1, url: "udpin://127.0.0.1:14540", system_id: 1}
   - {id: uav2, url: "udpin://127.0.0.1:14540", system_id: 2}
 stations:
-  - {id: depot, lat_deg: 47.415728, lon_deg: 8.572106, pads: 2, charge_power_w: 400.0}
+  - {id: depot, lat_deg: 47.397742, lon_deg: 8.545594, pads: 2, charge_power_w: 400.0}   # PX4 SITL home
 mqtt:
   url: "mqtt://127.0.0.1:1883"
   # username: uavsched

@@ -19,14 +19,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Final
 
 import numpy as np
 
+from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.physics.leg import fly_leg
 from mock_vehicle.physics.vertical import takeoff
 from mock_vehicle.scenarios.model import (
     Area,
     Fleet,
+    Origin,
     Scenario,
     Station,
     Task,
@@ -134,6 +137,20 @@ def _station_positions(n_extra: int, side_m: float, rng: np.random.Generator) ->
     return positions
 
 
+# PX4 SITL's default home (its PX4_HOME_LAT/LON/ALT): the built-in scenarios put their depot there,
+# so scripts written for SITL fly the same short legs against the mock.
+SITL_HOME: Final = GeoOrigin(47.397742, 8.545594, 488.0)
+
+
+def _origin_for_depot(depot_east_m: float, depot_north_m: float, home: GeoOrigin = SITL_HOME) -> Origin:
+    """The ENU origin (the area's south-west corner) that puts the depot exactly on `home`."""
+    lat = home.lat_deg
+    for _ in range(5):  # the metres per degree depend on the origin's own latitude: converge on it
+        lat = home.lat_deg - (GeoOrigin(lat, home.lon_deg).to_geodetic(0.0, depot_north_m)[0] - lat)
+    lon = home.lon_deg - (GeoOrigin(lat, home.lon_deg).to_geodetic(depot_east_m, 0.0)[1] - home.lon_deg)
+    return Origin(lat_deg=round(lat, 9), lon_deg=round(lon, 9), alt_m=home.alt_m)
+
+
 def _spread_pads(total: int, n_stations: int) -> list[int]:
     base, extra = divmod(total, n_stations)
     return [max(1, base + (1 if i < extra else 0)) for i in range(n_stations)]
@@ -228,6 +245,7 @@ def generate(name: str, n_vehicles: int, seed: int) -> Scenario:
         name=name,
         description=prof.description,
         seed=seed,
+        origin=_origin_for_depot(depot.east_m, depot.north_m),
         area=Area(width_m=side, height_m=side),
         fleet=Fleet(spec=spec, vehicles=vehicles),
         stations=stations,
