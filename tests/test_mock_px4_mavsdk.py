@@ -1,0 +1,111 @@
+"""MAVSDK (4.x, native) reads the mock's telemetry and sets the parameters SITL scripts set."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import AsyncIterator, Callable
+from typing import TypeVar
+
+import pytest
+
+pytest.importorskip("mavsdk.asyncio", reason="mavsdk 4.x is in the test extras")
+
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, System  # noqa: E402
+from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
+from px4_support import free_udp_port  # noqa: E402
+
+from mock_vehicle.px4.fleet import MockFleet  # noqa: E402
+from mock_vehicle.px4.streams import StreamMode  # noqa: E402
+from mock_vehicle.scenarios import generate  # noqa: E402
+
+T = TypeVar("T")
+TIMEOUT_S = 10.0
+
+
+async def first(
+    stream: AsyncIterator[T], timeout_s: float = TIMEOUT_S, pred: Callable[[T], bool] = lambda _: True
+) -> T:
+    async def scan() -> T:
+        async for item in stream:
+            if pred(item):
+                return item
+        raise AssertionError("stream ended")
+
+    return await asyncio.wait_for(scan(), timeout_s)
+
+
+class Session:
+    """A MAVSDK ground station listening on a free port, and a one-vehicle fleet sending to it."""
+
+    def __init__(self, mode: StreamMode) -> None:
+        self.port = free_udp_port()
+        self.mode = mode
+        self.drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        self.fleet = MockFleet(
+            generate("baseline", 1, 0), ("127.0.0.1", self.port), speedup=20.0, stream_mode=mode
+        )
+
+    async def __aenter__(self) -> System:
+        await self.drone.__aenter__()
+        await self.drone.add_any_connection(f"udpin://127.0.0.1:{self.port}")
+        await self.fleet.start()
+        system = await self.drone.first_autopilot(TIMEOUT_S)
+        assert system is not None
+        return system
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.fleet.stop()
+        await self.drone.__aexit__(None, None, None)
+
+
+async def test_home_local_position_attitude_pressure_and_heading_yield_unrequested() -> None:
+    async with Session(StreamMode.NORMAL) as system:
+        t = TelemetryAsync(system)
+        home = await first(t.subscribe_home())  # MAVSDK's goto.py waits on this
+        assert home.latitude_deg == pytest.approx(47.397742, abs=1e-4)
+        assert home.absolute_altitude_m == pytest.approx(488.0, abs=0.5)
+        pv = await first(t.subscribe_position_velocity_ned())
+        assert math.hypot(pv.position.north_m, pv.position.east_m) < 1.0  # at its boot point
+        q = await first(t.subscribe_attitude_quaternion())
+        assert math.hypot(q.w, q.x, q.y, q.z) == pytest.approx(1.0, abs=1e-4)
+        pressure = await first(t.subscribe_scaled_pressure())
+        assert 940.0 < pressure.absolute_pressure_hpa < 970.0
+        heading = await first(t.subscribe_heading())
+        assert math.isfinite(heading.heading_deg)  # still on the ground, and still known
+
+
+async def test_odometry_and_imu_on_request_on_a_gcs_link() -> None:
+    async with Session(StreamMode.NORMAL) as system:
+        t = TelemetryAsync(system)
+        await t.set_rate_odometry(5.0)  # PX4 streams these on its onboard links only
+        await t.set_rate_imu(5.0)
+        odo = await first(t.subscribe_odometry())
+        assert math.hypot(odo.position_body.x_m, odo.position_body.y_m) < 1.0
+        imu = await first(t.subscribe_imu())
+        assert imu.acceleration_frd.down_m_s2 == pytest.approx(-9.81, abs=0.05)
+
+
+async def test_odometry_and_imu_unrequested_on_an_onboard_link() -> None:
+    async with Session(StreamMode.ONBOARD) as system:
+        t = TelemetryAsync(system)
+        await first(t.subscribe_odometry())
+        await first(t.subscribe_imu())
+
+
+async def test_the_parameters_sitl_scripts_set_are_there_with_their_px4_types() -> None:
+    async with Session(StreamMode.NORMAL) as system:
+        param = ParamAsync(system)
+        for name, value in (
+            ("NAV_DLL_ACT", 2),
+            ("COM_RCL_EXCEPT", 4),
+            ("COM_RC_IN_MODE", 1),
+            ("COM_ARM_WO_GPS", 0),
+        ):
+            await asyncio.wait_for(param.set_param_int(name, value), TIMEOUT_S)
+            assert await asyncio.wait_for(param.get_param_int(name), TIMEOUT_S) == value
+        await asyncio.wait_for(param.set_param_float("MPC_XY_CRUISE", 8.0), TIMEOUT_S)
+        assert await asyncio.wait_for(param.get_param_float("MIS_TAKEOFF_ALT"), TIMEOUT_S) == pytest.approx(
+            10.0
+        )
