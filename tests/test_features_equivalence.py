@@ -5,7 +5,9 @@ observation spec v1 as they were before the vectorised rewrite (commit 16cbddd),
 verbatim apart from their names. The current functions must give the same outputs,
 bit for bit, on a few hundred real snapshots (greedy and random-action episodes of every
 built-in scenario, several feature configurations). If the observation spec changes on
-purpose (OBS_SPEC_VERSION bumped), the comparison is skipped: refresh the reference then.
+purpose (OBS_SPEC_VERSION bumped), `test_reference_is_of_the_current_spec` fails until the
+reference below is refreshed to the new spec and REFERENCE_OBS_SPEC_VERSION bumped with it:
+a spec change must not switch this comparison off unnoticed.
 benchmarks/bench_decision.py --reference times these copies.
 """
 
@@ -49,10 +51,13 @@ IntArray = NDArray[np.int64]
 
 REFERENCE_OBS_SPEC_VERSION = 1
 
-pytestmark = pytest.mark.skipif(
-    OBS_SPEC_VERSION != REFERENCE_OBS_SPEC_VERSION,
-    reason="the observation spec changed: refresh the frozen reference featurizer",
-)
+
+def test_reference_is_of_the_current_spec() -> None:
+    assert OBS_SPEC_VERSION == REFERENCE_OBS_SPEC_VERSION, (
+        f"the observation spec is v{OBS_SPEC_VERSION}, the frozen reference here is "
+        f"v{REFERENCE_OBS_SPEC_VERSION}: refresh the reference functions of this file to the new "
+        "spec and bump REFERENCE_OBS_SPEC_VERSION"
+    )
 
 
 # ---- the frozen reference (spec v1, before the rewrite) ----------------------------------------
