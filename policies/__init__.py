@@ -14,10 +14,10 @@ from policies.interface import (
     VehicleStatus,
     VehicleView,
 )
-from policies.registry import HEURISTICS, UnknownPolicyError, load
+from policies.registry import REGISTRY, UnknownPolicyError, load
 
 __all__ = [
-    "HEURISTICS",
+    "REGISTRY",
     "Charge",
     "FleetSnapshot",
     "Hold",

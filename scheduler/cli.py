@@ -34,7 +34,7 @@ from mock_vehicle.scenarios import (
     scenario_to_text,
 )
 from policies.errors import PolicyLoadError
-from policies.registry import UnknownPolicyError, load
+from policies.registry import POLICY_HELP, UnknownPolicyError, load
 from policies.sim import EpisodeMetrics, EventSimulator, TickSimulator
 from scheduler import demo as uavsched_demo
 
@@ -163,7 +163,7 @@ def simulate(
         Path | None,
         typer.Option("--scenario-file", help="Scenario file (.yaml/.json) or E-VRPTW instance (.txt)."),
     ] = None,
-    policy: Annotated[str, typer.Option("--policy", help="Policy name or checkpoint path.")] = "greedy",
+    policy: Annotated[str, typer.Option("--policy", help=POLICY_HELP)] = "greedy",
     seed: SeedOption = 0,
     engine: Annotated[
         Engine, typer.Option("--engine", help="event (fast) or tick (1 s reference).")

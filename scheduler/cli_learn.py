@@ -11,7 +11,7 @@ import shlex
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -33,7 +33,7 @@ from mock_vehicle.scenarios import (
 )
 from policies.envs.smdp import Alignment
 from policies.errors import PolicyLoadError
-from policies.registry import UnknownPolicyError, load
+from policies.registry import POLICY_HELP, UnknownPolicyError, load
 from policies.sim.evaluate import evaluate, parse_seeds
 from policies.sim.metrics import aggregate
 
@@ -50,22 +50,109 @@ def _check_scenario(name: str, n: int, fail: Fail) -> None:
         raise fail(f"fleet size must be in [{MIN_FLEET_SIZE}, {MAX_FLEET_SIZE}], got {n}")
 
 
+TRAIN_ALGOS = ("ahsmdp", "mappo", "ippo", "smdp")
+
+
+def _inapplicable_options(
+    algo: str, *, no_hierarchy: bool, no_micro: bool, demo_episodes: int, updates_per_episode: int | None
+) -> str | None:
+    """The first option given that the algorithm has no use for (None: all apply)."""
+    if algo == "ahsmdp":
+        return None
+    if no_hierarchy:
+        return "--no-hierarchy"
+    if no_micro:
+        return f"--no-micro ({algo} has no micro level)"
+    if demo_episodes:
+        return "--demo-episodes"
+    if updates_per_episode is not None and algo in ("mappo", "ippo"):
+        return "--updates-per-episode (PPO updates every rollout)"
+    return None
+
+
+def _train_config(
+    algo: str,
+    scenario: str,
+    n: int,
+    seed: int,
+    alignment: Alignment | None,
+    episodes: int,
+    *,
+    adaptive: bool,
+    hierarchy: bool,
+    masking: bool,
+    micro: bool,
+    demo_episodes: int,
+    updates_per_episode: int | None,
+    threads: int,
+) -> Any:
+    """The typed configuration of `algo` (pydantic validates every field here, before training)."""
+    from policies.ahsmdp.config import TrainConfig
+    from policies.envs.smdp import EnvConfig
+    from policies.features import FeatureConfig
+    from policies.masking import MaskingConfig
+    from policies.ppo.config import PpoConfig
+    from policies.reward import RewardConfig
+    from policies.smdp_flat.config import FlatSmdpConfig
+
+    ppo = algo in ("mappo", "ippo")
+    default_alignment = Alignment.FIXED if ppo else Alignment.ASYNC
+    env = EnvConfig(
+        scenario=scenario,
+        n=n,
+        alignment=alignment or default_alignment,
+        micro=micro and algo == "ahsmdp",
+        features=FeatureConfig(masking=masking),
+        reward=RewardConfig(adaptive=adaptive),
+        masking=MaskingConfig(enabled=masking),
+    )
+    common: dict[str, Any] = {"env": env, "seed": seed, "episodes": episodes, "torch_threads": threads}
+    updates = 2 if updates_per_episode is None else updates_per_episode
+    if ppo:
+        return PpoConfig(algo=algo, **common)
+    if algo == "smdp":
+        return FlatSmdpConfig(updates_per_episode=updates, **common)
+    return TrainConfig(
+        hierarchy=hierarchy, demo_episodes=demo_episodes, updates_per_episode=updates, **common
+    )
+
+
+def _trainer(config: Any, out_dir: Path, command: str) -> Any:
+    from policies.ahsmdp.train import Trainer
+    from policies.ppo.config import PpoConfig
+    from policies.ppo.train import PpoTrainer
+    from policies.smdp_flat.config import FlatSmdpConfig
+    from policies.smdp_flat.train import FlatSmdpTrainer
+
+    if isinstance(config, PpoConfig):
+        return PpoTrainer(config, out_dir, command=command)
+    if isinstance(config, FlatSmdpConfig):
+        return FlatSmdpTrainer(config, out_dir, command=command)
+    return Trainer(config, out_dir, command=command)
+
+
 def register(app: typer.Typer, fail: Fail) -> None:
     @app.command()
     def train(
         out_dir: Annotated[
             Path, typer.Option("--out", help="Checkpoint directory (resumed if it holds one).")
         ],
-        algo: Annotated[str, typer.Option("--algo", help="Learning algorithm (ahsmdp).")] = "ahsmdp",
+        algo: Annotated[
+            str, typer.Option("--algo", help="Learning algorithm: ahsmdp, mappo, ippo or smdp.")
+        ] = "ahsmdp",
         scenario: Annotated[
             str, typer.Option("--scenario", help="Built-in training scenario.")
         ] = "multi_constraint",
         n: Annotated[int, typer.Option("--n", help="Fleet size in training.")] = 10,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the networks and of exploration.")] = 0,
         alignment: Annotated[
-            Alignment,
-            typer.Option("--alignment", help="Decision epochs: async, barrier (the paper) or fixed."),
-        ] = Alignment.ASYNC,
+            Alignment | None,
+            typer.Option(
+                "--alignment",
+                help="Decision epochs: async, barrier (the paper) or fixed. "
+                "Default: fixed for mappo/ippo, async otherwise.",
+            ),
+        ] = None,
         episodes: Annotated[int, typer.Option("--episodes", help="Training episodes.")] = 1500,
         no_adaptive_reward: Annotated[
             bool, typer.Option("--no-adaptive-reward", help="H-SMDP ablation: static reward weights.")
@@ -78,54 +165,48 @@ def register(app: typer.Typer, fail: Fail) -> None:
             bool, typer.Option("--no-masking", help="Ablation: no safety/deadline masks.")
         ] = False,
         no_micro: Annotated[
-            bool, typer.Option("--no-micro", help="Fly legs at cruise, no micro level.")
+            bool, typer.Option("--no-micro", help="Fly legs at cruise, no micro level (ahsmdp).")
         ] = False,
         demo_episodes: Annotated[
             int,
             typer.Option("--demo-episodes", help="Warm start: first episodes behave as the greedy policy."),
         ] = 0,
         updates_per_episode: Annotated[
-            int, typer.Option("--updates-per-episode", help="Macro gradient steps after each episode.")
-        ] = 2,
+            int | None,
+            typer.Option(
+                "--updates-per-episode", help="Macro gradient steps after each episode (ahsmdp, smdp; 2)."
+            ),
+        ] = None,
         threads: Annotated[int, typer.Option("--threads", help="Torch CPU threads.")] = 1,
     ) -> None:
-        """Train an AH-SMDP policy in the fast simulator; writes checkpoints and metrics.csv into --out."""
-        if algo != "ahsmdp":
-            raise fail(f"unknown algorithm {algo!r}; available: ahsmdp")
+        """Train a policy (AH-SMDP or a learned baseline) in the fast simulator; writes checkpoints
+        and metrics.csv into --out."""
+        if algo not in TRAIN_ALGOS:
+            raise fail(f"unknown algorithm {algo!r}; available: {', '.join(TRAIN_ALGOS)}")
         _check_scenario(scenario, n, fail)
         if episodes < 1:
             raise fail("--episodes must be at least 1")
+        inapplicable = _inapplicable_options(
+            algo, no_hierarchy=no_hierarchy, no_micro=no_micro, demo_episodes=demo_episodes,
+            updates_per_episode=updates_per_episode,
+        )  # fmt: skip
+        if inapplicable:
+            raise fail(f"{inapplicable} does not apply to --algo {algo}")
         from pydantic import ValidationError
 
-        from policies.ahsmdp.config import TrainConfig
-        from policies.ahsmdp.train import Trainer, TrainingError
-        from policies.envs.smdp import EnvConfig
-        from policies.features import FeatureConfig
-        from policies.masking import MaskingConfig
-        from policies.reward import RewardConfig
+        from policies.ahsmdp.train import TrainingError
 
         try:
-            config = TrainConfig(
-                env=EnvConfig(
-                    scenario=scenario,
-                    n=n,
-                    alignment=alignment,
-                    micro=not no_micro,
-                    features=FeatureConfig(masking=not no_masking),
-                    reward=RewardConfig(adaptive=not no_adaptive_reward),
-                    masking=MaskingConfig(enabled=not no_masking),
-                ),
-                hierarchy=not no_hierarchy,
-                seed=seed,
-                episodes=episodes,
-                demo_episodes=demo_episodes,
-                updates_per_episode=updates_per_episode,
-                torch_threads=threads,
-            )
+            config = _train_config(
+                algo, scenario, n, seed, alignment, episodes,
+                adaptive=not no_adaptive_reward, hierarchy=not no_hierarchy, masking=not no_masking,
+                micro=not no_micro, demo_episodes=demo_episodes, updates_per_episode=updates_per_episode,
+                threads=threads,
+            )  # fmt: skip
         except ValidationError as e:
             raise fail(str(e)) from e
         command = "uavsched " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-        trainer = Trainer(config, out_dir, command=command)
+        trainer = _trainer(config, out_dir, command)
         try:
             resumed = trainer.resume_if_possible()
         except (TrainingError, PolicyLoadError) as e:
@@ -150,7 +231,7 @@ def register(app: typer.Typer, fail: Fail) -> None:
             window: list[tuple[float, float, int]] = []
 
             def on_episode(e: object) -> None:
-                from policies.ahsmdp.train import EpisodeLog
+                from policies.train_loop import EpisodeLog
 
                 if not isinstance(e, EpisodeLog):
                     return
@@ -176,7 +257,7 @@ def register(app: typer.Typer, fail: Fail) -> None:
 
     @app.command("evaluate")
     def evaluate_cmd(
-        policy: Annotated[str, typer.Option("--policy", help="Policy name (greedy) or checkpoint path.")],
+        policy: Annotated[str, typer.Option("--policy", help=POLICY_HELP)],
         scenario: Annotated[str, typer.Option("--scenario", help="Built-in scenario.")] = "multi_constraint",
         n: Annotated[int, typer.Option("--n", help="Fleet size.")] = 10,
         seeds: Annotated[str, typer.Option("--seeds", help="Held-out seeds: 100-104, or 1,2,3.")] = "100-104",
