@@ -8,18 +8,16 @@ import socket
 from collections.abc import AsyncIterator, Callable
 from typing import TypeVar
 
-import pytest
+# mavsdk 4.x is a dev dependency: imported plainly, so a missing package fails the run
+# instead of skipping these tests unseen.
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.mission import MissionAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.mission import MissionItem, MissionPlan
 
-mavsdk = pytest.importorskip("mavsdk.asyncio", reason="mavsdk 4.x is in the test extras")
-
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.mission import MissionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-from mavsdk.plugins.mission import MissionItem, MissionPlan  # noqa: E402
-
-from mock_vehicle.px4.fleet import MockFleet  # noqa: E402
-from mock_vehicle.scenarios import generate  # noqa: E402
+from mock_vehicle.px4.fleet import MockFleet
+from mock_vehicle.scenarios import generate
 
 T = TypeVar("T")
 

@@ -8,14 +8,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-pytest.importorskip("pettingzoo")
+# pettingzoo is a dev dependency: imported plainly, so a missing package fails the run
+# instead of skipping these tests unseen.
+from pettingzoo.test import parallel_api_test  # type: ignore[import-untyped]
 
-from pettingzoo.test import parallel_api_test  # type: ignore[import-untyped]  # noqa: E402
-
-from policies.envs.pettingzoo_env import UavFleetParallelEnv  # noqa: E402
-from policies.envs.smdp import EnvConfig, SmdpEnv  # noqa: E402
-from policies.features import FeatureConfig  # noqa: E402
-from policies.masking import MaskingConfig  # noqa: E402
+from policies.envs.pettingzoo_env import UavFleetParallelEnv
+from policies.envs.smdp import EnvConfig, SmdpEnv
+from policies.features import FeatureConfig
+from policies.masking import MaskingConfig
 
 SMALL = EnvConfig(scenario="baseline", n=3)
 # No masks at either level: random actions strand and lose vehicles.
