@@ -416,8 +416,10 @@ class Vehicle:
             rel_alt_m,
         )
 
-    async def set_speed_m_s(self, speed_m_s: float) -> None:
-        await self.command_long(M.MAV_CMD_DO_CHANGE_SPEED, 1.0, speed_m_s, -1.0)
+    async def set_speed_m_s(self, speed_m_s: float, *, airspeed: bool = False) -> None:
+        """DO_CHANGE_SPEED: the ground speed, or with `airspeed` the airspeed (PX4 multicopters
+        take either as their cruise speed)."""
+        await self.command_long(M.MAV_CMD_DO_CHANGE_SPEED, 0.0 if airspeed else 1.0, speed_m_s, -1.0)
 
     async def start_mission(self, first_item: int = 0) -> None:
         await self.command_long(M.MAV_CMD_MISSION_START, float(first_item), NAN)

@@ -60,6 +60,7 @@ from policies.interface import (
 from policies.registry import load as load_policy
 from scheduler.bus import BusAuthError, BusError, MqttBus
 from scheduler.config import DaemonConfig, VehicleEntry
+from scheduler.micro_exec import MicroExecutor, fleet_wind
 from scheduler.mqtt_api import (
     DecisionMsg,
     PayloadError,
@@ -176,6 +177,8 @@ class Daemon:
         self._unwritten: dict[str, StoredTask] = {}
         self._unwritten_log: list[tuple[str, TaskState, str | None, str | None, float]] = []
         self.intake_counts: dict[str, int] = {"accepted": 0, "duplicate": 0, "rejected": 0, "overloaded": 0}
+        # The policy's micro level, if it has one, flies every job's leg (scheduler/micro_exec.py).
+        self.micro_exec = MicroExecutor.for_daemon(self)
 
     # ---- clock ----
 
@@ -821,7 +824,8 @@ class Daemon:
             )
             for sid, (st, east, north) in self.stations.items()
         )
-        return FleetSnapshot(now, FleetArrays.from_views(views), tasks, stations, spec)
+        wind = fleet_wind(tv.state for tv in self.vehicles.values())  # PX4's estimates (WIND_COV)
+        return FleetSnapshot(now, FleetArrays.from_views(views), tasks, stations, spec, *wind)
 
     # ---- jobs ----
 
@@ -839,6 +843,8 @@ class Daemon:
     ) -> None:
         tv.job = job
         job.task = self._spawn(self._run_job(tv, job, speed, resume), f"job-{tv.id}")
+        if self.micro_exec is not None:
+            self.micro_exec.follow(tv, job)
 
     def _cancel_job(self, tv: TrackedVehicle, release_reason: str | None = None) -> None:
         job = tv.job
