@@ -91,7 +91,7 @@ class RoutingModel:
         inst: RoutingInstance,
         cost: str = "time",
         station_copies: int = 0,
-        task_open_s: Sequence[float] | None = None,
+        depart_after_release: bool = False,
     ) -> None:
         self.inst = inst
         # Model nodes: the instance's starts and tasks, `station_copies` copies of each
@@ -120,17 +120,17 @@ class RoutingModel:
             e_int[self.is_station, :] -= big_e  # the slack at a station refills the budget
         self._time = t_int.tolist()
         self._energy = e_int.tolist()
-        self._add_dimensions(cost, big_e, task_open_s)
+        self._add_dimensions(cost, big_e)
+        if depart_after_release:
+            self._depart_after_release()
+        if self.is_station.any():
+            self._pad_capacity()
 
     def _transit(self, table: list[list[int]]) -> int:
-        mgr = self.manager
+        # A matrix evaluated in C++: a Python callback would spend the time limit in the interpreter.
+        return int(self.routing.RegisterTransitMatrix(table))
 
-        def cb(i: int, j: int) -> int:
-            return table[int(mgr.IndexToNode(i))][int(mgr.IndexToNode(j))]
-
-        return int(self.routing.RegisterTransitCallback(cb))
-
-    def _add_dimensions(self, cost: str, big_e: int, task_open_s: Sequence[float] | None) -> None:
+    def _add_dimensions(self, cost: str, big_e: int) -> None:
         inst, routing, mgr = self.inst, self.routing, self.manager
         t_cb = self._transit(self._time)
         e_cb = self._transit(self._energy)
@@ -169,15 +169,13 @@ class RoutingModel:
             energy_dim.CumulVar(start).SetRange(used0, used0)
             if has_station:
                 energy_dim.SlackVar(start).SetValue(0)
-        opens = inst.window_open_s if task_open_s is None else None
         for pos, node in enumerate(self.node_map[:-1]):
             node = int(node)
             if node < inst.n_vehicles:
                 continue
             index = mgr.NodeToIndex(pos)
             if inst.is_task(node):
-                j = node - inst.n_vehicles
-                lo = float(opens[node]) if opens is not None else float(task_open_s[j])  # type: ignore[index]
+                lo = float(inst.window_open_s[node])
                 hi = float(inst.window_close_s[node])
                 lo_i = max(0, int(math.ceil(lo - now)))
                 hi_i = int(math.floor(hi - now))
@@ -188,9 +186,47 @@ class RoutingModel:
                 time_dim.CumulVar(index).SetRange(lo_i, hi_i)
                 routing.AddDisjunction([index], DROP_PENALTY)
                 energy_dim.SlackVar(index).SetValue(0)
-            else:  # a station copy: optional, free to skip
+            else:  # a station copy: optional, free to skip; leaving it, the charge is full again
                 routing.AddDisjunction([index], 0)
+                routing.solver().Add(energy_dim.CumulVar(index) + energy_dim.SlackVar(index) == big_e)
         self.time_dim, self.energy_dim = time_dim, energy_dim
+
+    def _depart_after_release(self) -> None:
+        """A vehicle leaves for a task no earlier than its release (it cannot be sent to an
+        unreleased task): departure from i = arrival + service + wait ≥ release of next(i).
+        Only the clairvoyant plan needs it; online, every task is released already."""
+        inst, routing, mgr = self.inst, self.routing, self.manager
+        now = inst.time_s
+        release = [0] * (routing.Size() + inst.n_vehicles)
+        service = [0] * routing.Size()
+        for index in range(routing.Size()):
+            node = int(self.node_map[mgr.IndexToNode(index)])
+            if inst.is_task(node):
+                release[index] = max(0, int(math.ceil(inst.task_of(node).release_s - now)))
+            service[index] = int(math.ceil(float(inst.service_s[node]) / TIME_UNIT_S))
+        solver = routing.solver()
+        for index in range(routing.Size()):
+            depart = self.time_dim.CumulVar(index) + self.time_dim.SlackVar(index) + service[index]
+            solver.Add(depart >= solver.Element(release, routing.NextVar(index)))
+
+    def _pad_capacity(self) -> None:
+        """A station charges at most `pads` vehicles at once: each visit holds a pad from its
+        arrival for its charge time (a cumulative resource over optional intervals)."""
+        inst, routing, mgr = self.inst, self.routing, self.manager
+        solver = routing.solver()
+        by_station: dict[int, list[object]] = {}
+        for pos, node in enumerate(self.node_map[:-1]):
+            if not self.is_station[pos]:
+                continue
+            index = mgr.NodeToIndex(pos)
+            duration = int(math.ceil(float(inst.service_s[int(node)]) / TIME_UNIT_S))
+            interval = solver.FixedDurationIntervalVar(
+                self.time_dim.CumulVar(index), duration, routing.ActiveVar(index), f"pad{pos}"
+            )
+            by_station.setdefault(int(node), []).append(interval)
+        for node, intervals in by_station.items():
+            pads = inst.station_of(node).pads
+            solver.Add(solver.Cumulative(intervals, [1] * len(intervals), pads, f"pads{node}"))
 
     def solve(self, limit_s: float, initial: Sequence[Sequence[int]] | None = None) -> SolvedPlan | None:
         params = pywrapcp.DefaultRoutingSearchParameters()

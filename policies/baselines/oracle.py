@@ -1,0 +1,297 @@
+"""`oracle`: a clairvoyant plan — every task of the episode known at t = 0, solved once.
+
+The simulator calls `plan_episode(scenario)` once before the first decision (the
+`ClairvoyantPolicy` protocol of `policies.interface`; no online policy has it). The
+oracle builds the shared routing instance (`policies.baselines.routing`) over *all* the
+episode's tasks, with every vehicle at its initial place and charge, and solves it once
+with OR-Tools (`policies.baselines.ortools_policy.RoutingModel`) for `limit` seconds
+(60 s by default): time windows, the energy dimension with the way home, dropped tasks
+penalised, and station visits inside routes (`copies` copies of each station per
+vehicle; a visit refills the charge to greedy's target and lasts the charge time from
+the reserve), so a vehicle flies several trips.
+
+What the plan relaxes (so its planned value is **not** an upper bound — and being a
+heuristic search with a time limit, not a proven optimum, it would not be one anyway;
+it is a strong plan with hindsight):
+
+- pads: station capacity and queues are not modelled (any number of vehicles charge at
+  once); the charge time is the full reserve-to-target charge, whatever the arrival soc;
+- waiting: a vehicle may not leave for a task before its release (it cannot be sent to
+  an unreleased task); the solve has that rule exactly (`depart_after_release`). The
+  hover while waiting for a release is not charged to the energy budget; in flight a
+  vehicle that cannot afford the hover lands at a station meanwhile. The plan is then
+  checked visit by visit with `schedule_route` (the rounded integer model can be off by
+  a second) and what breaks a window or the budget is dropped;
+- wind: legs in the mean wind with greedy's margins; the gusts are not known.
+
+`planned` (after `plan_episode`) holds the planned value: tasks in the raw solve and in
+the repaired plan. Flying it (`decide`): each free vehicle takes the next item of its
+route — a task once it is released (it holds until then, landing at a station first if
+hovering would cost charge it does not have), skipped when it is taken, gone, or no
+longer reachable in time or energy; a station visit as a Charge. With its route done it
+follows greedy's idle rule (land, top up).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mock_vehicle.physics.battery import usable_capacity_wh
+from mock_vehicle.physics.leg import J_PER_WH
+from mock_vehicle.scenarios.model import Scenario
+from policies.baselines.options import check_known, get_float, get_int
+from policies.baselines.ortools_policy import RoutingModel
+from policies.baselines.routing import (
+    RoutingConfig,
+    RoutingInstance,
+    build_instance,
+    expected_start,
+    schedule_route,
+)
+from policies.estimates import spec_costs
+from policies.greedy import GreedyConfig, GreedyPolicy
+from policies.interface import (
+    Charge,
+    FleetArrays,
+    FleetSnapshot,
+    Hold,
+    MacroAction,
+    Serve,
+    SpeedLevel,
+    StationView,
+    TaskView,
+    VehicleStatus,
+    VehicleView,
+)
+
+log = logging.getLogger(__name__)
+
+_STATION = "@"  # route items: a task id, or "@" + a station id
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    limit_s: float = 60.0
+    station_copies: int = 3
+    routing: RoutingConfig = field(default_factory=RoutingConfig)
+
+
+@dataclass(frozen=True)
+class PlannedValue:
+    """What the plan promises: tasks served by the raw solve and by the repaired plan."""
+
+    tasks_total: int
+    tasks_solved: int
+    tasks_planned: int
+    station_visits: int
+    solve_s: float
+
+    @property
+    def planned_completion(self) -> float:
+        return self.tasks_planned / self.tasks_total if self.tasks_total else 1.0
+
+
+def scenario_snapshot(scenario: Scenario) -> FleetSnapshot:
+    """The fleet at t = 0 as a snapshot, with every task of the episode (released or not)."""
+    spec = scenario.fleet.spec
+    stations = tuple(
+        StationView(s.id, s.east_m, s.north_m, s.pads, 0, 0, s.charge_power_w, s.swap_time_s, s.cv_knee_soc)
+        for s in scenario.stations
+    )
+
+    def at_station(e: float, n: float) -> str | None:
+        return next((s.id for s in stations if abs(s.east_m - e) < 1.0 and abs(s.north_m - n) < 1.0), None)
+
+    views = [
+        VehicleView(
+            v.id,
+            v.east_m,
+            v.north_m,
+            0.0,
+            v.soc,
+            v.state_of_health,
+            usable_capacity_wh(spec.battery, v.state_of_health),
+            VehicleStatus.LANDED,
+            True,
+            station_id=at_station(v.east_m, v.north_m),
+        )
+        for v in scenario.fleet.vehicles
+    ]
+    tasks = tuple(
+        TaskView(t.id, t.east_m, t.north_m, t.release_s, t.deadline_s, t.service_s, t.priority)
+        for t in sorted(scenario.tasks, key=lambda t: (t.release_s, t.id))
+    )
+    return FleetSnapshot(
+        time_s=0.0,
+        fleet=FleetArrays.from_views(views),
+        tasks=tasks,
+        stations=stations,
+        spec=spec,
+        wind_east_m_s=scenario.wind.mean_east_m_s,
+        wind_north_m_s=scenario.wind.mean_north_m_s,
+        gust_std_m_s=scenario.wind.gust_std_m_s,
+    )
+
+
+def repair_route(inst: RoutingInstance, k: int, route: Sequence[int]) -> list[int]:
+    """The longest prefix-greedy sub-route that `schedule_route` accepts: each visit is kept
+    only if the route so far still meets every window, the budget and the way home."""
+    kept: list[int] = []
+    for node in route:
+        if inst.is_station(node) and (not kept or inst.is_station(kept[-1])):
+            continue  # a charge right after a charge (or first, at a full start) adds nothing
+        if schedule_route(inst, k, [*kept, node]).feasible:
+            kept.append(node)
+    while kept and inst.is_station(kept[-1]):
+        kept.pop()  # a last charge serves no task
+    return kept
+
+
+class OraclePolicy:
+    """Clairvoyant: plans the whole episode once in `plan_episode`, then flies the plan."""
+
+    name = "oracle"
+
+    def __init__(self, config: OracleConfig | None = None) -> None:
+        self.config = config or OracleConfig()
+        r = self.config.routing
+        self.greedy = GreedyPolicy(
+            GreedyConfig(
+                reserve_soc=r.reserve_soc,
+                energy_margin=r.energy_margin,
+                time_margin=r.time_margin,
+                charge_target_soc=r.charge_target_soc,
+            )
+        )
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self.routes: dict[str, deque[str]] = {}
+        self.planned: PlannedValue | None = None
+        self._releases: dict[str, float] = {}
+
+    # ---- the plan
+
+    def plan_episode(self, scenario: Scenario) -> None:
+        started = time.perf_counter()
+        snap = scenario_snapshot(scenario)
+        self._releases = {t.id: t.release_s for t in snap.tasks}
+        inst = build_instance(snap, self.config.routing, tasks=snap.tasks)
+        model = RoutingModel(inst, "time", self.config.station_copies, depart_after_release=True)
+        plan = model.solve(self.config.limit_s)
+        raw = plan.routes if plan is not None else tuple(() for _ in inst.starts)
+        routes = [repair_route(inst, k, r) for k, r in enumerate(raw)]
+        self.routes = {
+            s.vehicle_id: deque(
+                inst.task_of(x).id if inst.is_task(x) else _STATION + inst.station_of(x).id for x in r
+            )
+            for s, r in zip(inst.starts, routes, strict=True)
+        }
+        self.planned = PlannedValue(
+            tasks_total=len(inst.tasks),
+            tasks_solved=sum(1 for r in raw for x in r if inst.is_task(x)),
+            tasks_planned=sum(1 for r in routes for x in r if inst.is_task(x)),
+            station_visits=sum(1 for r in routes for x in r if inst.is_station(x)),
+            solve_s=time.perf_counter() - started,
+        )
+        log.info("oracle plan: %s", self.planned)
+
+    # ---- flying it
+
+    def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
+        actions: dict[str, MacroAction] = {}
+        claims: dict[str, int] = {}
+        for i in np.flatnonzero(snapshot.fleet.free):
+            vid = snapshot.fleet.ids[int(i)]
+            action = self._next(snapshot, int(i), self.routes.setdefault(vid, deque()), claims)
+            if isinstance(action, Charge):
+                claims[action.station_id] = claims.get(action.station_id, 0) + 1
+            actions[vid] = action
+        return actions
+
+    def _next(self, snap: FleetSnapshot, i: int, route: deque[str], claims: dict[str, int]) -> MacroAction:
+        view = snap.fleet.view(i)
+        open_ids = {t.id: t for t in snap.tasks if t.assigned_to is None}
+        while route:
+            item = route[0]
+            if item.startswith(_STATION):
+                route.popleft()
+                station = snap.station(item[len(_STATION) :])
+                target = 1.0 if station.swap_time_s is not None else self.config.routing.charge_target_soc
+                if view.station_id == station.id and not view.airborne and view.soc >= target - 0.01:
+                    continue
+                return Charge(station.id, target)
+            task = open_ids.get(item)
+            if task is None:
+                if any(t.id == item for t in snap.tasks) or self._released(snap, item):
+                    route.popleft()  # taken, or terminal already
+                    continue
+                return self._wait_for(snap, i, view, item, claims)
+            verdict = self._reach(snap, i, task)
+            if verdict == "late":
+                route.popleft()
+                continue
+            if verdict == "energy":
+                return self.greedy.idle_action(snap, view, True, claims)
+            route.popleft()
+            return Serve(task.id, SpeedLevel.CRUISE)
+        return self.greedy.idle_action(snap, view, False, claims)
+
+    def _released(self, snap: FleetSnapshot, task_id: str) -> bool:
+        release = self._releases.get(task_id)
+        return release is None or release <= snap.time_s + 1e-6
+
+    def _reach(self, snap: FleetSnapshot, i: int, task: TaskView) -> str:
+        """'ok', 'late' (cannot make the deadline from here) or 'energy' (not without a charge)."""
+        start = expected_start(snap, i, self.config.routing)
+        if start is None:
+            return "late"
+        inst = build_instance(snap, self.config.routing, tasks=[task], starts=[start])
+        sched = schedule_route(inst, 0, [inst.node_of_task(task.id)])
+        if sched.feasible:
+            return "ok"
+        return "late" if sched.arrival_s[0] > inst.window_close_s[inst.node_of_task(task.id)] else "energy"
+
+    def _wait_for(
+        self, snap: FleetSnapshot, i: int, view: VehicleView, task_id: str, claims: dict[str, int]
+    ) -> MacroAction:
+        """Hold until the next task's release: hovering only if the charge allows it."""
+        release = self._releases[task_id]
+        if view.airborne:
+            c = spec_costs(snap.spec)
+            hover_j = (release - snap.time_s) * c.hover_w * self.config.routing.energy_margin
+            spare_j = (view.soc - self.config.routing.reserve_soc) * view.usable_capacity_wh * J_PER_WH
+            if not math.isfinite(hover_j) or hover_j > 0.5 * spare_j:
+                return self.greedy.idle_action(snap, view, True, claims)  # land (and charge) meanwhile
+        return Hold(until_s=release)
+
+
+OPTIONS = ("limit", "copies", "reserve", "energy_margin", "time_margin")
+
+
+def config_from_options(options: Mapping[str, str]) -> OracleConfig:
+    check_known(options, OPTIONS, "oracle")
+    base = OracleConfig()
+    r = base.routing
+    return OracleConfig(
+        limit_s=get_float(options, "limit", base.limit_s, min_value=0.1, max_value=3600.0),
+        station_copies=get_int(options, "copies", base.station_copies, min_value=0),
+        routing=RoutingConfig(
+            reserve_soc=get_float(options, "reserve", r.reserve_soc, min_value=0.0, max_value=0.5),
+            energy_margin=get_float(options, "energy_margin", r.energy_margin, min_value=1.0, max_value=3.0),
+            time_margin=get_float(options, "time_margin", r.time_margin, min_value=1.0, max_value=3.0),
+            charge_target_soc=r.charge_target_soc,
+        ),
+    )
+
+
+def make_policy(options: Mapping[str, str]) -> OraclePolicy:
+    """`oracle[:limit=S,copies=K,reserve=SOC,energy_margin=X,time_margin=X]`."""
+    return OraclePolicy(config_from_options(options))
