@@ -34,8 +34,9 @@ from mock_vehicle.scenarios import (
 from policies.envs.smdp import Alignment
 from policies.errors import PolicyLoadError
 from policies.registry import POLICY_HELP, UnknownPolicyError, load
-from policies.sim.evaluate import evaluate, parse_seeds
-from policies.sim.metrics import aggregate
+from policies.sim.evaluate import parse_seeds
+from policies.sim.metrics import EpisodeMetrics, aggregate
+from policies.sim.paired import PairedComparison, compare, evaluate_spec
 
 out = Console(soft_wrap=True)
 err = Console(stderr=True, soft_wrap=True)
@@ -261,46 +262,101 @@ def register(app: typer.Typer, fail: Fail) -> None:
         scenario: Annotated[str, typer.Option("--scenario", help="Built-in scenario.")] = "multi_constraint",
         n: Annotated[int, typer.Option("--n", help="Fleet size.")] = 10,
         seeds: Annotated[str, typer.Option("--seeds", help="Held-out seeds: 100-104, or 1,2,3.")] = "100-104",
+        against: Annotated[
+            str | None,
+            typer.Option("--against", help="Paired: a second policy on the same seeds (A − B reported)."),
+        ] = None,
+        jobs: Annotated[
+            int, typer.Option("--jobs", help="Episodes in parallel (worker processes); 1 = serial.")
+        ] = 1,
         as_json: Annotated[
             bool, typer.Option("--json", help="End with one JSON object of the metrics.")
         ] = False,
     ) -> None:
-        """Greedy decoding on held-out seeds: the foundation's metrics, mean ± std."""
+        """Greedy decoding on held-out seeds: mean ± std, or with --against the paired difference
+        (mean, 95 % Student-t interval, wins/ties/losses)."""
         _check_scenario(scenario, n, fail)
+        if jobs < 1:
+            raise fail("--jobs must be at least 1")
         try:
             seed_list = parse_seeds(seeds)
         except ValueError as e:
             raise fail(str(e)) from e
+        specs = [policy] if against is None else [policy, against]
         try:
-            first = load(policy)
+            names = [load(spec).name for spec in specs]
         except (UnknownPolicyError, PolicyLoadError) as e:
             raise fail(str(e)) from e
-        name = first.name
-        runs = evaluate(lambda: load(policy), scenario, n, seed_list)
-        stats = aggregate(runs)
-        keys = (
-            "completion_rate",
-            "failure_rate",
-            "energy_wh",
-            "makespan_s",
-            "vehicles_lost",
-            "tasks_expired",
-        )
-        if as_json:
-            payload = {
-                "policy": name,
-                "policy_arg": policy,
-                "scenario": scenario,
-                "n": n,
-                "seeds": seed_list,
-                **{k: {"mean": stats[k].mean, "std": stats[k].std} for k in stats},
-                "per_seed": [r.as_dict() for r in runs],
-            }
-            typer.echo(json.dumps(payload))
+        if against is not None:
+            comparison = compare(policy, against, scenario, n, seed_list, jobs)
+            _print_paired(comparison, names, seeds, as_json)
             return
-        table = Table(title=f"{name} on {scenario}, N={n}, seeds {seeds}")
-        table.add_column("metric")
-        table.add_column("mean ± std", justify="right")
-        for k in keys:
-            table.add_row(k, f"{stats[k].mean:.3f} ± {stats[k].std:.3f}")
-        out.print(table)
+        runs = evaluate_spec(policy, scenario, n, seed_list, jobs)
+        _print_single(runs, names[0], policy, scenario, n, seed_list, seeds, as_json)
+
+
+_SINGLE_KEYS = (
+    "completion_rate",
+    "failure_rate",
+    "energy_wh",
+    "makespan_s",
+    "vehicles_lost",
+    "tasks_expired",
+)
+
+
+def _print_single(
+    runs: list[EpisodeMetrics],
+    name: str,
+    policy: str,
+    scenario: str,
+    n: int,
+    seed_list: list[int],
+    seeds: str,
+    as_json: bool,
+) -> None:
+    stats = aggregate(runs)
+    if as_json:
+        payload = {
+            "policy": name,
+            "policy_arg": policy,
+            "scenario": scenario,
+            "n": n,
+            "seeds": seed_list,
+            **{k: {"mean": stats[k].mean, "std": stats[k].std} for k in stats},
+            "per_seed": [r.as_dict() for r in runs],
+        }
+        typer.echo(json.dumps(payload))
+        return
+    table = Table(title=f"{name} on {scenario}, N={n}, seeds {seeds}")
+    table.add_column("metric")
+    table.add_column("mean ± std", justify="right")
+    for k in _SINGLE_KEYS:
+        table.add_row(k, f"{stats[k].mean:.3f} ± {stats[k].std:.3f}")
+    out.print(table)
+
+
+def _print_paired(c: PairedComparison, names: list[str], seeds: str, as_json: bool) -> None:
+    if as_json:
+        typer.echo(json.dumps({"names": names, **c.as_dict()}))
+        return
+    d = c.as_dict()
+    table = Table(title=f"{c.policy_a} − {c.policy_b} on {c.scenario}, N={c.n}, seeds {seeds} (paired)")
+    for col in ("metric", "A", "B", "A − B", "95 % CI (Student t)"):
+        table.add_column(col, justify="left" if col == "metric" else "right")
+    for key, label, fmt in (
+        ("completion_rate", "completion", "{:.3f}"),
+        ("energy_wh", "energy Wh", "{:.0f}"),
+    ):
+        diff = c.completion_diff if key == "completion_rate" else c.energy_diff_wh
+        table.add_row(
+            label,
+            fmt.format(d["a"][key]),
+            fmt.format(d["b"][key]),
+            ("{:+" + fmt[2:]).format(diff.mean),
+            f"[{fmt.format(diff.low)}, {fmt.format(diff.high)}]",
+        )
+    for key, label in (("vehicles_lost", "vehicles lost"), ("invalid_actions", "invalid actions")):
+        table.add_row(label, f"{d['a'][key]:.2f}", f"{d['b'][key]:.2f}", "", "")
+    out.print(table)
+    out.print(f"wins / ties / losses of A on completed tasks: {d['wins']} / {d['ties']} / {d['losses']}")

@@ -4,12 +4,15 @@ A checkpoint is a directory:
 - `manifest.json`: format and observation-spec versions, the algorithm, the full
   training config, the training scenario and seed, metrics, the command that
   made it, and the SHA-256 of every weights file;
-- `model.safetensors`: what execution needs (the agent network, `agent.*`, and
-  the micro Q network, `micro.*`);
-- `train_state.safetensors` (optional): the mixer and the target networks, so
-  `uavsched train` can resume.
+- `model.safetensors`: what execution needs (AH-SMDP: the agent network,
+  `agent.*`, and the micro Q network, `micro.*`; MAPPO / IPPO: the actor,
+  `actor.*`; flat SMDP: the agent network, `agent.*`);
+- `train_state.safetensors` (optional): what resuming needs (mixer, target
+  networks, critic, value normaliser), so `uavsched train` can resume.
 
-`load_policy(path)` refuses a manifest of another format or observation-spec
+The manifest's `algorithm` (the config's `algo`) says which learner made the
+checkpoint; `load_policy` dispatches on it (`ahsmdp`, `mappo`, `ippo`, `smdp`).
+`load_policy(path)` refuses an unknown algorithm, a manifest of another format or observation-spec
 version, a weights file whose hash differs from the manifest's (changed after
 training), or missing tensors, each with a `PolicyLoadError` naming the reason.
 """
@@ -20,11 +23,11 @@ import hashlib
 import json
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from safetensors.numpy import load_file as load_numpy
 from safetensors.torch import save_file
 
@@ -33,6 +36,9 @@ from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
 from policies.ahsmdp.policy import AhSmdpPolicy, GreedyMicro
 from policies.errors import PolicyLoadError
 from policies.features import OBS_SPEC_VERSION
+from policies.interface import Policy
+from policies.ppo.config import PpoConfig
+from policies.smdp_flat.config import FlatSmdpConfig
 
 __all__ = ["Manifest", "PolicyLoadError", "load_manifest", "load_policy", "save_checkpoint"]
 
@@ -42,6 +48,10 @@ MANIFEST = "manifest.json"
 WEIGHTS = "model.safetensors"
 TRAIN_STATE = "train_state.safetensors"
 
+# Every learner's configuration; the manifest's `config.algo` says which one it is.
+AnyTrainConfig = Annotated[TrainConfig | PpoConfig | FlatSmdpConfig, Field(discriminator="algo")]
+ALGORITHMS = ("ahsmdp", "mappo", "ippo", "smdp")
+
 
 class Manifest(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -50,7 +60,7 @@ class Manifest(BaseModel):
     format_version: int
     algorithm: str
     obs_spec_version: int
-    config: TrainConfig
+    config: AnyTrainConfig
     scenario: str
     n_vehicles: int
     seed: int
@@ -77,7 +87,7 @@ def _prefixed(prefix: str, module: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 def save_checkpoint(
     out_dir: Path,
-    config: TrainConfig,
+    config: AnyTrainConfig,
     execution: dict[str, torch.nn.Module],
     train_state: dict[str, torch.nn.Module],
     episodes_trained: int,
@@ -151,12 +161,22 @@ def load_manifest(path: Path) -> Manifest:
             f"{file}: trained on observation spec v{raw.get('obs_spec_version')}, this uavsched "
             f"featurizes with v{OBS_SPEC_VERSION}; retrain the policy (see docs/training.md)"
         )
+    if raw.get("algorithm") not in ALGORITHMS:
+        raise PolicyLoadError(
+            f"{file}: algorithm {raw.get('algorithm')!r} is not one this uavsched runs "
+            f"({', '.join(ALGORITHMS)})"
+        )
     try:
-        return Manifest.model_validate(raw)
+        manifest = Manifest.model_validate(raw)
     except ValidationError as err:
         first = err.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
         raise PolicyLoadError(f"{file}: invalid manifest at {where}: {first['msg']}") from err
+    if manifest.algorithm != manifest.config.algo:
+        raise PolicyLoadError(
+            f"{file}: algorithm {manifest.algorithm!r} but a {manifest.config.algo!r} configuration"
+        )
+    return manifest
 
 
 def load_tensors(path: Path, filename: str, manifest: Manifest) -> dict[str, np.ndarray[Any, Any]]:
@@ -183,25 +203,43 @@ def _sub(tensors: dict[str, np.ndarray[Any, Any]], prefix: str) -> dict[str, np.
     return {k[n:]: v.astype(np.float32) for k, v in tensors.items() if k.startswith(prefix + ".")}
 
 
-def load_policy(path: Path) -> AhSmdpPolicy:
+def load_policy(path: Path) -> Policy:
+    """The executable policy of a checkpoint, built by the learner its manifest names."""
     manifest = load_manifest(path)
     tensors = load_tensors(path, WEIGHTS, manifest)
     cfg = manifest.config
-    agent_w = _sub(tensors, "agent")
+    name = f"{manifest.algorithm}:{checkpoint_dir(path).name}"
+    weights_file = checkpoint_dir(path) / WEIGHTS
+    policy: Policy
     try:
-        agent = NumpyRnnAgent(agent_w)
-        micro_w = _sub(tensors, "micro")
-        micro = (
-            GreedyMicro(NumpyMlp(micro_w), cfg.env.masking, cfg.env.reward)
-            if cfg.env.micro and micro_w
-            else None
-        )
+        if isinstance(cfg, PpoConfig):
+            from policies.ppo.policy import PpoPolicy
+
+            policy = PpoPolicy(NumpyMlp(_sub(tensors, "actor")), cfg.env.features, name=name)
+            input_width = policy.actor.layers[0][0].shape[0]
+        elif isinstance(cfg, FlatSmdpConfig):
+            from policies.smdp_flat.policy import FlatSmdpPolicy
+
+            policy = FlatSmdpPolicy(NumpyRnnAgent(_sub(tensors, "agent")), cfg.env.features, name=name)
+            input_width = policy.agent.w1.shape[0]
+        else:
+            policy = _ahsmdp_policy(cfg, tensors, name)
+            input_width = policy.agent.w1.shape[0]
     except KeyError as err:
-        raise PolicyLoadError(f"{checkpoint_dir(path) / WEIGHTS}: missing tensor {err}") from err
+        raise PolicyLoadError(f"{weights_file}: missing tensor {err}") from err
     expected = cfg.env.features.obs_dim
-    if agent.w1.shape[0] != expected:
+    if input_width != expected:
         raise PolicyLoadError(
-            f"{checkpoint_dir(path) / WEIGHTS}: agent input is {agent.w1.shape[0]} wide, "
+            f"{weights_file}: the network's input is {input_width} wide, "
             f"the manifest's features give {expected}"
         )
-    return AhSmdpPolicy(agent, cfg.env.features, micro, name=f"ahsmdp:{checkpoint_dir(path).name}")
+    return policy
+
+
+def _ahsmdp_policy(cfg: TrainConfig, tensors: dict[str, np.ndarray[Any, Any]], name: str) -> AhSmdpPolicy:
+    agent = NumpyRnnAgent(_sub(tensors, "agent"))
+    micro_w = _sub(tensors, "micro")
+    micro = (
+        GreedyMicro(NumpyMlp(micro_w), cfg.env.masking, cfg.env.reward) if cfg.env.micro and micro_w else None
+    )
+    return AhSmdpPolicy(agent, cfg.env.features, micro, name=name)

@@ -41,7 +41,7 @@ from mock_vehicle.scenarios import generate
 from mock_vehicle.scenarios.model import Scenario
 from policies.decode import slots_to_actions
 from policies.features import FeatureConfig, Observation, featurize, state_dim
-from policies.interface import FleetSnapshot, MacroAction, VehicleStatus
+from policies.interface import FleetSnapshot, MacroAction, SpeedLevel, VehicleStatus
 from policies.masking import MaskingConfig, micro_mask
 from policies.micro import LegOutcome, MicroAction, MicroContext, micro_features
 from policies.reward import RewardConfig, running_cost
@@ -217,14 +217,16 @@ class SmdpEnv:
     def snapshot(self) -> FleetSnapshot:
         return self._snap
 
-    def step(self, slots: IntArray) -> StepResult:
+    def step(self, slots: IntArray, speeds: dict[int, SpeedLevel] | None = None) -> StepResult:
+        """Apply one slot per agent; `speeds` (agent index -> level) sets the airspeed of the
+        legs it starts (the flat SMDP's choice; cruise otherwise, or the micro level's when on)."""
         if self.done:
             raise RuntimeError("the episode is over; call reset()")
         world = self.world
         cfg = self.config
         t = self._t_k
         obs = self._obs
-        actions = slots_to_actions(slots, obs, world._vehicle_ids, t, cfg.features)
+        actions = slots_to_actions(slots, obs, world._vehicle_ids, t, cfg.features, speeds)
         askable = [v for v in world.vehicles if obs.free[v.idx]]
         self._energy0 = np.array([world.energy_now_wh(v, t) for v in world.vehicles])
         self._soc0 = np.array([v.soc for v in world.vehicles])

@@ -9,24 +9,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from policies.agents.mlp_agent import MlpNet
 from policies.learners.buffer import TransitionReplay
 from policies.learners.targets import masked_argmax, smdp_micro_target
 
 
-class MicroQNet(nn.Module):
-    def __init__(self, obs_dim: int, n_actions: int, hidden_dim: int = 64) -> None:
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(obs_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, n_actions),
-        )
+class MicroQNet(MlpNet):
+    """Q(s, ·) over the micro level's local state."""
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        q: torch.Tensor = self.net(obs)
-        return q
+    def __init__(self, obs_dim: int, n_actions: int, hidden_dim: int = 64) -> None:
+        super().__init__(obs_dim, n_actions, hidden_dim)
 
 
 class MicroLearner:
