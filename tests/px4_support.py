@@ -142,3 +142,32 @@ def gcs() -> Iterator[Gcs]:
 
 def nan7() -> list[float]:
     return [math.nan] * 7
+
+
+@contextmanager
+def consecutive_ports(n: int) -> Iterator[list[socket.socket]]:
+    """n UDP sockets bound to consecutive ports on loopback."""
+    for _ in range(50):
+        socks: list[socket.socket] = []
+        try:
+            first = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(first)
+            first.bind((HOST, 0))
+            base = first.getsockname()[1]
+            if base + n > 65535:
+                continue
+            for i in range(1, n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind((HOST, base + i))
+        except OSError:
+            for s in socks:
+                s.close()
+            continue
+        try:
+            yield socks
+        finally:
+            for s in socks:
+                s.close()
+        return
+    raise RuntimeError("no run of free consecutive UDP ports")

@@ -12,9 +12,10 @@ import pytest
 pytest.importorskip("mavsdk.asyncio", reason="mavsdk 4.x is in the test extras")
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, System  # noqa: E402
+from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-from px4_support import free_udp_port  # noqa: E402
+from px4_support import consecutive_ports, free_udp_port  # noqa: E402
 
 from mock_vehicle.px4.fleet import MockFleet  # noqa: E402
 from mock_vehicle.px4.streams import StreamMode  # noqa: E402
@@ -109,3 +110,27 @@ async def test_the_parameters_sitl_scripts_set_are_there_with_their_px4_types() 
         assert await asyncio.wait_for(param.get_param_float("MIS_TAKEOFF_ALT"), TIMEOUT_S) == pytest.approx(
             10.0
         )
+
+
+async def test_one_mavsdk_per_vehicle_drives_each_with_port_per_vehicle() -> None:
+    with consecutive_ports(2) as socks:
+        base = socks[0].getsockname()[1]  # two free ports, released for MAVSDK to bind
+    drones = [
+        Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) for _ in range(2)
+    ]
+    fleet = MockFleet(generate("baseline", 2, 0), ("127.0.0.1", base), speedup=20.0, port_per_vehicle=True)
+    for i, drone in enumerate(drones):
+        await drone.__aenter__()
+        await drone.add_any_connection(f"udpin://127.0.0.1:{base + i}")
+    try:
+        async with fleet:
+            for i, drone in enumerate(drones):
+                system = await drone.first_autopilot(TIMEOUT_S)
+                assert system is not None
+                await first(TelemetryAsync(system).subscribe_health(), pred=lambda h: h.is_armable)
+                await asyncio.wait_for(ActionAsync(system).arm(), TIMEOUT_S)
+                assert fleet.vehicles[i].armed
+            assert all(v.armed for v in fleet.vehicles)
+    finally:
+        for drone in drones:
+            await drone.__aexit__(None, None, None)

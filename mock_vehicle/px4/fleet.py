@@ -12,6 +12,7 @@ from mavlink_bridge.transport import Address
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.px4.faults import FaultConfig
 from mock_vehicle.px4.stations import StationRegistry
+from mock_vehicle.px4.streams import StreamMode
 from mock_vehicle.px4.vehicle import EventSink, MockVehicle, VehicleSetup
 from mock_vehicle.scenarios.model import Scenario
 
@@ -35,7 +36,11 @@ def load_signing_key(path: str | Path) -> bytes:
 
 class MockFleet:
     """`count` vehicles (system ids base_sysid…), vehicle i placed like the scenario's i-th
-    (wrapping around when there are more vehicles than the scenario has)."""
+    (wrapping around when there are more vehicles than the scenario has).
+
+    All vehicles send to `gcs`, or with `port_per_vehicle` vehicle i to gcs port + i, as PX4
+    SITL instance i talks to 14540 + i (one client per vehicle, e.g. one mavsdk_server each).
+    `stream_mode` is the PX4 MAVLink mode of every vehicle's link (streams.py)."""
 
     def __init__(
         self,
@@ -51,10 +56,14 @@ class MockFleet:
         physics_dt_s: float = 0.1,
         on_event: EventSink | None = None,
         local_host: str = "127.0.0.1",
+        port_per_vehicle: bool = False,
+        stream_mode: StreamMode = StreamMode.NORMAL,
     ) -> None:
         n = scenario.n_vehicles if count is None else count
         if n < 1:
             raise ValueError("a fleet needs at least one vehicle")
+        if port_per_vehicle and gcs[1] + n - 1 > 65535:
+            raise ValueError(f"--port-per-vehicle: ports {gcs[1]}…{gcs[1] + n - 1} do not fit below 65536")
         if not (base_sysid >= 1 and base_sysid + n - 1 <= 254):
             raise ValueError(f"system ids {base_sysid}…{base_sysid + n - 1} do not fit in 1–254")
         self.scenario = scenario
@@ -83,8 +92,9 @@ class MockFleet:
                 seed=seed,
                 faults=fault,
                 signing=signing,
-                gcs=gcs,
+                gcs=(gcs[0], gcs[1] + i) if port_per_vehicle else gcs,
                 local=(local_host, 0),
+                stream_mode=stream_mode,
             )
             self.vehicles.append(MockVehicle(setup, self.stations, on_event))
 
