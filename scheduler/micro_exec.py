@@ -97,6 +97,12 @@ class MicroStats:
     diverts: int = 0
     command_failures: int = 0
 
+    def snapshot(self) -> MicroStats:
+        """A copy that no follower updates any more."""
+        return MicroStats(
+            dict(self.decisions), dict(self.speed_commands), self.pauses, self.diverts, self.command_failures
+        )
+
     def as_dict(self) -> dict[str, object]:
         return {
             "decisions": dict(self.decisions),

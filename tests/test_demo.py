@@ -86,6 +86,15 @@ def test_the_outputs_exist_and_are_valid(demo_run: DemoRun) -> None:
     assert metrics["tasks_total"] == len(generate(SCENARIO, N, SEED).tasks)
     assert metrics["energy_wh"] > 10.0
     assert metrics["interrupted"] is False
+    # The shipped policy flies its legs with its micro level, in the demo as in the simulator.
+    kinds = {"eco", "cruise", "fast", "hover", "divert"}
+    assert set(metrics["micro_decisions"]) == set(metrics["fast_simulator_micro_decisions"]) == kinds
+    assert set(metrics["speed_commands"]) == {"eco", "cruise", "fast"}
+    assert sum(metrics["micro_decisions"].values()) > 0
+    assert sum(metrics["fast_simulator_micro_decisions"].values()) > 0
+    speed_choices = sum(metrics["micro_decisions"][k] for k in ("eco", "cruise", "fast"))
+    assert 0 < sum(metrics["speed_commands"].values()) <= speed_choices
+    assert metrics["micro_pauses"] <= metrics["micro_decisions"]["hover"]
     lines = (out / "events.jsonl").read_text().splitlines()
     events = [json.loads(line, parse_constant=_not_json) for line in lines]
     assert len(events) > 50

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -13,10 +13,12 @@ from rich.markup import escape
 from rich.table import Table
 
 from mock_vehicle.scenarios.model import Scenario
+from policies.micro import CountingMicro
 from policies.registry import load as load_policy
 from policies.sim import EpisodeMetrics, EventSimulator
 from scheduler.demo.live_view import DemoInfo
 from scheduler.demo.recorder import Recorder
+from scheduler.micro_exec import MicroStats
 
 
 @dataclass(frozen=True)
@@ -30,6 +32,10 @@ class DemoMetrics:
     - `vehicles_lost`: vehicles that crashed.
     - `tasks_open`: tasks not terminal when the demo ended (the horizon passed, or Ctrl-C).
     - `end_time_s`: episode time at the end; `wall_s`: wall seconds of the episode.
+    - `micro_decisions`: the micro level's choices at leg checkpoints, by action (eco, cruise,
+      fast, hover, divert; all 0 for a policy without one, greedy); `speed_commands`: the
+      DO_CHANGE_SPEED commands they sent, by level; `micro_pauses`, `micro_diverts`: hovers
+      flown (mission paused and continued) and diverts to charge.
     """
 
     makespan_s: float
@@ -48,14 +54,26 @@ class DemoMetrics:
     charges: int
     end_time_s: float
     wall_s: float
+    micro_decisions: dict[str, int] = field(default_factory=lambda: MicroStats().decisions)
+    speed_commands: dict[str, int] = field(default_factory=lambda: MicroStats().speed_commands)
+    micro_pauses: int = 0
+    micro_diverts: int = 0
 
-    def as_dict(self) -> dict[str, float | int]:
+    def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
 def demo_metrics(
-    recorder: Recorder, *, energy_wh: float, vehicles_lost: int, end_time_s: float, wall_s: float
+    recorder: Recorder,
+    *,
+    energy_wh: float,
+    vehicles_lost: int,
+    end_time_s: float,
+    wall_s: float,
+    micro: MicroStats | None = None,
 ) -> DemoMetrics:
+    """The demo's metrics; `micro`: the daemon's micro level figures (None: it had none)."""
+    micro = micro if micro is not None else MicroStats()
     counts = recorder.counts()
     total = len(recorder.tasks)
     completions = [r.completed_t for r in recorder.tasks.values() if r.completed_t is not None]
@@ -76,12 +94,28 @@ def demo_metrics(
         charges=recorder.charges,
         end_time_s=end_time_s,
         wall_s=wall_s,
+        micro_decisions=dict(micro.decisions),
+        speed_commands=dict(micro.speed_commands),
+        micro_pauses=micro.pauses,
+        micro_diverts=micro.diverts,
     )
 
 
-def fast_simulator(scenario: Scenario, policy: str, seed: int) -> EpisodeMetrics:
+@dataclass(frozen=True)
+class SimRun:
+    """The fast simulator's episode, and its micro level's choices at checkpoints by action."""
+
+    metrics: EpisodeMetrics
+    micro_decisions: dict[str, int]
+
+
+def fast_simulator(scenario: Scenario, policy: str, seed: int) -> SimRun:
     """The event-driven simulator's episode for the same scenario, policy and seed."""
-    return EventSimulator(scenario, load_policy(policy), seed).run()
+    sim = EventSimulator(scenario, load_policy(policy), seed)
+    counting = CountingMicro(sim.micro) if sim.micro is not None else None
+    sim.micro = counting  # the world's checkpoints only, not the policy's own leg-start choice
+    metrics = sim.run()
+    return SimRun(metrics, dict(counting.counts) if counting is not None else MicroStats().decisions)
 
 
 def _plain(value: Any) -> Any:
@@ -97,6 +131,7 @@ def metrics_document(
     interrupted: bool,
     finished_by: str,
     loop_lag_s: Mapping[str, float] | None = None,
+    sim_micro_decisions: Mapping[str, int] | None = None,
 ) -> dict[str, Any]:
     """The content of metrics.json. `loop_lag_s`: how late the demo's event loop woke (p50,
     p99, max wall seconds), the first thing to look at when the demo and the simulator differ."""
@@ -113,6 +148,7 @@ def metrics_document(
         "loop_lag_s": dict(loop_lag_s or {}),
         "fast_sim_completion_rate": _plain(sim.completion_rate),
         "fast_simulator": {k: _plain(v) for k, v in sim.as_dict().items()},
+        "fast_simulator_micro_decisions": dict(sim_micro_decisions or MicroStats().decisions),
     }
 
 
@@ -120,7 +156,18 @@ def write_metrics(path: Path, document: dict[str, Any]) -> None:
     path.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n", encoding="utf-8")
 
 
-def summary_table(info: DemoInfo, metrics: DemoMetrics, sim: EpisodeMetrics) -> Table:
+def _kinds(counts: Mapping[str, int]) -> str:
+    """`12 (eco 3, cruise 9)`: the total and the kinds that occurred."""
+    parts = ", ".join(f"{k} {n}" for k, n in counts.items() if n)
+    return f"{sum(counts.values())} ({parts})" if parts else "0"
+
+
+def summary_table(
+    info: DemoInfo,
+    metrics: DemoMetrics,
+    sim: EpisodeMetrics,
+    sim_micro_decisions: Mapping[str, int] | None = None,
+) -> Table:
     table = Table(title=f"uavsched demo · {escape(info.title)}", title_justify="left")
     table.add_column("metric")
     table.add_column("demo (MAVLink + MQTT)", justify="right")
@@ -137,6 +184,8 @@ def summary_table(info: DemoInfo, metrics: DemoMetrics, sim: EpisodeMetrics) -> 
         ("vehicles lost", str(metrics.vehicles_lost), str(sim.vehicles_lost)),
         ("charges", str(metrics.charges), str(sim.charges)),
         ("decisions", str(metrics.decisions), str(sim.decisions)),
+        ("micro decisions", _kinds(metrics.micro_decisions), _kinds(sim_micro_decisions or {})),
+        ("speed commands", _kinds(metrics.speed_commands), "-"),
         ("mission time", f"{metrics.end_time_s / 60.0:.1f} min", f"{sim.end_time_s / 60.0:.1f} min"),
         ("wall time", f"{metrics.wall_s:.1f} s", f"{sim.wall_s * 1000.0:.0f} ms"),
     ]  # fmt: skip

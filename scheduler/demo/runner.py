@@ -54,6 +54,7 @@ from scheduler.demo.plots import PlotTitle, draw_map, draw_timeline
 from scheduler.demo.recorder import DemoEvent, Recorder
 from scheduler.demo.results import (
     DemoMetrics,
+    SimRun,
     demo_metrics,
     fast_simulator,
     metrics_document,
@@ -204,6 +205,7 @@ async def run_demo(
             wall_s = time.monotonic() - wall_start
             # The world's ground truth at the end, before the vehicles fly on through the shutdown.
             energy_wh, crashed = fleet.energy_wh(), fleet.crashed()
+            micro = daemon.micro_exec.stats.snapshot() if daemon.micro_exec is not None else None
             recorder.sample(_states(daemon))
             recorder.finish(end_t, finished_by)
             # Leaving the stack stops, in reverse: the daemon, the vehicles, the MQTT clients, the
@@ -214,11 +216,17 @@ async def run_demo(
         raise DemoError(f"the demo failed: {err}") from err
 
     metrics = demo_metrics(
-        recorder, energy_wh=energy_wh, vehicles_lost=len(crashed), end_time_s=end_t, wall_s=wall_s
+        recorder,
+        energy_wh=energy_wh,
+        vehicles_lost=len(crashed),
+        end_time_s=end_t,
+        wall_s=wall_s,
+        micro=micro,
     )
-    sim = fast_simulator(scenario, policy_name, options.seed)
-    files = _write_outputs(out_dir, recorder, info, metrics, sim, end_t, finished_by, lag.summary())
-    console.print(summary_table(info, metrics, sim))
+    sim_run = fast_simulator(scenario, policy_name, options.seed)
+    sim = sim_run.metrics
+    files = _write_outputs(out_dir, recorder, info, metrics, sim_run, end_t, finished_by, lag.summary())
+    console.print(summary_table(info, metrics, sim, sim_run.micro_decisions))
     late_mission_s = lag.quantile(0.99) * options.speedup
     if late_mission_s > LATE_WARNING_MISSION_S:
         console.print(
@@ -456,17 +464,19 @@ def _write_outputs(
     recorder: Recorder,
     info: DemoInfo,
     metrics: DemoMetrics,
-    sim: EpisodeMetrics,
+    sim_run: SimRun,
     end_t: float,
     finished_by: str,
     loop_lag: dict[str, float],
 ) -> dict[str, Path]:
     files = {name: out_dir / name for name in (METRICS_JSON, EVENTS_JSONL, MAP_PNG, TIMELINE_PNG)}
     interrupted = finished_by == "interrupted"
+    sim = sim_run.metrics
     try:
         document = metrics_document(
-            info, metrics, sim, interrupted=interrupted, finished_by=finished_by, loop_lag_s=loop_lag
-        )
+            info, metrics, sim, interrupted=interrupted, finished_by=finished_by, loop_lag_s=loop_lag,
+            sim_micro_decisions=sim_run.micro_decisions,
+        )  # fmt: skip
         write_metrics(files[METRICS_JSON], document)
         recorder.write_events(files[EVENTS_JSONL])
         title = PlotTitle(
