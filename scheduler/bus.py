@@ -25,6 +25,7 @@ retried: `BusAuthError` comes out of the `async with` block.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import os
 import random
@@ -46,6 +47,7 @@ Handler = Callable[[str, bytes], Awaitable[None]]
 """An incoming-message handler: `async def handler(topic: str, payload: bytes) -> None`."""
 
 DEFAULT_MAX_QUEUED: Final = 10_000
+SEND_WINDOW: Final = 64  # publishes awaiting their acknowledgement at once
 
 # CONNACK codes that no retry can fix: 3.1.1's 4 and 5, and their MQTT 5 reason codes
 # (bad user name or password, not authorized, banned, bad authentication method).
@@ -144,6 +146,10 @@ def _payload_bytes(payload: object) -> bytes:
     return str(payload).encode()
 
 
+def _path_or_none(path: str | os.PathLike[str] | None) -> str | None:
+    return None if path is None else os.fspath(path)
+
+
 def _refusal_code(exc: MqttConnectError) -> int | None:
     rc = exc.rc
     if isinstance(rc, ReasonCode):
@@ -157,6 +163,9 @@ class MqttBus:
     `client_id` must be fixed and unique per daemon: the broker keeps the
     session (subscriptions, QoS 1 messages for it) under that id. Set
     `persistent_session=False` for short-lived clients (e.g. the `submit` command).
+    TLS (`tls`, implied by any `tls_*` file): the broker is verified against
+    `tls_ca_file` (None: the system's CAs); `tls_cert_file` and `tls_key_file`
+    are a client certificate for brokers that require one.
     `io_timeout_s` bounds each connect, subscribe and publish acknowledgement;
     on expiry the connection is treated as lost.
     """
@@ -171,6 +180,8 @@ class MqttBus:
         password: str | None = None,
         tls_ca_file: str | os.PathLike[str] | None = None,
         tls: bool = False,
+        tls_cert_file: str | os.PathLike[str] | None = None,
+        tls_key_file: str | os.PathLike[str] | None = None,
         keepalive_s: int = 10,
         reconnect_min_s: float = 0.5,
         reconnect_max_s: float = 10.0,
@@ -189,14 +200,20 @@ class MqttBus:
             raise ValueError("max_queued must be at least 1")
         if io_timeout_s <= 0 or drain_on_exit_s < 0:
             raise ValueError("io_timeout_s must be > 0 and drain_on_exit_s >= 0")
+        if (tls_cert_file is None) != (tls_key_file is None):
+            raise ValueError("a client certificate needs both tls_cert_file and tls_key_file")
         self.host = host
         self.port = port
         self.client_id = client_id
         self._username = username
         self._password = password
         self._tls = (
-            aiomqtt.TLSParameters(ca_certs=None if tls_ca_file is None else os.fspath(tls_ca_file))
-            if (tls or tls_ca_file is not None)
+            aiomqtt.TLSParameters(
+                ca_certs=_path_or_none(tls_ca_file),
+                certfile=_path_or_none(tls_cert_file),
+                keyfile=_path_or_none(tls_key_file),
+            )
+            if (tls or tls_ca_file is not None or tls_cert_file is not None)
             else None
         )
         self._keepalive_s = keepalive_s
@@ -529,16 +546,22 @@ class MqttBus:
             while not self._outbox:
                 self._outbox_ready.clear()
                 await self._outbox_ready.wait()
-            item = self._outbox[0]
+            # Up to SEND_WINDOW in flight at once, written in order (one round trip per message
+            # would cap a burst of answers at the loop's round-trip rate); each stays queued until
+            # the broker has it, so a loss mid-window resends (QoS 1: at least once).
+            window = list(itertools.islice(self._outbox, SEND_WINDOW))
             try:
-                await link.client.publish(item.topic, item.payload, qos=item.qos, retain=item.retain)
+                await asyncio.gather(
+                    *(link.client.publish(i.topic, i.payload, qos=i.qos, retain=i.retain) for i in window)
+                )
             except aiomqtt.MqttError as exc:
                 link.lose(f"publish failed: {exc}")
                 return
-            if self._outbox and self._outbox[0] is item:
-                self._outbox.popleft()
-            self.counters.publishes_sent += 1
-            item.resolve(True)
+            for item in window:
+                if self._outbox and self._outbox[0] is item:
+                    self._outbox.popleft()
+                self.counters.publishes_sent += 1
+                item.resolve(True)
 
 
 def _forward_to(inbox: asyncio.Queue[aiomqtt.Message]) -> type[asyncio.Queue[aiomqtt.Message]]:

@@ -9,11 +9,13 @@ The environment wins over the file. Nested fields take `__`:
 what the file says (the rest of `mqtt:` stays). A list (`vehicles`, `stations`)
 is replaced whole, as JSON: `UAVSCHED_VEHICLES='[{"id": "a", "url": "…"}]'`.
 
-Relative paths (`store_path`, `signing_key_file`, `password_file`, `ca_file`)
-are taken from the config file's directory, whichever source set them; with
+Relative paths (`store_path`, `signing_key_file`, `password_file`, `ca_file`,
+`cert_file`, `key_file`) are taken from the config file's directory, whichever source set them; with
 no file, from the working directory. Files named in the config must exist;
 `load_config` also reads every secret file once, so a bad key or an empty
-password file fails at load and not at the first connection.
+password file fails at load and not at the first connection; the TLS files are
+loaded as the connection will load them (a CA that is no certificate, a key
+that does not match its certificate, a key file every user may read: errors).
 
 Every problem raises `ConfigError`, one message naming the file and each
 failing field with its reason. Secrets are `SecretStr`: they show as
@@ -26,8 +28,11 @@ ENU east/north are metres from it, and the area is the rectangle
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
+import ssl
+import stat
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -256,11 +261,24 @@ class StationEntry(_Model):
     swap_time_s: PositiveFloat | None = None
 
 
+CLIENT_ID_RE = re.compile(r"[A-Za-z0-9_.-]{1,128}")
+
+
+def _safe_client_id(value: str | None) -> str | None:
+    if value is not None and not CLIENT_ID_RE.fullmatch(value):
+        raise ValueError(
+            "1 to 128 of A-Z a-z 0-9 _ . - (no '/', '+', '#' or spaces: a broker's ACL may put the "
+            "client id into a topic, as mosquitto's %c does)"
+        )
+    return value
+
+
 class MqttConfig(_Model):
     """The broker: `mqtt://HOST[:PORT]` (1883) or `mqtts://HOST[:PORT]` (8883, TLS).
 
-    Credentials go in `username` and `password` (or `password_file`), never in the url.
-    `client_id` not given: `DaemonConfig` makes it `uavsched-<fleet_id>`.
+    Credentials go in `username` and `password` (or `password_file`), never in the url; a
+    client certificate in `cert_file` and `key_file` (TLS only). `client_id` not given:
+    `DaemonConfig` derives one no one can guess without the credentials (`default_client_id`).
     """
 
     url: str = "mqtt://127.0.0.1:1883"
@@ -269,7 +287,9 @@ class MqttConfig(_Model):
     password_file: ExistingFile | None = None
     tls: bool = False  # filled from the scheme when not given: True iff mqtts
     ca_file: ExistingFile | None = None
-    client_id: Annotated[str, Field(min_length=1, max_length=128)] | None = None
+    cert_file: ExistingFile | None = None
+    key_file: ExistingFile | None = None
+    client_id: Annotated[str | None, AfterValidator(_safe_client_id)] = None
     keepalive_s: Annotated[int, Field(ge=1, le=65535)] = 10
 
     @model_validator(mode="before")
@@ -307,6 +327,10 @@ class MqttConfig(_Model):
             raise ValueError("mqtts:// means TLS: use mqtt:// for a plain connection")
         if self.ca_file is not None and not self.tls:
             raise ValueError("ca_file is given but TLS is off")
+        if (self.cert_file is None) != (self.key_file is None):
+            raise ValueError("a client certificate needs both cert_file and key_file")
+        if self.cert_file is not None and not self.tls:
+            raise ValueError("cert_file and key_file are given but TLS is off")
         return self
 
     @property
@@ -341,6 +365,65 @@ class MqttConfig(_Model):
         if not text:
             raise ConfigError(f"{path}: empty password file")
         return text
+
+    def check_tls_files(self) -> list[str]:
+        """Load the TLS files as the connection will (problems, each naming its field)."""
+        problems: list[str] = []
+        context = ssl.create_default_context(ssl.Purpose.SERVER_AUTH)
+        if self.ca_file is not None:
+            try:
+                context.load_verify_locations(cafile=self.ca_file)
+            except (OSError, ssl.SSLError) as err:
+                problems.append(f"mqtt.ca_file: {self.ca_file}: not a readable PEM CA certificate ({err})")
+        if self.cert_file is not None and self.key_file is not None:
+            try:
+                mode = self.key_file.stat().st_mode
+            except OSError as err:
+                problems.append(f"mqtt.key_file: {self.key_file}: {err.strerror or err}")
+                return problems
+            if mode & stat.S_IROTH:
+                problems.append(
+                    f"mqtt.key_file: {self.key_file} is readable by every user "
+                    f"(mode {stat.S_IMODE(mode):04o}); chmod 600 it"
+                )
+            try:
+                context.load_cert_chain(self.cert_file, self.key_file)
+            except (OSError, ssl.SSLError) as err:
+                problems.append(
+                    f"mqtt.cert_file/key_file: {self.cert_file} and {self.key_file} are not a PEM "
+                    f"certificate and its private key ({err})"
+                )
+        return problems
+
+    def default_client_id(self, fleet_id: str) -> str:
+        """`uavsched-<fleet_id>-<16 hex digits>`, the digits derived from the password (or the
+        TLS client key): stable across restarts, so the broker keeps the daemon's persistent
+        session, and not to be guessed without the secret, so nobody else can connect with it
+        to take that session over. With no secret at all (an anonymous broker, which admits
+        anyone anyway): `uavsched-<fleet_id>`. A changed secret gives another id: pin
+        `client_id` to keep the session across a credential change.
+        """
+        secret = self._secret_bytes()
+        if secret is None:
+            return f"uavsched-{fleet_id}"
+        # A slow hash: the id is seen by the broker's operators and logs, the password must not
+        # be recoverable from it by trying candidates quickly.
+        digest = hashlib.pbkdf2_hmac("sha256", secret, f"uavsched mqtt client id/{fleet_id}".encode(), 20_000)
+        return f"uavsched-{fleet_id}-{digest[:8].hex()}"
+
+    def _secret_bytes(self) -> bytes | None:
+        try:
+            password = self.password_value()
+        except ConfigError:
+            password = None  # reported by load_config with the file's problem
+        if password is not None:
+            return password.encode()
+        if self.key_file is not None:
+            try:
+                return self.key_file.read_bytes()
+            except OSError:
+                return None  # reported by check_tls_files
+        return None
 
 
 class ThresholdsConfig(_Model):
@@ -426,7 +509,7 @@ class DaemonConfig(BaseSettings):
     def _default_client_id(cls, mqtt: MqttConfig, info: ValidationInfo) -> MqttConfig:
         fleet_id = info.data.get("fleet_id")
         if mqtt.client_id is None and isinstance(fleet_id, str):
-            return mqtt.model_copy(update={"client_id": f"uavsched-{fleet_id}"})
+            return mqtt.model_copy(update={"client_id": mqtt.default_client_id(fleet_id)})
         return mqtt
 
     @field_validator("vehicles")
@@ -567,6 +650,7 @@ def _check_secrets(config: DaemonConfig) -> list[str]:
         config.mqtt.password_value()
     except ConfigError as err:
         problems.append(f"mqtt.password_file: {err}")
+    problems += config.mqtt.check_tls_files()
     return problems
 
 

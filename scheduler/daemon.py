@@ -162,6 +162,8 @@ class Daemon:
             password=mq.password_value(),
             tls=mq.tls,
             tls_ca_file=mq.ca_file,
+            tls_cert_file=mq.cert_file,
+            tls_key_file=mq.key_file,
             keepalive_s=mq.keepalive_s,
         )
         self.decisions = 0

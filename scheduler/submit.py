@@ -31,6 +31,8 @@ async def submit_task(
     retry_every_s: float = 2.0,
     tls: bool = False,
     tls_ca_file: str | os.PathLike[str] | None = None,
+    tls_cert_file: str | os.PathLike[str] | None = None,
+    tls_key_file: str | os.PathLike[str] | None = None,
 ) -> TaskStatusMsg:
     """Publish `task` on the fleet's `tasks/submit` (QoS 1) and return the first status the
     daemon publishes for it (`accepted`, `rejected`, or a later state).
@@ -66,6 +68,8 @@ async def submit_task(
         password=password,
         tls=tls,
         tls_ca_file=tls_ca_file,
+        tls_cert_file=tls_cert_file,
+        tls_key_file=tls_key_file,
         persistent_session=False,
         reconnect_min_s=0.2,
         reconnect_max_s=max(0.2, min(2.0, timeout_s / 4)),

@@ -143,7 +143,9 @@ def test_env_overrides_win_nested_and_top_level(tmp_path: Path) -> None:
     config = _load(tmp_path, BASE, env)
     assert config.time_scale == 20.0  # the file says 2
     assert config.fleet_id == "bravo"
-    assert config.mqtt.client_id == "uavsched-bravo"
+    # With a password, the default client id is derived from it (docs/operations.md).
+    assert config.mqtt.client_id == config.mqtt.default_client_id("bravo")
+    assert config.mqtt.client_id.startswith("uavsched-bravo-")
     assert config.log_level == "DEBUG"
     # Nested overrides merge into the file's section: the rest of it stays.
     assert config.mqtt.url == "mqtt://broker.local:1884"

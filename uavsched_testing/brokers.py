@@ -10,6 +10,12 @@ its own, as the benchmarks do). Both kinds keep persistent sessions and their
 queued QoS 1 messages across `stop()` / `start()`: mosquitto saves them to its
 directory when it stops, the embedded broker keeps them in memory. Only
 mosquitto can forget them (`persistence=False`).
+
+`MosquittoBroker.from_config(path, ...)` runs a deployment's own mosquitto.conf
+(e.g. examples/mosquitto/mosquitto.conf) in a temporary directory: every
+`listener` moves to a free port (`broker.ports[1883]`), paths under
+/etc/mosquitto/ and /var/lib/mosquitto/ point into the directory, where
+`users` become the password file and `files` are copied (the ACL, certificates).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import asyncio
 import contextlib
 import getpass
 import os
+import re
 import shutil
 import signal
 import socket
@@ -25,7 +32,7 @@ import subprocess
 import tempfile
 import time
 from abc import ABC, abstractmethod
-from collections.abc import AsyncIterator, Mapping
+from collections.abc import AsyncIterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, ClassVar, Final, Literal, Self
@@ -41,6 +48,12 @@ BROKER_CHOICES: Final[tuple[BrokerChoice, ...]] = ("auto", "mosquitto", "embedde
 _SEARCH: Final = ("/usr/sbin", "/usr/local/sbin", "/usr/bin", "/usr/local/bin")
 START_TIMEOUT_S: Final = 10.0
 LOOPBACK: Final = "127.0.0.1"
+# Where a deployment's mosquitto.conf keeps its files (Debian's layout); `from_config` maps both
+# into the broker's temporary directory.
+CONFIG_DIRS: Final = ("/etc/mosquitto/", "/var/lib/mosquitto/")
+_LISTENER_RE: Final = re.compile(r"^(\s*listener\s+)(\d+)((?:\s+\S+)?)\s*$")
+# Lines of a deployment config that a test broker replaces with its own.
+_REPLACED: Final = ("user", "log_dest", "log_type", "pid_file", "include_dir")
 
 
 class BrokerUnavailable(RuntimeError):  # noqa: N818 - reads as a condition, like FileNotFoundError
@@ -113,19 +126,61 @@ class MosquittoBroker:
     host: ClassVar[str] = LOOPBACK
 
     def __init__(
-        self, port: int | None = None, users: Mapping[str, str] | None = None, *, persistence: bool = True
+        self,
+        port: int | None = None,
+        users: Mapping[str, str] | None = None,
+        *,
+        persistence: bool = True,
+        _config: Path | None = None,
+        _files: Mapping[str, Path] | None = None,
     ) -> None:
         self._mosquitto = _require("mosquitto")
         self.port = port if port is not None else free_port()
         self.users = dict(users or {})
+        self.ports: dict[int, int] = {}
+        """A deployment config's listener port → the port it listens on here (`from_config`)."""
         self._dir = Path(tempfile.mkdtemp(prefix="uavsched-mosquitto-"))
         self.log_path = self._dir / "mosquitto.log"
         self._proc: subprocess.Popen[bytes] | None = None
         try:
-            self._conf = self._write_config(persistence)
+            if _config is None:
+                self._conf = self._write_config(persistence)
+            else:
+                self._conf = self._adapt_config(_config, dict(_files or {}))
         except BaseException:
             shutil.rmtree(self._dir, ignore_errors=True)
             raise
+
+    @classmethod
+    def from_config(
+        cls,
+        config: Path | str,
+        users: Mapping[str, str] | None = None,
+        files: Mapping[str, Path] | None = None,
+    ) -> MosquittoBroker:
+        """A broker running the mosquitto.conf at `config`, in a temporary directory.
+
+        Every `listener PORT [ADDRESS]` listens on a free port of 127.0.0.1 instead (`ports`
+        maps the config's port to it; `port` is the first listener's). Paths under
+        /etc/mosquitto/ and /var/lib/mosquitto/ are taken inside the directory: `users`
+        (name → password) are written with mosquitto_passwd to `passwd` there, and `files`
+        (name inside the directory → source) are copied in, e.g. `{"acl": shipped_acl,
+        "certs/ca.crt": ...}`. The config's `user`, logging and pid lines are replaced: the
+        broker runs as the current user and logs everything (denials included) to `log_path`.
+        """
+        return cls(users=users, _config=Path(config), _files=files)
+
+    @property
+    def directory(self) -> Path:
+        """The broker's temporary directory (config, password file, persistence, log)."""
+        return self._dir
+
+    def log_text(self) -> str:
+        """Everything the broker has logged so far."""
+        try:
+            return self.log_path.read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return ""
 
     @property
     def url(self) -> str:
@@ -136,16 +191,36 @@ class MosquittoBroker:
         """The running process's id, or None when stopped."""
         return self._proc.pid if self.running and self._proc is not None else None
 
+    def _write_passwd(self) -> Path:
+        passwd = self._dir / "passwd"
+        tool = _require("mosquitto_passwd")
+        for i, (name, password) in enumerate(self.users.items()):
+            flags = ["-c", "-b"] if i == 0 else ["-b"]
+            subprocess.run(
+                [tool, *flags, str(passwd), name, password], check=True, capture_output=True, timeout=10
+            )
+        return passwd
+
+    def _adapt_config(self, source: Path, files: dict[str, Path]) -> Path:
+        if self.users:
+            self._write_passwd()
+        for name, src in files.items():
+            dest = self._dir / name
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dest)
+        lines = _adapt_lines(source.read_text(encoding="utf-8").splitlines(), f"{self._dir}/", self.ports)
+        if not self.ports:
+            raise ValueError(f"{source}: no listener line")
+        self.port = next(iter(self.ports.values()))
+        lines += [f"user {getpass.getuser()}", f"log_dest file {self.log_path}", "log_type all"]
+        conf = self._dir / "mosquitto.conf"
+        conf.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        return conf
+
     def _write_config(self, persistence: bool) -> Path:
         lines = [f"listener {self.port} {self.host}", f"user {getpass.getuser()}"]
         if self.users:
-            passwd = self._dir / "passwd"
-            tool = _require("mosquitto_passwd")
-            for i, (name, password) in enumerate(self.users.items()):
-                flags = ["-c", "-b"] if i == 0 else ["-b"]
-                subprocess.run(
-                    [tool, *flags, str(passwd), name, password], check=True, capture_output=True, timeout=10
-                )
+            passwd = self._write_passwd()
             lines += ["allow_anonymous false", f"password_file {passwd}"]
         else:
             lines.append("allow_anonymous true")
@@ -203,10 +278,7 @@ class MosquittoBroker:
             proc.stderr.close()
 
     def _log_tail(self) -> str:
-        try:
-            return self.log_path.read_text(encoding="utf-8", errors="replace")[-2000:]
-        except OSError:
-            return ""
+        return self.log_text()[-2000:]
 
     def close(self) -> None:
         self.stop()
@@ -227,6 +299,24 @@ class MosquittoBroker:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def _adapt_lines(lines: Sequence[str], directory: str, ports: dict[int, int]) -> list[str]:
+    """A deployment config's lines for a test broker: listeners on free loopback ports (recorded
+    in `ports`), the config directories mapped to `directory`, its own user and logging dropped."""
+    out: list[str] = []
+    for line in lines:
+        words = line.split()
+        if words and words[0] in _REPLACED:
+            continue
+        match = _LISTENER_RE.match(line)
+        if match:
+            ports[int(match.group(2))] = port = free_port()
+            line = f"{match.group(1)}{port} {LOOPBACK}"
+        for prefix in CONFIG_DIRS:
+            line = line.replace(prefix, directory)
+        out.append(line)
+    return out
 
 
 class MqttBroker(ABC):

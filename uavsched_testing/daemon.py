@@ -140,4 +140,6 @@ async def submit(
         timeout_s=timeout_s,
         tls=mq.tls,
         tls_ca_file=mq.ca_file,
+        tls_cert_file=mq.cert_file,
+        tls_key_file=mq.key_file,
     )
