@@ -23,8 +23,9 @@ greedy's reserve and margins) and solves a VRPTW with OR-Tools' routing library:
 Only the first step of each free vehicle's route is started (Serve, or Charge for a
 planned station visit); busy vehicles' routes reserve tasks for them without being
 sent. Speed (`speed=`): `cruise` plans and flies at cruise; `fast` plans and flies at
-maximum airspeed; `slack` plans at cruise and flies a leg fast when the first task's
-slack at cruise (latest arrival − planned arrival) is under `fast_slack` seconds.
+maximum airspeed; `slack` plans at cruise and flies a leg fast when the tightest slack of the
+route at cruise (latest arrival − planned arrival, over its visits) is under
+`fast_slack` seconds (60 by default).
 
 Re-solving: the solve is skipped (the previous routes are reused) when neither the open
 unassigned tasks nor the free vehicles changed since the last one; otherwise the last
@@ -323,7 +324,7 @@ class OrtoolsPolicy:
         for k, start in enumerate(inst.starts):
             if not start.free:
                 continue
-            action = first_action(inst, routes[k], self._speed(inst, k, routes[k]))
+            action = first_action(inst, routes[k], self._speed(inst, k, routes[k]), k)
             if action is None:
                 view = snapshot.vehicle(start.vehicle_id)
                 action = self.greedy.idle_action(snapshot, view, self._energy_limited(inst, k), claims)
@@ -347,19 +348,19 @@ class OrtoolsPolicy:
             previous = self._previous_routes(inst)
             plan = None
             if inst.tasks:
-                plan = solve_instance(
-                    inst,
-                    self.config.limit_s,
-                    self.config.cost,
-                    self.config.station_copies if self.config.charge == "visits" else 0,
-                    previous,
-                )
+                plan = self._solve(inst, previous)
                 self.solves += 1
             routes = list(plan.routes) if plan is not None else [() for _ in inst.starts]
             self._plan = {s.vehicle_id: self._ids(inst, r) for s, r in zip(inst.starts, routes, strict=True)}
             self._key = key
             return routes
         return self._previous_routes(inst)
+
+    def _solve(self, inst: RoutingInstance, previous: Sequence[Sequence[int]]) -> SolvedPlan | None:
+        """One solve of the epoch's instance, warm-started from `previous` (the hook another
+        solver overrides: `pyvrp` re-uses this rolling horizon with PyVRP)."""
+        copies = self.config.station_copies if self.config.charge == "visits" else 0
+        return solve_instance(inst, self.config.limit_s, self.config.cost, copies, previous)
 
     @staticmethod
     def _ids(inst: RoutingInstance, route: Sequence[int]) -> tuple[str, ...]:
@@ -386,8 +387,12 @@ class OrtoolsPolicy:
             return SpeedLevel.FAST
         if self.config.speed == "cruise" or not route or not inst.is_task(route[0]):
             return SpeedLevel.CRUISE
-        sched = schedule_route(inst, k, route[:1])
-        slack = float(inst.window_close_s[route[0]]) - sched.arrival_s[0]
+        # The leg flown now shifts every later visit: the route's tightest slack decides.
+        sched = schedule_route(inst, k, route)
+        slack = min(
+            float(inst.window_close_s[node]) - arrive
+            for node, arrive in zip(route, sched.arrival_s, strict=False)
+        )
         return SpeedLevel.FAST if slack < self.config.fast_slack_s else SpeedLevel.CRUISE
 
     @staticmethod

@@ -481,12 +481,20 @@ def schedule_route(inst: RoutingInstance, k: int, route: Sequence[int]) -> Route
     return RouteSchedule(tuple(arrivals), tuple(lefts), end_left, tuple(problems))
 
 
-def first_action(inst: RoutingInstance, route: Sequence[int], speed: SpeedLevel) -> MacroAction | None:
+def first_action(
+    inst: RoutingInstance, route: Sequence[int], speed: SpeedLevel, k: int | None = None
+) -> MacroAction | None:
     """The macro action that starts a route now (None for an empty route: the caller's
-    idle rule applies). A task not yet released is waited for, landed or hovering."""
+    idle rule applies). A task not yet released is waited for, landed or hovering. With
+    the route's start `k`, a first station visit where that vehicle already sits charged
+    to the target is skipped (the simulator refuses such a Charge)."""
     if not route:
         return None
     node = route[0]
+    if k is not None and inst.is_station(node):
+        start, target = inst.starts[k], float(inst.station_target_soc[node - inst.station_nodes.start])
+        if start.station_id == inst.station_of(node).id and start.soc >= target - 0.01:
+            return first_action(inst, route[1:], speed, k)
     if inst.is_task(node):
         task = inst.task_of(node)
         if task.release_s > inst.time_s + 1e-6:
@@ -499,9 +507,11 @@ def first_action(inst: RoutingInstance, route: Sequence[int], speed: SpeedLevel)
 
 
 def commitment_for(inst: RoutingInstance, k: int, route: Sequence[int], action: MacroAction) -> Commitment:
-    """The record a policy keeps of `action`, sent to start k now: when it expects it free."""
+    """The record a policy keeps of `action`, sent to start k now: when it expects it free
+    (for a Serve: the planned arrival plus the service; otherwise now, unknown)."""
     free_at = inst.time_s
-    if isinstance(action, Serve | Charge) and route:
-        sched = schedule_route(inst, k, route[:1])
-        free_at = sched.arrival_s[0] + float(inst.service_s[route[0]])
+    node = inst._task_node.get(action.task_id) if isinstance(action, Serve) else None
+    if node is not None:
+        sched = schedule_route(inst, k, [node])
+        free_at = sched.arrival_s[0] + float(inst.service_s[node])
     return Commitment(action, inst.time_s, free_at)

@@ -1,0 +1,118 @@
+"""The OR-Tools rolling-horizon baseline: feasible plans, valid actions, options."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import pytest
+from test_baseline_routing import hand_made, snapshot, station, task, vehicle
+
+from mock_vehicle.scenarios import builtin_scenario_names, generate
+from policies.baselines.ortools_policy import OrtoolsPolicy, make_policy, solve_instance
+from policies.baselines.routing import build_instance, schedule_route
+from policies.interface import FleetSnapshot, MacroAction, Serve, SpeedLevel
+from policies.sim.event_sim import EventSimulator
+
+
+def test_the_plan_meets_windows_and_energy_and_serves_each_task_once() -> None:
+    inst = build_instance(hand_made())
+    plan = solve_instance(inst, limit_s=0.2)
+    assert plan is not None
+    visits = [x for r in plan.routes for x in r]
+    assert len(visits) == len(set(visits))
+    for k, route in enumerate(plan.routes):
+        assert schedule_route(inst, k, route).feasible, (k, route)
+    # t2 (deadline 400 s, 2 km out) is only reachable in time by the free vehicle a.
+    t2 = inst.node_of_task("t2")
+    assert t2 in plan.routes[0]
+    assert set(visits) | set(plan.dropped) == set(inst.task_nodes)
+
+
+def test_station_visits_let_a_low_vehicle_serve_what_one_charge_cannot() -> None:
+    low = [vehicle("a", 0.0, 0.0, soc=0.3, station_id="depot")]
+    far = [task("t1", 2500.0, 2500.0, deadline=9000.0), task("t2", 0.0, 2500.0, deadline=9000.0)]
+    inst = build_instance(snapshot(low, far, [station("depot", 0.0, 0.0)]))
+    without = solve_instance(inst, limit_s=0.2)
+    with_visits = solve_instance(inst, limit_s=0.5, station_copies=2)
+    assert without is not None
+    assert with_visits is not None
+    served = sum(1 for x in with_visits.routes[0] if inst.is_task(x))
+    assert served > sum(1 for x in without.routes[0] if inst.is_task(x))
+    assert any(inst.is_station(x) for x in with_visits.routes[0])
+    assert schedule_route(inst, 0, with_visits.routes[0]).feasible
+
+
+class Recorder:
+    """Wraps a policy; checks every answer against the snapshot it answers."""
+
+    def __init__(self, inner: OrtoolsPolicy) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.problems: list[str] = []
+
+    def reset(self, seed: int) -> None:
+        self.inner.reset(seed)
+
+    def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
+        actions = self.inner.decide(snapshot)
+        free = {v.id for v in snapshot.free_vehicles}
+        open_ids = {t.id for t in snapshot.tasks if t.assigned_to is None}
+        served = [a.task_id for a in actions.values() if isinstance(a, Serve)]
+        if len(served) != len(set(served)):
+            self.problems.append(f"t={snapshot.time_s:.0f}: one task to two vehicles: {served}")
+        if not set(served) <= open_ids:
+            self.problems.append(f"t={snapshot.time_s:.0f}: serve of a task not open: {served}")
+        if not set(actions) <= free:
+            self.problems.append(f"t={snapshot.time_s:.0f}: action for a busy vehicle")
+        return actions
+
+
+@pytest.mark.parametrize("scenario", builtin_scenario_names())
+@pytest.mark.parametrize(
+    "options", [{"limit": "0.02"}, {"limit": "0.02", "speed": "slack", "charge": "visits"}]
+)
+def test_plays_every_scenario_without_invalid_actions(scenario: str, options: dict[str, str]) -> None:
+    policy = Recorder(make_policy(options))
+    metrics = EventSimulator(generate(scenario, 3, 7), policy, 7).run()
+    assert policy.problems == []
+    assert metrics.invalid_actions == 0
+    assert metrics.vehicles_lost == 0
+    assert metrics.tasks_completed > 0
+
+
+def test_speed_options_choose_the_leg_speed() -> None:
+    snap = hand_made()
+    fast = make_policy({"speed": "fast", "limit": "0.05"}).decide(snap)
+    assert fast["a"] == Serve(fast["a"].task_id, SpeedLevel.FAST)  # type: ignore[union-attr]
+    # t2 closes at 340 s, ~2.1 km out: the route through it is tight, so its first leg is flown fast.
+    slack = make_policy({"speed": "slack", "limit": "0.05", "fast_slack": "600"}).decide(snap)
+    assert isinstance(slack["a"], Serve)
+    assert slack["a"].speed is SpeedLevel.FAST
+    cruise = make_policy({"limit": "0.05"}).decide(snap)
+    assert isinstance(cruise["a"], Serve)
+    assert cruise["a"].speed is SpeedLevel.CRUISE
+
+
+def test_no_resolve_when_nothing_changed() -> None:
+    policy = make_policy({"limit": "0.05"})
+    snap = hand_made()
+    policy.decide(snap)
+    policy.decide(snap)
+    assert policy.solves == 1
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"limt": "1"}, "unknown option"),
+        ({"limit": "fast"}, "limit"),
+        ({"limit": "0"}, "limit"),
+        ({"speed": "warp"}, "speed"),
+        ({"charge": "never"}, "charge"),
+        ({"cost": "money"}, "cost"),
+        ({"copies": "0"}, "copies"),
+    ],
+)
+def test_bad_options_are_named(options: dict[str, str], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        make_policy(options)
