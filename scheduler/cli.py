@@ -112,14 +112,41 @@ def scenario_show(
     typer.echo(scenario_to_text(scenario, fmt.value), nl=False)
 
 
+class EvrptwService(StrEnum):
+    landed = "landed"
+    hover = "hover"
+
+
+class EvrptwRelease(StrEnum):
+    ready = "ready"
+    zero = "zero"
+
+
 @scenario_app.command("import-evrptw")
 def scenario_import(
     path: Annotated[Path, typer.Argument(help="E-VRPTW instance (Schneider et al. 2014 format).")],
     output: Annotated[Path, typer.Option("--out", help="Where to write the scenario (.yaml or .json).")],
     n: NOption = None,
+    service: Annotated[
+        EvrptwService,
+        typer.Option(
+            "--service",
+            help="landed: land for the service, motors idle (the instance's routes stay feasible); "
+            "hover: hover through it.",
+        ),
+    ] = EvrptwService.landed,
+    release: Annotated[
+        EvrptwRelease,
+        typer.Option("--release", help="ready: tasks appear at their ReadyTime; zero: all known at t = 0."),
+    ] = EvrptwRelease.ready,
 ) -> None:
     """Convert an E-VRPTW text instance into a scenario file (scaling in docs/scenarios.md)."""
-    scenario = _resolve_scenario(None, n, 0, path)
+    if not path.is_file():
+        raise _fail(f"{path}: no such file")
+    try:
+        scenario = import_evrptw(path, n_vehicles=n, service=service.value, release=release.value)
+    except (ScenarioError, ValueError) as e:
+        raise _fail(str(e)) from e
     try:
         save_scenario(scenario, output)
     except OSError as e:

@@ -24,7 +24,7 @@ from mock_vehicle.scenarios import (
     scenario_from_text,
     scenario_to_text,
 )
-from mock_vehicle.scenarios.evrptw import DEFAULT_PADS, DEFAULT_SIDE_M, evrptw_scaling
+from mock_vehicle.scenarios.evrptw import DEFAULT_SIDE_M, evrptw_scaling
 from mock_vehicle.scenarios.io import ScenarioFormat
 
 HEADER = "StringID   Type  x   y   demand ReadyTime DueDate ServiceTime"
@@ -53,7 +53,7 @@ def sample() -> EvrptwInstance:
 
 @pytest.fixture(scope="module")
 def sample_scenario() -> Scenario:
-    return import_evrptw(sample_instance_path())
+    return import_evrptw(sample_instance_path(), service="hover")
 
 
 def _counts(path: Path) -> dict[str, int]:
@@ -96,7 +96,8 @@ def test_station_on_the_depot_merges_with_it(sample: EvrptwInstance) -> None:
     ids = [s.id for s in import_evrptw(sample_instance_path()).stations]
     assert "S0" not in ids
     assert ids[0] == "depot"
-    assert all(s.pads == DEFAULT_PADS for s in scenario.stations)
+    # Uncapacitated in the instance: by default every vehicle finds a pad.
+    assert all(s.pads == scenario.n_vehicles for s in scenario.stations)
     assert all(s.pads == 4 for s in import_evrptw(SMALL, pads=4).stations)
 
 
@@ -118,7 +119,7 @@ def test_positions_are_shifted_and_scaled(sample_scenario: Scenario) -> None:
 
 
 def test_metres_per_unit_override_and_margin() -> None:
-    scenario = import_evrptw(SMALL, metres_per_unit=10.0)
+    scenario = import_evrptw(SMALL, metres_per_unit=10.0, service="hover")
     # Box 50 × 40 units = 500 × 400 m; 5 % of 500 m is below the 100 m minimum margin.
     assert scenario.area.width_m == pytest.approx(700.0)
     assert scenario.area.height_m == pytest.approx(600.0)
@@ -129,7 +130,7 @@ def test_metres_per_unit_override_and_margin() -> None:
 @pytest.mark.parametrize("text_source", [True, False], ids=["small-v2", "sample"])
 def test_time_scaling_preserves_travel_time_to_window_ratio(text_source: bool) -> None:
     instance = parse_evrptw(SMALL) if text_source else read_evrptw(sample_instance_path())
-    scenario = import_evrptw(instance)
+    scenario = import_evrptw(instance, service="hover")
     spec = scenario.fleet.spec
     depot_node = instance.depot
     depot = scenario.stations[0]
@@ -156,19 +157,20 @@ def test_time_scaling_preserves_travel_time_to_window_ratio(text_source: bool) -
 def test_seconds_per_unit_formula() -> None:
     instance = parse_evrptw(SMALL)
     spec = VehicleSpec(cruise_airspeed_m_s=12.0)
-    scale = evrptw_scaling(instance, spec, metres_per_unit=25.0)
+    scale = evrptw_scaling(instance, spec, metres_per_unit=25.0, service="hover")
     assert scale.seconds_per_unit == pytest.approx(instance.velocity * 25.0 / 12.0)
 
 
 def test_deadline_is_due_plus_service() -> None:
     instance = parse_evrptw(SMALL)
-    scenario = import_evrptw(instance)
-    spu = evrptw_scaling(instance, scenario.fleet.spec).seconds_per_unit
+    scenario = import_evrptw(instance, service="hover")
+    spu = evrptw_scaling(instance, scenario.fleet.spec, service="hover").seconds_per_unit
     for customer, task in zip(instance.customers, scenario.tasks, strict=True):
         assert task.deadline_s == pytest.approx((customer.due_date + customer.service_time) * spu)
         assert task.service_s == pytest.approx(customer.service_time * spu)
         assert task.release_s == pytest.approx(customer.ready_time * spu)
         assert task.priority == 1
+        assert task.service_mode == "hover"
     assert scenario.horizon_s == pytest.approx(instance.depot.due_date * spu)
 
 
@@ -181,7 +183,7 @@ def test_release_zero() -> None:
 
 def test_battery_range_matches_q_over_r() -> None:
     instance = parse_evrptw(SMALL)
-    scenario = import_evrptw(instance, metres_per_unit=30.0)
+    scenario = import_evrptw(instance, metres_per_unit=30.0, service="hover")
     spec = scenario.fleet.spec
     range_m = instance.tank_capacity / instance.consumption_rate * 30.0
     up = takeoff(spec.cruise_alt_m, spec.climb_rate_m_s, spec.rotorcraft)
@@ -212,8 +214,8 @@ def test_battery_capacity_replaces_the_given_spec_only() -> None:
 
 def test_charge_power_recharges_q_in_q_times_g() -> None:
     instance = parse_evrptw(SMALL)
-    scenario = import_evrptw(instance)
-    spu = evrptw_scaling(instance, scenario.fleet.spec).seconds_per_unit
+    scenario = import_evrptw(instance, service="hover")
+    spu = evrptw_scaling(instance, scenario.fleet.spec, service="hover").seconds_per_unit
     station = scenario.stations[0]
     capacity = scenario.fleet.spec.battery_capacity_wh
     # Below the CC–CV knee charging is linear, as in the instance: 0 → knee takes knee·Q·g.
@@ -353,5 +355,5 @@ def test_all_nodes_at_one_point_needs_a_scale() -> None:
     text = f"{HEADER}\nD0 d 5 5 0 0 100 0\nC1 c 5 5 1 0 50 1\n\n{PARAMS}\n"
     with pytest.raises(ScenarioError, match="metres_per_unit"):
         import_evrptw(text)
-    scenario = import_evrptw(text, metres_per_unit=10.0)
+    scenario = import_evrptw(text, metres_per_unit=10.0, service="hover")
     assert scenario.area.width_m == pytest.approx(200.0)

@@ -24,42 +24,48 @@ Mapping (docs/scenarios.md, "E-VRPTW instances", has the derivations):
   d·k metres at the cruise airspeed V in still air in d·k/V seconds. Equating
   the two, one time unit is s = v·k/V seconds, so every travel time keeps its
   ratio to every time window and service time. Instance time 0 is t = 0 s.
-- Tasks. One per customer, id = StringID, priority 1, at the cruise altitude:
-  service_s = ServiceTime·s; release_s = ReadyTime·s (``release="ready"``) or
-  0 (``release="zero"``); deadline_s = DueDate·s + service_s, because DueDate
-  is the latest *start* of service in the format while our deadline is the end
-  of service. Demand is not modelled (we model no payload); it only sizes the
-  default fleet.
-- Battery. The instance's range Q/r units is Q/r·k metres; the capacity is the
-  chemical energy our drone draws flying that far at cruise in still air,
-  E = battery_drain_rate_w(forward_power_w(V))·(Q/r·k/V) + E_takeoff + E_landing,
-  so the discharge efficiency is included and one take-off and one landing
-  (which the instance does not have) do not eat into the range. It replaces
-  `spec.battery_capacity_wh`; the rest of `spec` (airframe, speeds, cells,
-  resistance) is kept.
+- Tasks. One per customer, id = StringID, priority 1, at the cruise altitude,
+  `service_mode` = `service`; release_s = ReadyTime·s (``release="ready"``)
+  or 0 (``release="zero"``). DueDate is the latest *start* of service in the
+  format while our deadline is the end of service. Demand is not modelled (we
+  model no payload); it only sizes the default fleet.
+- Service "hover": service_s = ServiceTime·s, deadline_s = DueDate·s +
+  service_s. The battery holds the range Q/r·k metres at cruise plus one
+  take-off and one landing, E = D(P(V))·(Q/r·k/V) + E_v, and charges at
+  E / (Q·g·s). Hovering through a service costs energy the instance does not
+  spend, so a tight instance may be infeasible as a scenario.
+- Service "landed" (default): the drone lands for the service and serves with
+  the motors idle. The battery holds the segment budget B = D(P(V))·(Q/r·k/V)
+  + (n_max + 1)·E_v below the CC–CV knee (capacity B / 0.8), n_max =
+  `segment_customer_bound`; charge power B / (Q·g·s); each customer's stop
+  gives O = 2·(t_v + E_v/P) of its ServiceTime·s to landings, take-offs and
+  their recharge (service_s = ServiceTime·s − O) and deadline_s = DueDate·s
+  + t_v + service_s. Then every route feasible in the instance stays feasible
+  in the scenario (release "zero"; docs/scenarios.md has the argument and its
+  one exception). The default k is raised until O fits in the shortest
+  ServiceTime; a given k too small charges faster instead.
 - Stations. The depot is a station with id ``"depot"``; each ``f`` node is a
   station with its StringID, except one at exactly the depot's coordinates,
-  which merges into the depot. All get `pads` pads (default 2). A full
-  recharge takes Q·g time units, so charge_power_w = E / (Q·g·s). Stations'
-  own time windows are ignored.
+  which merges into the depot. All get `pads` pads (default: one per
+  vehicle, the instance's stations being uncapacitated). Stations' own time
+  windows are ignored.
 - Fleet. `n_vehicles` defaults to max(1, ceil(total demand / C)); vehicles
   ``uav0``… start landed at the depot with soc 1.0 and state of health 1.0.
-- horizon_s = depot DueDate·s; calm wind.
+- horizon_s = depot DueDate·s (landed: + t_v); calm wind.
 
-What the mapping does not carry over: take-off and landing cost time here
-(their energy is added to the battery), hovering in service costs time and
-energy here but none in the instance; charging above the
-CC–CV knee (0.8) is slower than the instance's linear rate. An instance that
-is just feasible may therefore be infeasible as a scenario.
+E_v and t_v are the chemical energy and the duration of one take-off plus one
+landing; D(P) = battery_drain_rate_w(P). Charging above the CC–CV knee (0.8)
+is slower than the instance's linear rate.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib.resources import files
 from pathlib import Path
 from typing import Literal
@@ -67,6 +73,7 @@ from typing import Literal
 from pydantic import ValidationError
 
 from mock_vehicle.physics.battery import battery_drain_rate_w
+from mock_vehicle.physics.charging import DEFAULT_CV_KNEE_SOC
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.physics.power import forward_power_w
 from mock_vehicle.physics.vertical import landing, takeoff
@@ -75,6 +82,7 @@ from mock_vehicle.scenarios.model import (
     Area,
     Fleet,
     Scenario,
+    ServiceMode,
     Station,
     Task,
     VehicleConfig,
@@ -99,9 +107,10 @@ REQUIRED_PARAMETERS = ("Q", "r", "g", "v")
 DEFAULT_SIDE_M = 4000.0
 MARGIN_FRACTION = 0.05
 MIN_MARGIN_M = 100.0
-DEFAULT_PADS = 2
 DEPOT_STATION_ID = "depot"
 SAMPLE_INSTANCE = "evrptw_sample.txt"
+
+log = logging.getLogger(__name__)
 
 # "KEY free description /value/"
 _PARAMETER_RE = re.compile(r"^(?P<key>\S+)\s+(?P<label>.*?)\s*/(?P<value>[^/]*)/\s*$")
@@ -163,7 +172,16 @@ class EvrptwInstance:
 
 @dataclass(frozen=True)
 class EvrptwScaling:
-    """How instance units map onto the scenario (see the module docstring)."""
+    """How instance units map onto the scenario (see the module docstring).
+
+    For a landed service, `stop_overhead_s` is the part of each customer's
+    scaled ServiceTime spent on the landing, the take-off and recharging their
+    energy (the task's service_s is the rest), `start_slack_s` how much later
+    than DueDate·s a service may start (the climb out of the depot and the
+    landing on the spot), and `segment_customers` the most customers one charge may have to
+    serve in a feasible route of the instance (the battery is sized for it).
+    All three are 0 for a hovering service.
+    """
 
     metres_per_unit: float
     seconds_per_unit: float
@@ -172,12 +190,20 @@ class EvrptwScaling:
     margin_m: float
     battery_capacity_wh: float
     charge_power_w: float
+    service_mode: ServiceMode = "hover"
+    stop_overhead_s: float = 0.0
+    start_slack_s: float = 0.0
+    segment_customers: int = 0
 
     def position_m(self, x: float, y: float) -> tuple[float, float]:
         return (
             self.margin_m + (x - self.x_min) * self.metres_per_unit,
             self.margin_m + (y - self.y_min) * self.metres_per_unit,
         )
+
+    def service_s(self, service_time: float) -> float:
+        """The task's service_s for a customer's ServiceTime."""
+        return max(0.0, service_time * self.seconds_per_unit - self.stop_overhead_s)
 
 
 def _fail(source: str, line: int, message: str) -> ScenarioError:
@@ -317,54 +343,183 @@ def sample_instance_path() -> Path:
     return resource if isinstance(resource, Path) else Path(str(resource))
 
 
+@dataclass(frozen=True)
+class _Vertical:
+    """One take-off to and one landing from the cruise altitude: durations (s), chemical energy (J)."""
+
+    climb_s: float
+    climb_j: float
+    land_s: float
+    land_j: float
+
+    @classmethod
+    def of(cls, spec: VehicleSpec) -> _Vertical:
+        up = takeoff(spec.cruise_alt_m, spec.climb_rate_m_s, spec.rotorcraft)
+        down = landing(spec.cruise_alt_m, spec.descent_rate_m_s, spec.rotorcraft)
+        return cls(
+            up.duration_s,
+            float(battery_drain_rate_w(up.power_w, spec.battery)) * up.duration_s,
+            down.duration_s,
+            float(battery_drain_rate_w(down.power_w, spec.battery)) * down.duration_s,
+        )
+
+    @property
+    def both_s(self) -> float:
+        return self.climb_s + self.land_s
+
+    @property
+    def both_j(self) -> float:
+        return self.climb_j + self.land_j
+
+
+def segment_customer_bound(instance: EvrptwInstance) -> int:
+    """The most customers a vehicle can serve between two charges in any feasible route.
+
+    A segment lies inside one route, so its customers' demand fits the load
+    capacity C, and inside the depot's time window, so their service times fit
+    the depot's DueDate: take the smallest demands and the smallest service
+    times, as many as fit, and the lesser count."""
+
+    def fitting(values: list[float], budget: float) -> int:
+        total, count = 0.0, 0
+        for value in sorted(values):
+            total += value
+            if total > budget + 1e-9:
+                break
+            count += 1
+        return count
+
+    customers = instance.customers
+    bound = fitting([c.service_time for c in customers], instance.depot.due_date)
+    if instance.load_capacity is not None:
+        bound = min(bound, fitting([c.demand for c in customers], instance.load_capacity))
+    return bound
+
+
+def _default_scale(instance: EvrptwInstance, side_units: float) -> float:
+    if side_units <= 0.0:
+        raise ScenarioError(
+            f"{instance.source}: all nodes share one position, so there is no default scale; "
+            "pass metres_per_unit"
+        )
+    return DEFAULT_SIDE_M / side_units
+
+
 def evrptw_scaling(
-    instance: EvrptwInstance, spec: VehicleSpec, metres_per_unit: float | None = None
+    instance: EvrptwInstance,
+    spec: VehicleSpec,
+    metres_per_unit: float | None = None,
+    service: ServiceMode = "landed",
 ) -> EvrptwScaling:
     """The unit conversions, battery capacity and charge power for `instance` flown with `spec`."""
     xs = [n.x for n in instance.nodes]
     ys = [n.y for n in instance.nodes]
     x_min, y_min = min(xs), min(ys)
     side_units = max(max(xs) - x_min, max(ys) - y_min)
-    if metres_per_unit is None:
-        if side_units <= 0.0:
-            raise ScenarioError(
-                f"{instance.source}: all nodes share one position, so there is no default scale; "
-                "pass metres_per_unit"
-            )
-        metres_per_unit = DEFAULT_SIDE_M / side_units
-    elif not (math.isfinite(metres_per_unit) and metres_per_unit > 0.0):
+    if metres_per_unit is not None and not (math.isfinite(metres_per_unit) and metres_per_unit > 0.0):
         raise ValueError(f"metres_per_unit must be positive and finite, got {metres_per_unit}")
     cruise = spec.cruise_airspeed_m_s
-    seconds_per_unit = instance.velocity * metres_per_unit / cruise
-    margin = max(MARGIN_FRACTION * side_units * metres_per_unit, MIN_MARGIN_M)
-
-    range_m = instance.range_units * metres_per_unit
     try:
         drain_w = float(battery_drain_rate_w(forward_power_w(cruise, spec.rotorcraft), spec.battery))
     except ValueError as err:
         raise ScenarioError(f"{instance.source}: the vehicle spec cannot cruise: {err}") from err
-    # The instance has no take-off or landing; we add one of each so the full
-    # range is still there in cruise between two stations.
-    vertical_j = float(
-        battery_drain_rate_w(
-            takeoff(spec.cruise_alt_m, spec.climb_rate_m_s, spec.rotorcraft).power_w, spec.battery
+    vertical = _Vertical.of(spec)
+    if service == "landed":
+        scale = _landed_scaling(instance, spec, drain_w, vertical, metres_per_unit, side_units)
+    else:
+        k = metres_per_unit if metres_per_unit is not None else _default_scale(instance, side_units)
+        seconds_per_unit = instance.velocity * k / cruise
+        # The instance has no take-off or landing; we add one of each so the full
+        # range is still there in cruise between two stations.
+        capacity_j = drain_w * instance.range_units * k / cruise + vertical.both_j
+        full_recharge_s = instance.tank_capacity * instance.inverse_recharge_rate * seconds_per_unit
+        scale = EvrptwScaling(
+            metres_per_unit=k,
+            seconds_per_unit=seconds_per_unit,
+            x_min=0.0,
+            y_min=0.0,
+            margin_m=0.0,
+            battery_capacity_wh=capacity_j / J_PER_WH,
+            charge_power_w=capacity_j / full_recharge_s,
         )
-    ) * (spec.cruise_alt_m / spec.climb_rate_m_s) + float(
-        battery_drain_rate_w(
-            landing(spec.cruise_alt_m, spec.descent_rate_m_s, spec.rotorcraft).power_w, spec.battery
-        )
-    ) * (spec.cruise_alt_m / spec.descent_rate_m_s)
-    capacity_wh = (drain_w * (range_m / cruise) + vertical_j) / J_PER_WH
-    full_recharge_s = instance.tank_capacity * instance.inverse_recharge_rate * seconds_per_unit
-    charge_power_w = capacity_wh * J_PER_WH / full_recharge_s
-    return EvrptwScaling(
-        metres_per_unit=metres_per_unit,
-        seconds_per_unit=seconds_per_unit,
+    k = scale.metres_per_unit
+    return replace(
+        scale,
         x_min=x_min,
         y_min=y_min,
-        margin_m=margin,
-        battery_capacity_wh=capacity_wh,
-        charge_power_w=charge_power_w,
+        margin_m=max(MARGIN_FRACTION * side_units * k, MIN_MARGIN_M),
+    )
+
+
+def _landed_scaling(
+    instance: EvrptwInstance,
+    spec: VehicleSpec,
+    drain_w: float,
+    vertical: _Vertical,
+    metres_per_unit: float | None,
+    side_units: float,
+) -> EvrptwScaling:
+    """The landed-service mapping (docs/scenarios.md, "Landed service", has the derivation)."""
+    cruise = spec.cruise_airspeed_m_s
+    n_max = segment_customer_bound(instance)
+    recharge_units = instance.tank_capacity * instance.inverse_recharge_rate
+
+    def at(k: float) -> tuple[float, float, float, float]:
+        """(seconds per unit, segment energy budget J, charge power W, stop overhead s) at scale k."""
+        spu = instance.velocity * k / cruise
+        budget_j = drain_w * instance.range_units * k / cruise + (n_max + 1) * vertical.both_j
+        power_w = budget_j / (recharge_units * spu)
+        overhead_s = 2.0 * (vertical.both_s + vertical.both_j / power_w)
+        return spu, budget_j, power_w, overhead_s
+
+    served = [c.service_time for c in instance.customers if c.service_time > 0.0]
+    shortest = min(served, default=0.0)
+
+    def slack(k: float) -> float:
+        spu, _, _, overhead_s = at(k)
+        return shortest * spu - overhead_s
+
+    if metres_per_unit is None:
+        k = _default_scale(instance, side_units)
+        if shortest > 0.0 and slack(k) < 0.0:
+            # slack(k) is convex with slack(0) < 0: one root above k; bracket it, then bisect.
+            hi = 2.0 * k
+            while slack(hi) < 0.0:
+                hi *= 2.0
+            lo = k
+            for _ in range(100):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if slack(mid) < 0.0 else (lo, mid)
+            k = hi
+    else:
+        k = metres_per_unit
+    spu, budget_j, power_w, overhead_s = at(k)
+    if shortest > 0.0 and shortest * spu < overhead_s:
+        # A scale given too small for the instance's charge rate: charge faster, just enough
+        # that the shortest service holds the overheads.
+        room_s = shortest * spu / 2.0 - vertical.both_s
+        if room_s <= 0.0:
+            raise ScenarioError(
+                f"{instance.source}: metres_per_unit {k:g} is too small for a landed service: the "
+                f"shortest ServiceTime ({shortest:g} units = {shortest * spu:.1f} s) cannot hold two "
+                f"landings and take-offs ({2.0 * vertical.both_s:.1f} s); leave the scale to the "
+                "importer or use service='hover'"
+            )
+        power_w = vertical.both_j / room_s
+        overhead_s = 2.0 * (vertical.both_s + vertical.both_j / power_w)
+    return EvrptwScaling(
+        metres_per_unit=k,
+        seconds_per_unit=spu,
+        x_min=0.0,
+        y_min=0.0,
+        margin_m=0.0,
+        # The segment budget below the CC–CV knee, where charging is linear as in the instance.
+        battery_capacity_wh=budget_j / DEFAULT_CV_KNEE_SOC / J_PER_WH,
+        charge_power_w=power_w,
+        service_mode="landed",
+        stop_overhead_s=overhead_s,
+        start_slack_s=vertical.both_s,
+        segment_customers=n_max,
     )
 
 
@@ -391,30 +546,38 @@ def import_evrptw(
     spec: VehicleSpec | None = None,
     release: ReleaseMode = "ready",
     name: str | None = None,
-    pads: int = DEFAULT_PADS,
+    pads: int | None = None,
+    service: ServiceMode = "landed",
 ) -> Scenario:
     """Build a scenario from an E-VRPTW instance (mapping in the module docstring).
 
     `path_or_text` is a path, instance text (a string with a line break in it)
     or an already parsed `EvrptwInstance`. `spec` gives the airframe and
     speeds (default `VehicleSpec()`); its battery capacity is replaced by the
-    one derived from Q/r. Raises `ScenarioError` for a malformed instance or
-    one that does not make a valid scenario.
+    one derived from the instance. `service` "landed" (default) or "hover",
+    `release` "ready" (default) or "zero"; `pads` per station, default one per
+    vehicle. Raises `ScenarioError` for a malformed instance or one that does
+    not make a valid scenario.
     """
     if release not in ("ready", "zero"):
         raise ValueError(f"release must be 'ready' or 'zero', got {release!r}")
     if n_vehicles is not None and n_vehicles < 1:
         raise ValueError(f"n_vehicles must be at least 1, got {n_vehicles}")
-    if pads < 1:
+    if pads is not None and pads < 1:
         raise ValueError(f"pads must be at least 1, got {pads}")
+    if service not in ("landed", "hover"):
+        raise ValueError(f"service must be 'landed' or 'hover', got {service!r}")
     instance = _load(path_or_text)
     base_spec = spec if spec is not None else VehicleSpec()
-    scale = evrptw_scaling(instance, base_spec, metres_per_unit)
+    scale = evrptw_scaling(instance, base_spec, metres_per_unit, service)
     if n_vehicles is None:
         n_vehicles = _default_fleet_size(instance)
+    if pads is None:
+        pads = n_vehicles  # the instance's stations serve any number of vehicles at once
     depot = instance.depot
     spu = scale.seconds_per_unit
-    horizon_s = depot.due_date * spu
+    landed = scale.service_mode == "landed"
+    horizon_s = depot.due_date * spu + scale.start_slack_s
     if horizon_s <= 0.0:
         raise _fail(
             instance.source,
@@ -453,7 +616,15 @@ def import_evrptw(
         tasks = []
         for node in instance.customers:
             east, north = scale.position_m(node.x, node.y)
-            service_s = node.service_time * spu
+            service_s = scale.service_s(node.service_time)
+            if landed and node.service_time * spu < scale.stop_overhead_s:
+                log.warning(
+                    "%s: customer %s's ServiceTime (%g) is too short to hold the landing and take-off; "
+                    "its routes may not stay feasible",
+                    instance.source,
+                    node.id,
+                    node.service_time,
+                )
             tasks.append(
                 Task(
                     id=node.id,
@@ -461,11 +632,12 @@ def import_evrptw(
                     north_m=north,
                     alt_m=vehicle_spec.cruise_alt_m,
                     release_s=node.ready_time * spu if release == "ready" else 0.0,
-                    # due·s + service_s rather than (due + service)·s: it rounds like the model's
-                    # window check, so due == ready never fails by an ulp.
-                    deadline_s=node.due_date * spu + service_s,
+                    # due·s + slack + service_s rather than (due + service)·s: it rounds like the
+                    # model's window check, so due == ready never fails by an ulp.
+                    deadline_s=node.due_date * spu + scale.start_slack_s + service_s,
                     service_s=service_s,
                     priority=1,
+                    service_mode=scale.service_mode,
                 )
             )
         vehicles = [
