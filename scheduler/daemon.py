@@ -89,6 +89,8 @@ log = logging.getLogger(__name__)
 NEAR_M = 8.0  # within this of a target, a vehicle is there
 CRUISE_ALT_M = 30.0
 INTAKE_BATCH_MAX = 500  # submissions per store transaction
+PUBLISH_BATCH = 64  # statuses handed to the bus at once
+INTAKE_WAKE_S = 0.25  # new tasks reach the dispatcher within this (vehicle events: at once)
 MISSION_STATE_NO_MISSION = 1
 MISSION_STATE_NOT_STARTED = 2
 MISSION_STATE_ACTIVE = 3
@@ -173,6 +175,7 @@ class Daemon:
         # Checked submissions waiting for the store's next transaction, by id (in arrival order).
         self._intake: dict[str, NewTask] = {}
         self._intake_ready = asyncio.Event()
+        self._wake_timer: asyncio.TimerHandle | None = None
         self._open_count = len(self.store.open_tasks())
         # Changes of state the store could not write yet (disk full): applied in memory, written
         # (and published) in order once it can. `_unwritten` is each task's state as we see it.
@@ -247,12 +250,16 @@ class Daemon:
 
     async def _publisher(self) -> None:
         while True:
-            topic, msg, retain = await self._outbox.get()
-            if msg is None:
-                if self._stopped.is_set():
-                    return
-                continue
-            await self.bus.publish(topic, msg, retain=retain)  # type: ignore[arg-type]
+            batch = [await self._outbox.get()]
+            while not self._outbox.empty() and len(batch) < PUBLISH_BATCH:
+                batch.append(self._outbox.get_nowait())
+            # Handed to the bus in order (gather starts them in order; each is queued before its
+            # first await), acknowledged together: a burst of answers is not one round trip each.
+            await asyncio.gather(
+                *(self.bus.publish(t, m, retain=r) for t, m, r in batch if m is not None)  # type: ignore[arg-type]
+            )
+            if any(m is None for _, m, _ in batch) and self._stopped.is_set():
+                return
 
     def _links_by_url(self) -> dict[str, list[VehicleEntry]]:
         out: dict[str, list[VehicleEntry]] = {}
@@ -444,7 +451,17 @@ class Daemon:
                         self._open_count += 1
                         self.intake_counts["accepted"] += 1
                     self._publish_status(stored)
-                self._wake.set()
+                self._wake_soon()
+
+    def _wake_soon(self) -> None:
+        """Wake the dispatcher for new tasks within INTAKE_WAKE_S: a flood of submissions costs
+        one dispatch pass per interval, not one per burst (each pass reads every open task)."""
+        if self._wake_timer is None or self._wake_timer.cancelled():
+            self._wake_timer = asyncio.get_running_loop().call_later(INTAKE_WAKE_S, self._timed_wake)
+
+    def _timed_wake(self) -> None:
+        self._wake_timer = None
+        self._wake.set()
 
     def _reject(self, task_id: str | None, reason: str, source_topic: str = "") -> None:
         log.info("rejected %s: %s", task_id or "<unreadable>", reason)
@@ -917,9 +934,12 @@ class Daemon:
             items.append(mb.Waypoint(lat, lon, alt, hold_s=task.service_s, acceptance_radius_m=2.0))
             self._upload_started(tv)
             await v.upload_mission(items)
+            watch = MissionWatch(expected=len(items))
             if not v.state.armed:
                 await v.arm()
             await v.start_mission()
+        else:
+            watch = MissionWatch()
         # In progress once it is over the place, done when the mission completes.
         deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
         east, north = task.east_m, task.north_m
@@ -930,7 +950,6 @@ class Daemon:
             e, n = self.config.to_local(s.lat_deg, s.lon_deg)
             return math.hypot(e - east, n - north) <= NEAR_M and s.in_air
 
-        watch = MissionWatch()
         try:
             await v.wait_until(
                 lambda s: watch.off_mission(s) is not None
@@ -1022,24 +1041,30 @@ class Daemon:
 
 @dataclass
 class MissionWatch:
-    """Whether a vehicle still flies the mission we started: once we have seen it under way
-    (MISSION_CURRENT active), a different item count (replaced from another ground station,
-    or cleared by a reboot) or a mission back at not-started (PX4 after a reboot keeps the
-    mission but starts it over, disarmed) means it is not ours any more."""
+    """Whether a vehicle still flies the mission we gave it. Once its MISSION_CURRENT shows our
+    mission (`expected` items, the count we uploaded; for a mission found after a restart, the
+    first count seen), a different count (replaced from another ground station, cleared by a
+    reboot) means it is not ours any more, and so does a mission back at not-started after we
+    saw it under way (PX4 keeps the mission over a reboot but starts it over, disarmed)."""
 
-    total: int | None = None  # the mission's item count, once seen under way
+    expected: int | None = None
+    confirmed: bool = False
+    under_way: bool = False
 
     def off_mission(self, s: mb.VehicleState) -> str | None:
-        if self.total is None:
-            if s.mission_state == MISSION_STATE_ACTIVE and s.mission_total > 0:
-                self.total = s.mission_total
+        if not self.confirmed:
+            # Telemetry from before our upload may still show the old mission: wait for ours.
+            if s.mission_total > 0 and s.mission_total == (self.expected or s.mission_total):
+                self.expected, self.confirmed = s.mission_total, True
             return None
-        if s.mission_total != self.total:
+        if s.mission_total != self.expected:
             return (
                 f"the vehicle's mission changed under it ({s.mission_total} items, ours had "
-                f"{self.total}): replaced elsewhere, or the vehicle rebooted"
+                f"{self.expected}): replaced elsewhere, or the vehicle rebooted"
             )
-        if s.mission_state in (MISSION_STATE_NO_MISSION, MISSION_STATE_NOT_STARTED):
+        if s.mission_state == MISSION_STATE_ACTIVE:
+            self.under_way = True
+        elif self.under_way and s.mission_state in (MISSION_STATE_NO_MISSION, MISSION_STATE_NOT_STARTED):
             return "the vehicle's mission was reset (the vehicle rebooted?)"
         return None
 

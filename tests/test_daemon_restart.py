@@ -68,9 +68,7 @@ async def test_kill_9_in_every_task_state_then_restart(
     depot = mock_fleet.depot
     client, log = status_log.client, status_log
     assert client is not None
-    near = mock_fleet.task(
-        "near", depot.east_m + 150.0, depot.north_m, deadline_in_s=6000.0, service_s=150.0
-    )
+    near = mock_fleet.task("near", depot.east_m + 150.0, depot.north_m, deadline_in_s=6000.0, service_s=150.0)
     far = mock_fleet.task(
         "far", depot.east_m - 1800.0, depot.north_m + 600.0, deadline_in_s=6000.0, service_s=30.0
     )
