@@ -46,8 +46,8 @@ import numpy as np
 from mock_vehicle.physics.battery import usable_capacity_wh
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.scenarios.model import Scenario
-from policies.baselines.options import check_known, get_float, get_int
-from policies.baselines.ortools_policy import RoutingModel
+from policies.baselines.options import check_known, get_bool, get_float, get_int
+from policies.baselines.ortools_policy import OrtoolsConfig, OrtoolsPolicy, RoutingModel, SolvedPlan
 from policies.baselines.routing import (
     RoutingConfig,
     RoutingInstance,
@@ -80,6 +80,9 @@ _STATION = "@"  # route items: a task id, or "@" + a station id
 class OracleConfig:
     limit_s: float = 60.0
     station_copies: int = 3
+    replan: bool = True  # re-solve at every epoch with the tasks to come (see the module docstring)
+    replan_limit_s: float = 0.2
+    lookahead_s: float = math.inf  # replan: plan the tasks released within this many seconds
     routing: RoutingConfig = field(default_factory=RoutingConfig)
 
 
@@ -176,6 +179,7 @@ class OraclePolicy:
         self.routes: dict[str, deque[str]] = {}
         self.planned: PlannedValue | None = None
         self._releases: dict[str, float] = {}
+        self._rolling: ClairvoyantRolling | None = None
 
     # ---- the plan
 
@@ -184,6 +188,18 @@ class OraclePolicy:
         snap = scenario_snapshot(scenario)
         self._releases = {t.id: t.release_s for t in snap.tasks}
         inst = build_instance(snap, self.config.routing, tasks=snap.tasks)
+        if self.config.replan:
+            self._rolling = ClairvoyantRolling(
+                OrtoolsConfig(limit_s=self.config.replan_limit_s, routing=self.config.routing),
+                snap.tasks,
+                self.config.lookahead_s,
+            )
+            seeded = self._rolling.seed_plan(inst, self.config.limit_s)
+            routes0 = seeded.routes if seeded is not None else ()
+            served = sum(1 for r in routes0 for x in r if inst.is_task(x))
+            self.planned = PlannedValue(len(inst.tasks), served, served, 0, time.perf_counter() - started)
+            log.info("oracle plan: %s", self.planned)
+            return
         model = RoutingModel(inst, "time", self.config.station_copies, depart_after_release=True)
         plan = model.solve(self.config.limit_s)
         raw = plan.routes if plan is not None else tuple(() for _ in inst.starts)
@@ -206,6 +222,8 @@ class OraclePolicy:
     # ---- flying it
 
     def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
+        if self._rolling is not None:
+            return self._rolling.decide(snapshot)
         actions: dict[str, MacroAction] = {}
         claims: dict[str, int] = {}
         for i in np.flatnonzero(snapshot.fleet.free):
@@ -273,7 +291,48 @@ class OraclePolicy:
         return Hold(until_s=release)
 
 
-OPTIONS = ("limit", "copies", "reserve", "energy_margin", "time_margin")
+class ClairvoyantRolling(OrtoolsPolicy):
+    """The `ortools` rolling horizon, shown the tasks still to come: each epoch plans the open
+    tasks and every future one (a vehicle leaves for a task no earlier than its release),
+    warm-started from the last plan; charging by greedy's rule."""
+
+    name = "oracle"
+
+    def __init__(self, config: OrtoolsConfig, tasks: Sequence[TaskView], lookahead_s: float) -> None:
+        super().__init__(config)
+        self.lookahead_s = lookahead_s
+        self.future = sorted(tasks, key=lambda t: t.release_s)
+
+    def _plan_tasks(self, snapshot: FleetSnapshot) -> Sequence[TaskView] | None:
+        now = snapshot.time_s
+        known = [t for t in snapshot.tasks if t.assigned_to is None]
+        ahead = now + self.lookahead_s
+        return known + [t for t in self.future if now + 1e-6 < t.release_s <= ahead]
+
+    def _solve(self, inst: RoutingInstance, previous: Sequence[Sequence[int]]) -> SolvedPlan | None:
+        model = RoutingModel(inst, self.config.cost, 0, depart_after_release=True)
+        return model.solve(self.config.limit_s, previous)
+
+    def seed_plan(self, inst: RoutingInstance, limit_s: float) -> SolvedPlan | None:
+        """The long solve at t = 0; its routes warm-start the first epoch."""
+        plan = RoutingModel(inst, self.config.cost, 0, depart_after_release=True).solve(limit_s)
+        if plan is not None:
+            self._plan = {
+                s.vehicle_id: self._ids(inst, r) for s, r in zip(inst.starts, plan.routes, strict=True)
+            }
+        return plan
+
+
+OPTIONS = (
+    "limit",
+    "copies",
+    "replan",
+    "replan_limit",
+    "lookahead",
+    "reserve",
+    "energy_margin",
+    "time_margin",
+)
 
 
 def config_from_options(options: Mapping[str, str]) -> OracleConfig:
@@ -283,6 +342,10 @@ def config_from_options(options: Mapping[str, str]) -> OracleConfig:
     return OracleConfig(
         limit_s=get_float(options, "limit", base.limit_s, min_value=0.1, max_value=3600.0),
         station_copies=get_int(options, "copies", base.station_copies, min_value=0),
+        replan=get_bool(options, "replan", base.replan),
+        replan_limit_s=get_float(
+            options, "replan_limit", base.replan_limit_s, min_value=0.01, max_value=60.0
+        ),
         routing=RoutingConfig(
             reserve_soc=get_float(options, "reserve", r.reserve_soc, min_value=0.0, max_value=0.5),
             energy_margin=get_float(options, "energy_margin", r.energy_margin, min_value=1.0, max_value=3.0),
@@ -293,5 +356,5 @@ def config_from_options(options: Mapping[str, str]) -> OracleConfig:
 
 
 def make_policy(options: Mapping[str, str]) -> OraclePolicy:
-    """`oracle[:limit=S,copies=K,reserve=SOC,energy_margin=X,time_margin=X]`."""
+    """`oracle[:limit=S,copies=K,replan=true|false,replan_limit=S,reserve=SOC,energy_margin=X,time_margin=X]`."""
     return OraclePolicy(config_from_options(options))

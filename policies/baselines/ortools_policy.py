@@ -53,7 +53,7 @@ from policies.baselines.routing import (
     schedule_route,
 )
 from policies.greedy import GreedyConfig, GreedyPolicy
-from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel
+from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel, TaskView
 
 # Integer units of the OR-Tools dimensions.
 TIME_UNIT_S = 1.0
@@ -317,7 +317,9 @@ class OrtoolsPolicy:
     def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
         if not snapshot.fleet.free.any():
             return {}
-        inst = build_instance(snapshot, self.routing_config, self.commitments)
+        inst = build_instance(
+            snapshot, self.routing_config, self.commitments, tasks=self._plan_tasks(snapshot)
+        )
         routes = self._routes(inst)
         actions: dict[str, MacroAction] = {}
         claims: dict[str, int] = {}
@@ -338,6 +340,11 @@ class OrtoolsPolicy:
                     else Commitment(action, inst.time_s, inst.time_s)
                 )
         return actions
+
+    def _plan_tasks(self, snapshot: FleetSnapshot) -> Sequence[TaskView] | None:
+        """The tasks to plan (None: the snapshot's open, unassigned ones; the clairvoyant
+        variant adds the tasks still to come)."""
+        return None
 
     def _routes(self, inst: RoutingInstance) -> list[tuple[int, ...]]:
         key = (

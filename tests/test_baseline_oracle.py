@@ -1,0 +1,92 @@
+"""The clairvoyant baseline and the simulator hook that shows it the episode."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import pytest
+
+from mock_vehicle.scenarios import generate
+from mock_vehicle.scenarios.model import Scenario
+from policies.baselines.oracle import make_policy, repair_route, scenario_snapshot
+from policies.baselines.ortools_policy import RoutingModel
+from policies.baselines.routing import build_instance, schedule_route
+from policies.greedy import GreedyPolicy
+from policies.interface import ClairvoyantPolicy, FleetSnapshot, MacroAction
+from policies.sim.event_sim import EventSimulator
+from policies.sim.tick_sim import TickSimulator
+
+
+class Spy(GreedyPolicy):
+    """Greedy with a `plan_episode` that records when it is called."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls: list[tuple[int, int]] = []  # (tasks shown, decisions so far)
+        self.decisions = 0
+
+    def plan_episode(self, scenario: Scenario) -> None:
+        self.calls.append((len(scenario.tasks), self.decisions))
+
+    def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
+        self.decisions += 1
+        return super().decide(snapshot)
+
+
+@pytest.mark.parametrize("engine", [EventSimulator, TickSimulator])
+def test_the_hook_is_called_once_before_the_first_decision(engine: type[EventSimulator]) -> None:
+    scenario = generate("baseline", 3, 5)
+    spy = Spy()
+    assert isinstance(spy, ClairvoyantPolicy)
+    engine(scenario, spy, 5).run()
+    assert spy.calls == [(len(scenario.tasks), 0)]
+    assert spy.decisions > 0
+
+
+def test_online_policies_are_not_clairvoyant() -> None:
+    assert not isinstance(GreedyPolicy(), ClairvoyantPolicy)
+
+
+def test_the_snapshot_of_a_scenario_holds_every_task() -> None:
+    scenario = generate("multi_constraint", 3, 5)
+    snap = scenario_snapshot(scenario)
+    assert {t.id for t in snap.tasks} == {t.id for t in scenario.tasks}
+    assert snap.fleet.free.all()
+    assert set(snap.fleet.station_id) == {"depot"}
+
+
+def test_the_one_shot_plan_is_feasible_and_leaves_only_after_release() -> None:
+    scenario = generate("baseline", 3, 5)
+    snap = scenario_snapshot(scenario)
+    inst = build_instance(snap, tasks=snap.tasks)
+    plan = RoutingModel(inst, "time", 2, depart_after_release=True).solve(1.0)
+    assert plan is not None
+    visits = [x for r in plan.routes for x in r if inst.is_task(x)]
+    assert len(visits) == len(set(visits))
+    assert len(visits) > len(inst.tasks) // 2
+    for k, route in enumerate(plan.routes):
+        kept = repair_route(inst, k, route)
+        assert schedule_route(inst, k, kept).feasible
+        # The model's arrival rule is the schedule's (leave no earlier than the release),
+        # so repair drops (almost) nothing.
+        assert len([x for x in kept if inst.is_task(x)]) >= len([x for x in route if inst.is_task(x)]) - 1
+
+
+@pytest.mark.parametrize("options", [{"replan": "false"}, {"replan": "true", "replan_limit": "0.02"}])
+def test_the_oracle_flies_its_plan_without_invalid_actions(options: dict[str, str]) -> None:
+    policy = make_policy({"limit": "1", **options})
+    metrics = EventSimulator(generate("baseline", 3, 5), policy, 5).run()
+    assert policy.planned is not None
+    assert 0 < policy.planned.tasks_planned <= policy.planned.tasks_total == metrics.tasks_total
+    assert metrics.invalid_actions == 0
+    assert metrics.vehicles_lost == 0
+    assert metrics.tasks_completed > 0
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [({"limits": "1"}, "unknown option"), ({"limit": "-1"}, "limit"), ({"replan": "maybe"}, "replan")],
+)
+def test_bad_options_are_named(options: dict[str, str], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        make_policy(options)
