@@ -1,14 +1,24 @@
-"""The daemon under load: 50 mock vehicles, tasks at a steady rate.
+"""The daemon under load: submission intake, then 50 mock vehicles at a steady task rate, drained.
 
-The fleet runs as `uavsched mock` in a child process, mosquitto in another;
-this process runs the daemon (greedy policy) and a feeder publishing tasks
-over MQTT at a steady rate. Measured: the time from a vehicle's event that
-ends a job (mission complete, landed) to the start of its next mission
-upload, when the policy gave it one at once (a vehicle left idle by choice
-is not a sample) — median and p99 — and the daemon's CPU (this process, feeder
-included, which is light) as a share of one core.
+Two phases, in this one process, with mosquitto in a child process (queue settings as
+docs/daemon.md asks):
 
-Run:  .venv/bin/python benchmarks/bench_daemon.py [--vehicles 50] [--rate 2] [--seconds 60] [--speedup 10]
+1. Intake: `--flood` submissions published as fast as `--clients` MQTT clients can, to a
+   daemon whose vehicles are not there (nothing but intake runs); the intake rate is the
+   submissions answered per second, first publish to last answer. Run twice side by side: the
+   baseline commits each submission in its own transaction (`intake_batch_max = 1`, the old
+   behaviour's one fsync per submission), the daemon as shipped commits a burst per
+   transaction. Reported: both rates and their ratio.
+2. Dispatch: the fleet runs as `uavsched mock` in a child process; the daemon (greedy) takes
+   tasks at `--rate` per second for `--seconds`, then the drain waits (up to `--drain-s`) until
+   every task is finished. Measured: the time from a vehicle's event that ends a job (mission
+   complete of a served task; the end of a charge) to the start of its next mission upload,
+   when the policy gave it one at once (a vehicle left idle by choice is not a sample) —
+   median, p99, max; the daemon's CPU (this process, feeder included) as a share of one core;
+   and what is still open at the end (nothing should be).
+
+Run:  .venv/bin/python benchmarks/bench_daemon.py [--vehicles 50] [--rate 2] [--seconds 60]
+      [--speedup 10] [--drain-s 600] [--flood 3000] [--clients 4]
 """
 
 from __future__ import annotations
@@ -24,17 +34,27 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import aiomqtt
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from mqtt_broker import MosquittoBroker
-
 from mock_vehicle.geo import GeoOrigin
-from mock_vehicle.scenarios import generate
+from mock_vehicle.scenarios import Scenario, generate
 from scheduler.config import DaemonConfig
 from scheduler.daemon import Daemon
+from scheduler.store import TaskState
+from uavsched_testing.brokers import MosquittoBroker
+
+BROKER_SETTINGS = ("max_queued_messages 100000", "max_queued_bytes 0")  # as docs/daemon.md
+
+
+class Broker(MosquittoBroker):
+    def _write_config(self, persistence: bool) -> Path:
+        conf = super()._write_config(persistence)
+        with conf.open("a", encoding="utf-8") as f:
+            f.write("\n".join(BROKER_SETTINGS) + "\n")
+        return conf
 
 
 def free_udp_port() -> int:
@@ -44,73 +64,160 @@ def free_udp_port() -> int:
         return port
 
 
+def config(
+    scenario: Scenario, broker: Broker, store: Path, port: int, fleet: str, **extra: Any
+) -> DaemonConfig:
+    geo = GeoOrigin(scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
+    stations = []
+    for st in scenario.stations:
+        lat, lon, _ = geo.to_geodetic(st.east_m, st.north_m)
+        stations.append({"id": st.id, "lat_deg": lat, "lon_deg": lon, "pads": st.pads})
+    return DaemonConfig.model_validate(
+        {
+            "fleet_id": fleet,
+            "origin": scenario.origin.model_dump(),
+            "area": scenario.area.model_dump(),
+            "vehicles": [
+                {"id": v.id, "url": f"udpin://127.0.0.1:{port}", "system_id": i + 1}
+                for i, v in enumerate(scenario.fleet.vehicles)
+            ],
+            "stations": stations,
+            "mqtt": {"url": f"mqtt://127.0.0.1:{broker.port}", "client_id": f"bench-{fleet}"},
+            "store_path": str(store),
+            "vehicle_spec": scenario.fleet.spec.model_dump(),
+            "watchdog_s": 1.0,
+            "log_level": "WARNING",
+            **extra,
+        }
+    )
+
+
+def bodies(scenario: Scenario, prefix: str, n: int, seed: int) -> list[tuple[str, bytes]]:
+    geo = GeoOrigin(scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        east, north = rng.uniform(200.0, scenario.area.width_m - 200.0, 2)
+        lat, lon, _ = geo.to_geodetic(east, north)
+        body = {"id": f"{prefix}{k}", "lat": lat, "lon": lon, "deadline_in_s": 3000.0, "service_s": 30.0}
+        out.append((f"{prefix}{k}", json.dumps(body).encode()))
+    return out
+
+
+async def intake_rate(
+    scenario: Scenario, broker: Broker, tmp: Path, n: int, clients: int, batch_max: int, label: str
+) -> float:
+    """Submissions answered per second for a burst of `n` (vehicles absent: intake only)."""
+    cfg = config(scenario, broker, tmp / f"intake-{label}.db", free_udp_port(), f"intake-{label}",
+                 max_open_tasks=n + 1, max_pending_submissions=n + 1)  # fmt: skip
+    work = bodies(scenario, "i", n, seed=1)
+    answered: set[str] = set()
+    done = asyncio.Event()
+    async with Daemon(cfg) as daemon, aiomqtt.Client("127.0.0.1", broker.port) as watcher:
+        daemon.intake_batch_max = batch_max
+        await watcher.subscribe(f"uavsched/intake-{label}/tasks/+/status", qos=1)
+
+        async def watch() -> None:
+            async for msg in watcher.messages:
+                answered.add(str(msg.topic).split("/")[-2])
+                if len(answered) >= n:
+                    done.set()
+
+        async def publish(part: list[tuple[str, bytes]]) -> None:
+            async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+                for _, body in part:
+                    await client.publish(f"uavsched/intake-{label}/tasks/submit", body, qos=1)
+
+        reader = asyncio.create_task(watch())
+        start = time.monotonic()
+        await asyncio.gather(*(publish(work[i::clients]) for i in range(clients)))
+        await asyncio.wait_for(done.wait(), timeout=max(60.0, n / 20.0))
+        elapsed = time.monotonic() - start
+        reader.cancel()
+        stored = sum(daemon.store.counts().values())
+    if stored != n:
+        raise RuntimeError(f"intake {label}: {stored} of {n} stored")
+    return n / elapsed
+
+
+def percentile(sorted_samples: list[float], q: float) -> float:
+    return sorted_samples[min(len(sorted_samples) - 1, int(q * len(sorted_samples)))]
+
+
+async def dispatch(args: argparse.Namespace, scenario: Scenario, broker: Broker, tmp: Path) -> dict[str, Any]:
+    port = free_udp_port()
+    cfg = config(scenario, broker, tmp / "store.db", port, "bench", time_scale=args.speedup)
+    mock = subprocess.Popen(
+        [
+            sys.executable, "-m", "scheduler.cli", "mock", "--count", str(args.vehicles),
+            "--gcs", f"udp://127.0.0.1:{port}", "--scenario", "baseline", "--n", str(args.vehicles),
+            "--speedup", str(args.speedup),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        async with Daemon(cfg) as daemon, aiomqtt.Client("127.0.0.1", broker.port) as client:
+            while sum(1 for tv in daemon.vehicles.values() if tv.vehicle is not None) < args.vehicles:
+                await asyncio.sleep(0.2)
+            cpu0, wall0 = time.process_time(), time.monotonic()
+            work = bodies(scenario, "b", int(args.rate * args.seconds), seed=0)
+            for _, body in work:
+                await client.publish("uavsched/bench/tasks/submit", body, qos=1)
+                await asyncio.sleep(1.0 / args.rate)
+            feed_wall = time.monotonic() - wall0
+            drain0 = time.monotonic()
+            while time.monotonic() - drain0 < args.drain_s:
+                counts = daemon.store.counts()
+                if sum(counts.values()) >= len(work) and not any(
+                    counts[s] for s in (TaskState.ACCEPTED, TaskState.ASSIGNED, TaskState.IN_PROGRESS)
+                ):
+                    break
+                await asyncio.sleep(1.0)
+            wall = time.monotonic() - wall0
+            cpu = time.process_time() - cpu0
+            return {
+                "n_tasks": len(work),
+                "feed_wall": feed_wall,
+                "drain_wall": time.monotonic() - drain0,
+                "cpu_share": cpu / wall,
+                "samples": sorted(daemon.reaction_s),
+                "counts": daemon.store.counts(),
+                "stuck": [(t.id, str(t.state), t.vehicle_id) for t in daemon.store.open_tasks()],
+            }
+    finally:
+        mock.send_signal(signal.SIGINT)
+        mock.wait(timeout=30)
+
+
 async def run(args: argparse.Namespace) -> None:
     scenario = generate("baseline", args.vehicles, 0)
-    geo = GeoOrigin(scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
-    port = free_udp_port()
     tmp = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
-    with MosquittoBroker() as broker:
-        stations = []
-        for st in scenario.stations:
-            lat, lon, _ = geo.to_geodetic(st.east_m, st.north_m)
-            stations.append({"id": st.id, "lat_deg": lat, "lon_deg": lon, "pads": st.pads})
-        cfg = DaemonConfig.model_validate(
-            {
-                "fleet_id": "bench",
-                "origin": scenario.origin.model_dump(),
-                "area": scenario.area.model_dump(),
-                "vehicles": [
-                    {"id": v.id, "url": f"udpin://127.0.0.1:{port}", "system_id": i + 1}
-                    for i, v in enumerate(scenario.fleet.vehicles)
-                ],
-                "stations": stations,
-                "mqtt": {"url": f"mqtt://127.0.0.1:{broker.port}"},
-                "store_path": str(tmp / "store.db"),
-                "time_scale": args.speedup,
-                "vehicle_spec": scenario.fleet.spec.model_dump(),
-                "watchdog_s": 1.0,
-                "log_level": "WARNING",
-            }
-        )
-        mock = subprocess.Popen(
-            [
-                sys.executable, "-m", "scheduler.cli", "mock", "--count", str(args.vehicles),
-                "--gcs", f"udp://127.0.0.1:{port}", "--scenario", "baseline", "--n", str(args.vehicles),
-                "--speedup", str(args.speedup),
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-        try:
-            async with Daemon(cfg) as daemon, aiomqtt.Client("127.0.0.1", broker.port) as client:
-                while sum(1 for tv in daemon.vehicles.values() if tv.vehicle is not None) < args.vehicles:
-                    await asyncio.sleep(0.2)
-                rng = np.random.default_rng(0)
-                cpu0, wall0 = time.process_time(), time.monotonic()
-                n_tasks = int(args.rate * args.seconds)
-                for k in range(n_tasks):
-                    east, north = rng.uniform(200.0, scenario.area.width_m - 200.0, 2)
-                    lat, lon, _ = geo.to_geodetic(east, north)
-                    body = {"id": f"b{k}", "lat": lat, "lon": lon, "deadline_in_s": 3000.0, "service_s": 30.0}
-                    await client.publish("uavsched/bench/tasks/submit", json.dumps(body).encode(), qos=1)
-                    await asyncio.sleep(1.0 / args.rate)
-                wall = time.monotonic() - wall0
-                cpu = time.process_time() - cpu0
-                samples = sorted(daemon.reaction_s)
-                counts = daemon.store.counts()
-        finally:
-            mock.send_signal(signal.SIGINT)
-            mock.wait(timeout=20)
-    head = f"{args.vehicles} vehicles at speedup {args.speedup:g}"
-    print(f"{head}, {n_tasks} tasks at {args.rate:g}/s over {wall:.0f} s")
+    with Broker() as broker:
+        if args.flood > 0:
+            base = await intake_rate(scenario, broker, tmp, args.flood, args.clients, 1, "baseline")
+            ours = await intake_rate(scenario, broker, tmp, args.flood, args.clients, 500, "batched")
+            print(
+                f"intake, {args.flood} submissions from {args.clients} clients: one transaction each "
+                f"{base:.0f}/s, a burst per transaction {ours:.0f}/s (x{ours / base:.1f})"
+            )
+        if args.seconds <= 0:
+            return
+        r = await dispatch(args, scenario, broker, tmp)
+    print(
+        f"{args.vehicles} vehicles at speedup {args.speedup:g}, {r['n_tasks']} tasks at {args.rate:g}/s "
+        f"over {r['feed_wall']:.0f} s, drained in {r['drain_wall']:.0f} s"
+    )
+    samples = r["samples"]
     if samples:
-        p99 = samples[min(len(samples) - 1, int(0.99 * len(samples)))]
         print(
             f"event -> next mission upload: median {statistics.median(samples) * 1000:.1f} ms, "
-            f"p99 {p99 * 1000:.1f} ms, max {samples[-1] * 1000:.1f} ms ({len(samples)} samples)"
+            f"p99 {percentile(samples, 0.99) * 1000:.1f} ms, max {samples[-1] * 1000:.1f} ms "
+            f"({len(samples)} samples)"
         )
-    print(f"daemon process CPU: {cpu / wall:.1%} of one core")
-    print("tasks:", ", ".join(f"{k}={v}" for k, v in counts.items() if v))
+    print(f"daemon process CPU: {r['cpu_share']:.1%} of one core")
+    print("tasks:", ", ".join(f"{k}={v}" for k, v in r["counts"].items() if v))
+    print(f"still open at the end: {len(r['stuck'])}", *r["stuck"][:10])
 
 
 def main() -> None:
@@ -119,8 +226,11 @@ def main() -> None:
     )
     parser.add_argument("--vehicles", type=int, default=50)
     parser.add_argument("--rate", type=float, default=2.0, help="tasks per wall second")
-    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--seconds", type=float, default=60.0, help="feed duration; 0: intake only")
     parser.add_argument("--speedup", type=float, default=10.0)
+    parser.add_argument("--drain-s", type=float, default=600.0, help="longest wait for the last tasks")
+    parser.add_argument("--flood", type=int, default=3000, help="submissions of the intake phase; 0: skip")
+    parser.add_argument("--clients", type=int, default=4, help="publishing clients of the intake phase")
     asyncio.run(run(parser.parse_args()))
 
 

@@ -453,7 +453,7 @@ class MqttBus:
     def _client(self) -> aiomqtt.Client:
         # A fresh client per connection: paho keeps no half-sent state between connections,
         # our outbox is the only queue.
-        return aiomqtt.Client(
+        client = aiomqtt.Client(
             self.host,
             self.port,
             queue_type=_forward_to(self._inbox),
@@ -466,6 +466,8 @@ class MqttBus:
             timeout=self._io_timeout_s,
             tls_params=self._tls,
         )
+        client.pending_calls_threshold = 2 * SEND_WINDOW  # a full send window is normal, not a warning
+        return client
 
     async def _connect_and_serve(self) -> None:
         client = self._client()

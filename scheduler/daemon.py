@@ -176,6 +176,7 @@ class Daemon:
         self._intake: dict[str, NewTask] = {}
         self._intake_ready = asyncio.Event()
         self._wake_timer: asyncio.TimerHandle | None = None
+        self.intake_batch_max = INTAKE_BATCH_MAX  # 1: a transaction per submission (benchmark baseline)
         self._open_count = len(self.store.open_tasks())
         # Changes of state the store could not write yet (disk full): applied in memory, written
         # (and published) in order once it can. `_unwritten` is each task's state as we see it.
@@ -433,7 +434,7 @@ class Daemon:
             await self._intake_ready.wait()
             self._intake_ready.clear()
             while self._intake:
-                batch = list(self._intake.values())[:INTAKE_BATCH_MAX]
+                batch = list(self._intake.values())[: self.intake_batch_max]
                 try:
                     results = await asyncio.to_thread(
                         self.store.submit_many, batch, mission_s=self.mission_now()
