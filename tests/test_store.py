@@ -21,6 +21,7 @@ from scheduler.store import (
     NewTask,
     StoredTask,
     StoreError,
+    StoreWriteError,
     TaskState,
     TaskStore,
     UnknownTaskError,
@@ -349,6 +350,47 @@ def test_an_unknown_schema_version_is_refused(tmp_path: Path) -> None:
 def test_unopenable_path_is_named(tmp_path: Path) -> None:
     path = tmp_path / "no" / "such" / "dir" / "tasks.db"
     with pytest.raises(StoreError, match=r"tasks\.db: cannot open task store"):
+        TaskStore.open(path)
+
+
+def test_submit_many_is_one_transaction_in_order(store: TaskStore) -> None:
+    store.submit(new_task("old"))
+    results = store.submit_many([new_task("a"), new_task("old"), new_task("b"), new_task("a")], mission_s=4.0)
+    assert [(t.id, created) for t, created in results] == [
+        ("a", True),
+        ("old", False),
+        ("b", True),
+        ("a", False),
+    ]
+    assert [t.id for t in store.tasks()] == ["a", "b", "old"]
+    assert [e.mission_s for e in store.history("b")] == [4.0]
+
+
+def test_a_full_store_refuses_writes_keeps_reading_and_recovers(store: TaskStore) -> None:
+    store.submit(new_task("held"))
+    store.limit_size(0)  # no room to grow: SQLITE_FULL, as on a full disk
+    refusal = None
+    for k in range(500):  # the last page's spare room goes first
+        try:
+            store.submit_many([new_task(f"t{k}.{j}") for j in range(10)])
+        except StoreWriteError as err:
+            refusal = err
+            break
+    assert refusal is not None, "5000 tasks stored under a size cap"
+    assert "full" in refusal.reason
+    before = len(store.tasks())
+    assert store.get("held") is not None  # still readable
+    assert len(store.tasks()) == before  # the refused burst left nothing behind
+    store.limit_size(None)
+    assert store.submit(new_task("after"))[1]
+    assert store.transition("held", S.ASSIGNED, vehicle_id="v1", mission_s=1.0).state is S.ASSIGNED
+
+
+@pytest.mark.parametrize("content", [b"not a database at all" * 100, b"SQLite format 3\x00" + b"\xff" * 4000])
+def test_a_corrupt_file_is_refused_at_open_naming_it(tmp_path: Path, content: bytes) -> None:
+    path = tmp_path / "tasks.db"
+    path.write_bytes(content)
+    with pytest.raises(StoreError, match=r"tasks\.db: "):
         TaskStore.open(path)
 
 
