@@ -53,6 +53,8 @@ log = logging.getLogger(__name__)
 
 M = mavlink2
 FULL_SOC = 0.99
+PARAM_LIST_BURST = 20  # PARAM_VALUEs per burst of a list download (PX4: 20 per loop on UDP)
+PARAM_LIST_PAUSE_S = 0.01
 # Messages whose target_component, when set, must be ours (PX4 ignores the others' traffic).
 _AUTOPILOT_COMPONENTS = (0, M.MAV_COMP_ID_AUTOPILOT1)
 
@@ -169,6 +171,7 @@ class MockVehicle:
         self.boot_unix_s = time.time()
         self._transport: UdpTransport | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self._param_list: asyncio.Task[None] | None = None
         self.missions = MissionServer(
             self.mav,
             self._send,
@@ -191,6 +194,9 @@ class MockVehicle:
         ]
 
     async def stop(self) -> None:
+        if self._param_list is not None:
+            self._tasks.append(self._param_list)
+            self._param_list = None
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
@@ -480,10 +486,9 @@ class MockVehicle:
     def _param(self, msg: MavMessage) -> None:
         kind = msg.get_type()
         if kind == "PARAM_REQUEST_LIST":
-            for p in self.params:
-                reply = self._param_value(p.name)
-                if reply is not None:
-                    self._send(reply)
+            if self._param_list is not None:
+                self._param_list.cancel()  # a repeated request starts the list again, as in PX4
+            self._param_list = asyncio.create_task(self._send_param_list(), name=f"mock{self.sysid}-params")
         elif kind == "PARAM_REQUEST_READ":
             name = param_name(msg.param_id)
             if msg.param_index >= 0:
@@ -496,6 +501,16 @@ class MockVehicle:
                 self._send(reply)
         elif kind == "PARAM_SET":
             self._param_set(msg)
+
+    async def _send_param_list(self) -> None:
+        """The whole table, PARAM_LIST_BURST at a time, as PX4 paces it on a UDP link: all at
+        once would overflow a client's socket buffer (300 datagrams and more)."""
+        for i, p in enumerate(self.params):
+            reply = self._param_value(p.name)
+            if reply is not None:
+                self._send(reply)
+            if i % PARAM_LIST_BURST == PARAM_LIST_BURST - 1:
+                await asyncio.sleep(PARAM_LIST_PAUSE_S)
 
     def _param_set(self, msg: MavMessage) -> None:
         name = param_name(msg.param_id)
