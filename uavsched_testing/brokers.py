@@ -248,7 +248,9 @@ class MosquittoBroker:
             stderr=subprocess.PIPE,
         )
         deadline = time.monotonic() + START_TIMEOUT_S
-        while not accepts_connections(self.port, self.host):
+        # Every listener: the kernel accepts on the first one while mosquitto still opens the next.
+        ports = list(self.ports.values()) or [self.port]
+        while not all(accepts_connections(port, self.host) for port in ports):
             if self._proc.poll() is not None:
                 err = self._proc.stderr.read().decode(errors="replace") if self._proc.stderr else ""
                 if self._proc.stderr is not None:
@@ -258,7 +260,7 @@ class MosquittoBroker:
                 raise RuntimeError(msg)
             if time.monotonic() > deadline:
                 self.stop()
-                msg = f"mosquitto did not listen on port {self.port} within {START_TIMEOUT_S:g} s"
+                msg = f"mosquitto did not listen on ports {ports} within {START_TIMEOUT_S:g} s"
                 raise RuntimeError(msg)
             time.sleep(0.02)
 
