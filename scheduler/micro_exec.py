@@ -25,7 +25,10 @@ spread) for the snapshot. A policy without a micro level (greedy) gets no
 executor: its legs keep the speeds of their missions.
 
 The follower of a job is a task of its own beside the job; it stops when the
-job ends or changes, the link drops, or the vehicle leaves our mission.
+job ends or changes, the link drops, or the vehicle leaves our mission. Each
+vehicle is asked once for GLOBAL_POSITION_INT at `POSITION_RATE_HZ`: a
+checkpoint is found by position, or by the time 500 m take at the commanded
+speed, whichever comes first.
 """
 
 from __future__ import annotations
@@ -338,7 +341,9 @@ class MicroExecutor:
 
     @staticmethod
     def _on_mission(s: mb.VehicleState) -> bool:
-        return s.in_air and s.mode == "AUTO.MISSION"
+        # A mission finished before this job's was uploaded is not the leg (PX4 stays in
+        # AUTO.MISSION after the last item; the upload's MISSION_CURRENT ends "complete").
+        return s.in_air and s.mode == "AUTO.MISSION" and s.mission_state != mavlink2.MISSION_STATE_COMPLETE
 
     def _under_way(self, s: mb.VehicleState, leg: Leg) -> bool:
         """Up at the leg's altitude, flying our mission: where the world's cruise step begins."""
