@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ssl
 import uuid
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
@@ -321,17 +320,30 @@ async def test_client_certificates_get_in_as_their_common_name(shipped: Shipped)
     assert shipped.denied("dispatch-demo", forged_topic)
 
 
-async def test_tls_refuses_missing_and_foreign_certificates_and_plain_mqtt(shipped: Shipped) -> None:
+async def test_tls_refuses_missing_and_foreign_certificates_and_plain_mqtt(
+    shipped: Shipped, caplog: pytest.LogCaptureFixture
+) -> None:
     port = shipped.port(TLS_CERT)
-    refusals: list[aiomqtt.TLSParameters | None] = [
-        shipped.tls(None),  # no client certificate
-        shipped.tls("uavsched-demo", pki=shipped.rogue),  # signed by another CA
-        None,  # no TLS at all
-    ]
-    for tls in refusals:
-        with pytest.raises(aiomqtt.MqttError):
-            async with aiomqtt.Client(HOST, port, identifier="x", tls_params=tls, timeout=5.0):
-                pass
+    refusals: dict[str, aiomqtt.TLSParameters | None] = {
+        "CERTIFICATE_REQUIRED": shipped.tls(None),  # no client certificate
+        "UNKNOWN_CA": shipped.tls("uavsched-demo", pki=shipped.rogue),  # signed by another CA
+        "": None,  # no TLS at all: the broker hangs up (how the client reports it varies)
+    }
+
+    async def refused(tls: aiomqtt.TLSParameters | None) -> bool:
+        # With TLS 1.3 the broker's alert comes after the client's side of the handshake, so
+        # paho logs it and the connect then times out: what counts is that it never connects.
+        try:
+            async with aiomqtt.Client(HOST, port, identifier=uuid.uuid4().hex, tls_params=tls, timeout=3.0):
+                return False
+        except aiomqtt.MqttError:
+            return True
+
+    with caplog.at_level("ERROR", logger="mqtt"):
+        outcomes = await asyncio.gather(*(refused(tls) for tls in refusals.values()))
+    assert outcomes == [True] * len(refusals)
+    for reason in refusals:  # and each for its reason, as paho logged it
+        assert reason in caplog.text, reason
     # And the client checks the broker: with another CA as its trust, the handshake fails.
     rogue_trust = aiomqtt.TLSParameters(ca_certs=str(shipped.rogue.ca_file))
     with pytest.raises(aiomqtt.MqttError, match="CERTIFICATE_VERIFY_FAILED|certificate verify failed"):
@@ -339,11 +351,10 @@ async def test_tls_refuses_missing_and_foreign_certificates_and_plain_mqtt(shipp
             HOST,
             shipped.port(TLS_PASSWORD),
             username="dispatch-demo",
-            password="dispatch-pw",
+            password=USERS["dispatch-demo"],
             tls_params=rogue_trust,
         ):
             pass
-    assert issubclass(ssl.SSLCertVerificationError, ssl.SSLError)
 
 
 async def test_the_daemon_over_tls_with_its_certificate_end_to_end(
