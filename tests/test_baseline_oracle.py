@@ -72,7 +72,10 @@ def test_the_one_shot_plan_is_feasible_and_leaves_only_after_release() -> None:
         assert len([x for x in kept if inst.is_task(x)]) >= len([x for x in route if inst.is_task(x)]) - 1
 
 
-@pytest.mark.parametrize("options", [{"replan": "false"}, {"replan": "true", "replan_limit": "0.02"}])
+@pytest.mark.parametrize(
+    "options",
+    [{"method": "trips"}, {"method": "visits"}, {"method": "rolling", "replan_limit": "0.02"}],
+)
 def test_the_oracle_flies_its_plan_without_invalid_actions(options: dict[str, str]) -> None:
     policy = make_policy({"limit": "1", **options})
     metrics = EventSimulator(generate("baseline", 3, 5), policy, 5).run()
@@ -85,7 +88,12 @@ def test_the_oracle_flies_its_plan_without_invalid_actions(options: dict[str, st
 
 @pytest.mark.parametrize(
     ("options", "message"),
-    [({"limits": "1"}, "unknown option"), ({"limit": "-1"}, "limit"), ({"replan": "maybe"}, "replan")],
+    [
+        ({"limits": "1"}, "unknown option"),
+        ({"limit": "-1"}, "limit"),
+        ({"method": "magic"}, "method"),
+        ({"trip": "10"}, "trip"),
+    ],
 )
 def test_bad_options_are_named(options: dict[str, str], message: str) -> None:
     with pytest.raises(ValueError, match=message):

@@ -44,13 +44,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mock_vehicle.physics.battery import usable_capacity_wh
+from mock_vehicle.physics.charging import charge_time_s
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.scenarios.model import Scenario
-from policies.baselines.options import check_known, get_bool, get_float, get_int
+from policies.baselines.options import check_known, get_choice, get_float, get_int
 from policies.baselines.ortools_policy import OrtoolsConfig, OrtoolsPolicy, RoutingModel, SolvedPlan
 from policies.baselines.routing import (
     RoutingConfig,
     RoutingInstance,
+    VehicleStart,
     build_instance,
     expected_start,
     schedule_route,
@@ -74,13 +76,15 @@ from policies.interface import (
 log = logging.getLogger(__name__)
 
 _STATION = "@"  # route items: a task id, or "@" + a station id
+MAX_TRIPS = 8
 
 
 @dataclass(frozen=True)
 class OracleConfig:
     limit_s: float = 60.0
     station_copies: int = 3
-    replan: bool = True  # re-solve at every epoch with the tasks to come (see the module docstring)
+    method: str = "trips"  # trips | visits | rolling (see the module docstring)
+    trip_s: float = 900.0  # trips: the longest trip, so that vehicles charge and go again
     replan_limit_s: float = 0.2
     lookahead_s: float = math.inf  # replan: plan the tasks released within this many seconds
     routing: RoutingConfig = field(default_factory=RoutingConfig)
@@ -143,14 +147,14 @@ def scenario_snapshot(scenario: Scenario) -> FleetSnapshot:
     )
 
 
-def repair_route(inst: RoutingInstance, k: int, route: Sequence[int]) -> list[int]:
+def repair_route(inst: RoutingInstance, k: int, route: Sequence[int], hover_wait_w: float = 0.0) -> list[int]:
     """The longest prefix-greedy sub-route that `schedule_route` accepts: each visit is kept
     only if the route so far still meets every window, the budget and the way home."""
     kept: list[int] = []
     for node in route:
         if inst.is_station(node) and (not kept or inst.is_station(kept[-1])):
             continue  # a charge right after a charge (or first, at a full start) adds nothing
-        if schedule_route(inst, k, [*kept, node]).feasible:
+        if schedule_route(inst, k, [*kept, node], hover_wait_w).feasible:
             kept.append(node)
     while kept and inst.is_station(kept[-1]):
         kept.pop()  # a last charge serves no task
@@ -188,7 +192,8 @@ class OraclePolicy:
         snap = scenario_snapshot(scenario)
         self._releases = {t.id: t.release_s for t in snap.tasks}
         inst = build_instance(snap, self.config.routing, tasks=snap.tasks)
-        if self.config.replan:
+        method = self.config.method
+        if method == "rolling":
             self._rolling = ClairvoyantRolling(
                 OrtoolsConfig(limit_s=self.config.replan_limit_s, routing=self.config.routing),
                 snap.tasks,
@@ -198,8 +203,22 @@ class OraclePolicy:
             routes0 = seeded.routes if seeded is not None else ()
             served = sum(1 for r in routes0 for x in r if inst.is_task(x))
             self.planned = PlannedValue(len(inst.tasks), served, served, 0, time.perf_counter() - started)
-            log.info("oracle plan: %s", self.planned)
-            return
+        elif method == "trips":
+            items, solved = self._plan_trips(snap, inst, started + self.config.limit_s)
+            self.routes = {vid: deque(r) for vid, r in items.items()}
+            self.planned = PlannedValue(
+                tasks_total=len(inst.tasks),
+                tasks_solved=solved,
+                tasks_planned=sum(1 for r in items.values() for x in r if not x.startswith(_STATION)),
+                station_visits=sum(1 for r in items.values() for x in r if x.startswith(_STATION)),
+                solve_s=time.perf_counter() - started,
+            )
+        else:
+            self._plan_visits(inst, started)
+        log.info("oracle plan: %s", self.planned)
+
+    def _plan_visits(self, inst: RoutingInstance, started: float) -> None:
+        """One model with station visits inside routes and pad capacity."""
         model = RoutingModel(inst, "time", self.config.station_copies, depart_after_release=True)
         plan = model.solve(self.config.limit_s)
         raw = plan.routes if plan is not None else tuple(() for _ in inst.starts)
@@ -217,7 +236,103 @@ class OraclePolicy:
             station_visits=sum(1 for r in routes for x in r if inst.is_station(x)),
             solve_s=time.perf_counter() - started,
         )
-        log.info("oracle plan: %s", self.planned)
+
+    def _plan_trips(
+        self, snap: FleetSnapshot, inst0: RoutingInstance, deadline: float
+    ) -> tuple[dict[str, list[str]], int]:
+        """Trip by trip: route every vehicle on one charge over the tasks left, then send each
+        to charge at the station it reaches first (pads booked first come, first served, the
+        charge from its planned arrival soc), and route the next trip from there."""
+        cfg = self.config.routing
+        hover_w = spec_costs(snap.spec).hover_w
+        remaining = list(snap.tasks)
+        starts = list(inst0.starts)
+        items: dict[str, list[str]] = {s.vehicle_id: [] for s in starts}
+        pads = {st.id: [0.0] * st.pads for st in snap.stations}
+        solved = 0
+        for trip in range(MAX_TRIPS):
+            if not remaining:
+                break
+            inst = build_instance(snap, cfg, tasks=remaining, starts=starts)
+            share = max(0.05, (deadline - time.perf_counter()) / (MAX_TRIPS - trip))
+            model = RoutingModel(inst, "time", 0, depart_after_release=True, max_span_s=self.config.trip_s)
+            plan = model.solve(share)
+            if plan is None:
+                break
+            solved += sum(1 for r in plan.routes for x in r if inst.is_task(x))
+            served: set[str] = set()
+            next_starts = []
+            for k, start in enumerate(starts):
+                route = repair_route(inst, k, plan.routes[k], hover_w)
+                items[start.vehicle_id].extend(inst.task_of(x).id for x in route)
+                served.update(inst.task_of(x).id for x in route)
+                nxt = self._recharged(snap, inst, k, route, hover_w, pads)
+                if nxt is not None and nxt.station_id is not None:
+                    items[start.vehicle_id].append(_STATION + nxt.station_id)
+                next_starts.append(nxt if nxt is not None else start)
+            if not served:
+                break
+            remaining = [t for t in remaining if t.id not in served]
+            starts = next_starts
+        for seq in items.values():
+            while seq and seq[-1].startswith(_STATION):
+                seq.pop()  # a last charge serves no task
+        return items, solved
+
+    @staticmethod
+    def _recharged(
+        snap: FleetSnapshot,
+        inst: RoutingInstance,
+        k: int,
+        route: Sequence[int],
+        hover_w: float,
+        pads: dict[str, list[float]],
+    ) -> VehicleStart | None:
+        """Start k after its route and a charge (None: nothing to charge for)."""
+        start, cfg = inst.starts[k], inst.config
+        cap_j = start.capacity_wh * J_PER_WH
+        if route:
+            sched = schedule_route(inst, k, route, hover_w)
+            last = route[-1]
+            ready = sched.arrival_s[-1] + float(inst.service_s[last])
+            left_j = sched.energy_left_j[-1]
+        else:
+            if start.soc >= cfg.charge_target_soc - 0.01:
+                return None
+            last, ready, left_j = k, start.time_s, float(inst.energy_budget_j[k])
+        best: tuple[float, int] | None = None
+        for node in inst.station_nodes:
+            arrive = ready + float(inst.travel_s[last, node])
+            if math.isfinite(arrive) and (best is None or arrive < best[0]):
+                best = (arrive, node)
+        if best is None:
+            return None
+        arrive, node = best
+        station = inst.station_of(node)
+        target = float(inst.station_target_soc[node - inst.station_nodes.start])
+        soc = min(1.0, max(0.0, cfg.reserve_soc + (left_j - float(inst.energy_j[last, node])) / cap_j))
+        free = pads[station.id]
+        p = int(np.argmin(free))
+        begin = max(arrive, free[p])
+        done = begin + charge_time_s(
+            soc,
+            min(target, 0.99) if station.swap_time_s is None else target,
+            start.capacity_wh,
+            station.charger,
+        )
+        free[p] = done
+        return VehicleStart(
+            start.vehicle_id,
+            start.fleet_index,
+            False,
+            done,
+            station.east_m,
+            station.north_m,
+            0.0,
+            max(soc, target),
+            start.capacity_wh,
+            station.id,
+        )
 
     # ---- flying it
 
@@ -326,7 +441,8 @@ class ClairvoyantRolling(OrtoolsPolicy):
 OPTIONS = (
     "limit",
     "copies",
-    "replan",
+    "method",
+    "trip",
     "replan_limit",
     "lookahead",
     "reserve",
@@ -342,7 +458,8 @@ def config_from_options(options: Mapping[str, str]) -> OracleConfig:
     return OracleConfig(
         limit_s=get_float(options, "limit", base.limit_s, min_value=0.1, max_value=3600.0),
         station_copies=get_int(options, "copies", base.station_copies, min_value=0),
-        replan=get_bool(options, "replan", base.replan),
+        method=get_choice(options, "method", base.method, ("trips", "visits", "rolling")),
+        trip_s=get_float(options, "trip", base.trip_s, min_value=60.0),
         replan_limit_s=get_float(
             options, "replan_limit", base.replan_limit_s, min_value=0.01, max_value=60.0
         ),
@@ -356,5 +473,5 @@ def config_from_options(options: Mapping[str, str]) -> OracleConfig:
 
 
 def make_policy(options: Mapping[str, str]) -> OraclePolicy:
-    """`oracle[:limit=S,copies=K,replan=true|false,replan_limit=S,reserve=SOC,energy_margin=X,time_margin=X]`."""
+    """`oracle[:limit=S,copies=K,method=trips|visits|rolling,replan_limit=S,reserve=SOC,energy_margin=X,time_margin=X]`."""
     return OraclePolicy(config_from_options(options))

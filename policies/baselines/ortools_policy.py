@@ -67,6 +67,7 @@ class OrtoolsConfig:
     """How the policy plans; every field is an option of `make_policy`."""
 
     limit_s: float = 0.2
+    search: str = "gls"  # gls | descent
     speed: str = "cruise"  # cruise | fast | slack
     fast_slack_s: float = 60.0
     cost: str = "time"  # time | energy
@@ -93,6 +94,7 @@ class RoutingModel:
         cost: str = "time",
         station_copies: int = 0,
         depart_after_release: bool = False,
+        max_span_s: float | None = None,
     ) -> None:
         self.inst = inst
         # Model nodes: the instance's starts and tasks, `station_copies` copies of each
@@ -124,6 +126,9 @@ class RoutingModel:
         self._add_dimensions(cost, big_e)
         if depart_after_release:
             self._depart_after_release()
+        if max_span_s is not None:  # every route ends within this long of its start
+            for k in range(nv):
+                self.time_dim.SetSpanUpperBoundForVehicle(int(max_span_s / TIME_UNIT_S), k)
         if self.is_station.any():
             self._pad_capacity()
 
@@ -229,10 +234,17 @@ class RoutingModel:
             pads = inst.station_of(node).pads
             solver.Add(solver.Cumulative(intervals, [1] * len(intervals), pads, f"pads{node}"))
 
-    def solve(self, limit_s: float, initial: Sequence[Sequence[int]] | None = None) -> SolvedPlan | None:
+    def solve(
+        self, limit_s: float, initial: Sequence[Sequence[int]] | None = None, search: str = "gls"
+    ) -> SolvedPlan | None:
+        """Search for at most `limit_s` seconds: guided local search (`gls`) uses all of it;
+        `descent` stops at the first local optimum (load-independent, usually much sooner)."""
         params = pywrapcp.DefaultRoutingSearchParameters()
         params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PARALLEL_CHEAPEST_INSERTION
-        params.local_search_metaheuristic = routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH
+        meta = routing_enums_pb2.LocalSearchMetaheuristic
+        params.local_search_metaheuristic = (
+            meta.GUIDED_LOCAL_SEARCH if search == "gls" else meta.GREEDY_DESCENT
+        )
         params.time_limit.FromMilliseconds(max(1, int(limit_s * 1000)))
         routing = self.routing
         solution = None
@@ -284,9 +296,10 @@ def solve_instance(
     cost: str = "time",
     station_copies: int = 0,
     initial: Sequence[Sequence[int]] | None = None,
+    search: str = "gls",
 ) -> SolvedPlan | None:
     """Solve once; None when OR-Tools finds no solution (it always can: every task may drop)."""
-    return RoutingModel(inst, cost, station_copies).solve(limit_s, initial)
+    return RoutingModel(inst, cost, station_copies).solve(limit_s, initial, search)
 
 
 class OrtoolsPolicy:
@@ -367,7 +380,9 @@ class OrtoolsPolicy:
         """One solve of the epoch's instance, warm-started from `previous` (the hook another
         solver overrides: `pyvrp` re-uses this rolling horizon with PyVRP)."""
         copies = self.config.station_copies if self.config.charge == "visits" else 0
-        return solve_instance(inst, self.config.limit_s, self.config.cost, copies, previous)
+        return solve_instance(
+            inst, self.config.limit_s, self.config.cost, copies, previous, self.config.search
+        )
 
     @staticmethod
     def _ids(inst: RoutingInstance, route: Sequence[int]) -> tuple[str, ...]:
@@ -416,6 +431,7 @@ class OrtoolsPolicy:
 
 OPTIONS = (
     "limit",
+    "search",
     "speed",
     "fast_slack",
     "cost",
@@ -439,6 +455,7 @@ def config_from_options(options: Mapping[str, str], policy: str = "ortools") -> 
     )
     return OrtoolsConfig(
         limit_s=get_float(options, "limit", base.limit_s, min_value=0.01, max_value=600.0),
+        search=get_choice(options, "search", base.search, ("gls", "descent")),
         speed=get_choice(options, "speed", base.speed, ("cruise", "fast", "slack")),
         fast_slack_s=get_float(options, "fast_slack", base.fast_slack_s, min_value=0.0),
         cost=get_choice(options, "cost", base.cost, ("time", "energy")),

@@ -447,11 +447,16 @@ class RouteSchedule:
         return not self.violations
 
 
-def schedule_route(inst: RoutingInstance, k: int, route: Sequence[int]) -> RouteSchedule:
+def schedule_route(
+    inst: RoutingInstance, k: int, route: Sequence[int], hover_wait_w: float = 0.0
+) -> RouteSchedule:
     """Fly start `k`'s route (task and station nodes, start and end excluded) through the
     instance's matrices: leave each node when its service ends, but not before the next
-    task's release; arrive within the window; a station visit charges to its target."""
+    task's release; arrive within the window; a station visit charges to its target.
+    With `hover_wait_w` (W, chemical), waiting airborne for a release (at a task, or at an
+    airborne start) draws that power, with the energy margin; waiting landed is free."""
     prev, ready = k, inst.starts[k].time_s
+    airborne = not inst.starts[k].on_ground
     left = float(inst.energy_budget_j[k])
     arrivals: list[float] = []
     lefts: list[float] = []
@@ -463,6 +468,8 @@ def schedule_route(inst: RoutingInstance, k: int, route: Sequence[int]) -> Route
         depart = max(ready, float(inst.window_open_s[node]))
         arrive = depart + float(inst.travel_s[prev, node])
         left -= float(inst.energy_j[prev, node])
+        if airborne and depart > ready:
+            left -= (depart - ready) * hover_wait_w * inst.config.energy_margin
         if not math.isfinite(arrive):
             problems.append(f"leg {prev} → {node} cannot be flown")
         elif arrive > inst.window_close_s[node] + 1e-6:
@@ -475,6 +482,7 @@ def schedule_route(inst: RoutingInstance, k: int, route: Sequence[int]) -> Route
         lefts.append(left)
         ready = arrive + float(inst.service_s[node])
         prev = node
+        airborne = inst.is_task(node)
     end_left = left - float(inst.energy_j[prev, inst.end_node])
     if end_left < -1e-6:
         problems.append(f"no way home after node {prev}: short by {-end_left:.0f} J")
