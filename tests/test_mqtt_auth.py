@@ -318,6 +318,8 @@ async def test_client_certificates_get_in_as_their_common_name(shipped: Shipped)
         await until(lambda: len(got) == 1, "the submit over TLS")
     assert got[0].payload == b"over TLS"
     assert shipped.denied("dispatch-demo", forged_topic)
+    # User and client id are the certificate's common name, whatever the client asked for.
+    assert "as dispatch-demo (p2, c1, k60, u'dispatch-demo')" in shipped.broker.log_text()
 
 
 async def test_tls_refuses_missing_and_foreign_certificates_and_plain_mqtt(
@@ -394,5 +396,5 @@ async def test_the_daemon_over_tls_with_its_certificate_end_to_end(
         assert status.state == "accepted"
         await until(lambda: len(seen) >= 1, "the observer sees the task's status")
     assert b'"id":"tls-1"' in (seen[0].payload if isinstance(seen[0].payload, bytes) else b"")
-    # The daemon logged in as its certificate's common name.
-    assert "u'uavsched-demo'" in shipped.broker.log_text() or "as uavsched-demo" in shipped.broker.log_text()
+    # The daemon is its certificate's common name, as user and as client id.
+    assert "as uavsched-demo (p2, c0, k10, u'uavsched-demo')" in shipped.broker.log_text()
