@@ -24,8 +24,15 @@ tests/test_features_equivalence.py (same forward), for a before/after in one run
 `--clock cpu` times with the thread's CPU clock instead of the wall clock, which
 a machine shared with other work disturbs less.
 
+`--baselines SPEC …` (or `--baselines all`: every registered policy that loads) also
+times each named policy's `decide()` on the same snapshots, in episode order, one
+policy after another (`--baseline-repeats` passes; a stateful planner keeps its plan
+between snapshots as in an episode, so a solver that reuses its plan when nothing
+changed shows it); the clairvoyant oracle's one-off `plan_episode` is timed apart.
+
 Run:  .venv/bin/python benchmarks/bench_decision.py [--n 50] [--seed 0] [--repeats 5]
           [--scenario multi_constraint] [--reference] [--clock wall|cpu]
+          [--baselines all | SPEC ...] [--baseline-repeats 1]
 """
 
 from __future__ import annotations
@@ -97,12 +104,19 @@ def random_policy(scenario: str, n: int, seed: int, out_dir: Path) -> AhSmdpPoli
     agent = RnnAgent(features.obs_dim, features.n_actions, config.hidden_dim)
     micro = MicroQNet(MICRO_OBS_DIM, N_MICRO_ACTIONS, config.micro_hidden_dim)
     save_checkpoint(out_dir, config, {"agent": agent, "micro": micro}, {}, 0, 0.0, {}, "bench_decision")
-    return load_policy(out_dir)
+    return _as_ahsmdp(load_policy(out_dir))
+
+
+def _as_ahsmdp(policy: object) -> AhSmdpPolicy:
+    # The stage-by-stage timing reads the AH-SMDP policy's parts (featurizer, agent, decoder).
+    if not isinstance(policy, AhSmdpPolicy):
+        raise TypeError(f"expected an AH-SMDP checkpoint, got {type(policy).__name__}")
+    return policy
 
 
 def load_ahsmdp(scenario: str, n: int, seed: int, tmp: Path) -> tuple[AhSmdpPolicy, str]:
     if is_checkpoint(PRETRAINED_POLICY):
-        return load_policy(PRETRAINED_POLICY), f"shipped checkpoint {PRETRAINED_POLICY}"
+        return _as_ahsmdp(load_policy(PRETRAINED_POLICY)), f"shipped checkpoint {PRETRAINED_POLICY}"
     return (
         random_policy(scenario, n, seed, tmp),
         f"randomly initialised network, default TrainConfig ({PRETRAINED_POLICY} not found)",
@@ -237,7 +251,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if reference is not None:
         speedup = table["ref_featurize"]["median_ms"] / table["featurize"]["median_ms"]
         print(f"  featurize speed-up over the frozen reference (median): {speedup:.2f}x")
+    specs = getattr(args, "baselines", None) or []
+    baselines = time_baselines(args, snapshots, specs, clock) if specs else {}
     return {
+        **({"baselines": baselines} if baselines else {}),
         "bench": "decision",
         "scenario": args.scenario,
         "n": args.n,
@@ -251,6 +268,49 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def baseline_specs(names: list[str]) -> list[str]:
+    """`all` expands to every registered name that loads (greedy+micro with the shipped checkpoint)."""
+    if names != ["all"]:
+        return names
+    from policies.registry import REGISTRY, is_available
+
+    return [f"{n}:pretrained" if n == "greedy+micro" else n for n in REGISTRY if is_available(n)]
+
+
+def time_baselines(
+    args: argparse.Namespace, snapshots: list[FleetSnapshot], specs: list[str], clock: Callable[[], float]
+) -> dict[str, dict[str, float]]:
+    """Per policy: median, p99 and mean ms of `decide()` over the snapshots, and the ratio to greedy."""
+    from policies.registry import load
+
+    scenario = generate(args.scenario, args.n, args.seed)
+    repeats = getattr(args, "baseline_repeats", 1)
+    out: dict[str, dict[str, float]] = {}
+    print(f"\n  {'decide() per snapshot':<34} {'median ms':>10} {'p99 ms':>10} {'mean ms':>10}")
+    for spec in baseline_specs(specs):
+        policy = load(spec)
+        stats = Stats()
+        plan_s = 0.0
+        for _ in range(repeats):
+            policy.reset(args.seed)
+            planner = getattr(policy, "plan_episode", None)
+            if planner is not None:  # the oracle plans the whole episode once, up front
+                t0 = clock()
+                planner(scenario)
+                plan_s = clock() - t0
+            for snap in snapshots:
+                t0 = clock()
+                policy.decide(snap)
+                stats.add(spec, clock() - t0)
+        out[spec] = {k: round(v, 4) for k, v in stats.summary(spec).items()}
+        if planner is not None:
+            out[spec]["plan_episode_s"] = round(plan_s, 3)
+        s = out[spec]
+        extra = f"  (+ plan_episode {plan_s:.1f} s)" if planner is not None else ""
+        print(f"  {spec:<34} {s['median_ms']:>10.3f} {s['p99_ms']:>10.3f} {s['mean_ms']:>10.3f}{extra}")
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -261,6 +321,8 @@ def main() -> None:
     parser.add_argument("--scenario", default="multi_constraint")
     parser.add_argument("--reference", action="store_true", help="also time the frozen pre-optimisation code")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    parser.add_argument("--baselines", nargs="*", default=[], help="policy specs to time, or 'all'")
+    parser.add_argument("--baseline-repeats", type=int, default=1, help="passes for --baselines")
     args = parser.parse_args()
     print(json.dumps(run(args)))
 

@@ -38,3 +38,25 @@ def test_bench_decision_smoke(capsys: pytest.CaptureFixture[str]) -> None:
     text = capsys.readouterr().out
     assert "AH-SMDP weights:" in text
     assert "AH-SMDP / greedy" in text
+
+
+def test_bench_decision_times_the_named_baselines(capsys: pytest.CaptureFixture[str]) -> None:
+    bench = load_bench()
+    args = argparse.Namespace(
+        n=3,
+        seed=0,
+        repeats=1,
+        scenario="baseline",
+        reference=False,
+        clock="cpu",
+        baselines=["greedy-fast", "pyvrp:iters=5"],
+        baseline_repeats=1,
+    )
+    out = bench.run(args)
+    assert set(out["baselines"]) == {"greedy-fast", "pyvrp:iters=5"}
+    for timing in out["baselines"].values():
+        assert timing["median_ms"] > 0
+        assert timing["p99_ms"] >= timing["median_ms"]
+    assert "pyvrp:iters=5" in capsys.readouterr().out
+    assert bench.baseline_specs(["greedy"]) == ["greedy"]
+    assert "greedy+micro:pretrained" in bench.baseline_specs(["all"])
