@@ -442,6 +442,12 @@ def render_docs() -> str:
         )
     lines += [
         "",
+        "Who may publish and read which topic is the broker's to enforce, with one user per",
+        "program: the daemon alone publishes the daemon → clients topics, a fleet's submitters",
+        "publish only its `tasks/submit` and `tasks/cancel` and read the answers, observers only",
+        'read. docs/operations.md ("MQTT authorisation") explains the model; `examples/mosquitto/`',
+        "has the mosquitto config and ACL.",
+        "",
         "## Submitting a task",
         "",
         "1. Subscribe to `tasks/<id>/status` (QoS 1), then publish a `TaskSubmit` on `tasks/submit`.",
