@@ -176,6 +176,7 @@ class Daemon:
         self._intake: dict[str, NewTask] = {}
         self._intake_ready = asyncio.Event()
         self._wake_timer: asyncio.TimerHandle | None = None
+        self._last_pass_s = -math.inf  # monotonic start of the last dispatch pass
         self.intake_batch_max = INTAKE_BATCH_MAX  # 1: a transaction per submission (benchmark baseline)
         self._open_count = len(self.store.open_tasks())
         # Changes of state the store could not write yet (disk full): applied in memory, written
@@ -378,12 +379,15 @@ class Daemon:
             if err.task_id is None or not self._answer_known(err.task_id, note):
                 self._reject(err.task_id, err.reason, topic)
             return
-        if self._answer_known(req.id):
+        if req.id in self._intake:  # answered when the burst it waits in is committed
+            self.intake_counts["duplicate"] += 1
             return
         reason = self._refusal(req, now)
         if reason is not None:
-            self._reject(req.id, reason)
+            if not self._answer_known(req.id):  # a stored id hears its status, not this refusal
+                self._reject(req.id, reason)
             return
+        # New, or stored before: the writer tells (a stored id is answered with its status).
         deadline_s = self._deadline_s(req, now)
         east, north = self.config.to_local(req.lat, req.lon)
         self._intake[req.id] = NewTask(
@@ -451,14 +455,27 @@ class Daemon:
                     if created:
                         self._open_count += 1
                         self.intake_counts["accepted"] += 1
-                    self._publish_status(stored)
+                        self._publish_status(stored)
+                    else:
+                        self.intake_counts["duplicate"] += 1
+                        self._publish_status(
+                            self._get(stored.id) or stored,
+                            note="duplicate submission; the task was stored before",
+                        )
                 self._wake_soon()
 
     def _wake_soon(self) -> None:
-        """Wake the dispatcher for new tasks within INTAKE_WAKE_S: a flood of submissions costs
-        one dispatch pass per interval, not one per burst (each pass reads every open task)."""
-        if self._wake_timer is None or self._wake_timer.cancelled():
-            self._wake_timer = asyncio.get_running_loop().call_later(INTAKE_WAKE_S, self._timed_wake)
+        """Wake the dispatcher for new tasks: at once, unless a pass ran in the last
+        INTAKE_WAKE_S; then at the end of that interval. A flood of submissions costs one
+        dispatch pass per interval, not one per burst (a pass with free vehicles reads every
+        open task); a lone submission is dispatched at once."""
+        if self._wake_timer is not None:
+            return
+        wait_s = self._last_pass_s + INTAKE_WAKE_S - time.monotonic()
+        if wait_s <= 0:
+            self._wake.set()
+        else:
+            self._wake_timer = asyncio.get_running_loop().call_later(wait_s, self._timed_wake)
 
     def _timed_wake(self) -> None:
         self._wake_timer = None
@@ -489,6 +506,10 @@ class Daemon:
         except PayloadError as err:
             self._reject(err.task_id, err.reason, topic)
             return
+        with contextlib.suppress(TimeoutError):  # a cancel right behind its submit: let it land
+            async with asyncio.timeout(5.0):
+                while req.id in self._intake:
+                    await asyncio.sleep(0.01)
         task = self._get(req.id)
         if task is None:
             self._reject(req.id, "no such task")
@@ -640,6 +661,7 @@ class Daemon:
                 log.exception("dispatch failed; trying again at the next wake-up")
 
     async def dispatch_once(self) -> None:
+        self._last_pass_s = time.monotonic()
         now = self.mission_now()
         if self._unwritten_log:
             self._write_unwritten()
@@ -684,10 +706,10 @@ class Daemon:
         )
 
     def _expire(self, now: float) -> None:
-        open_tasks = self._open_tasks()
-        self._open_count = len(open_tasks)
-        for task in open_tasks:
-            if task.deadline_s > now:
+        self._open_count = self.store.open_count()
+        for due in self.store.open_tasks(due_by_s=now):  # only those past their deadline: cheap
+            task = self._unwritten.get(due.id, due)
+            if task.state in TERMINAL or task.id in self._intake:
                 continue
             if task.state == TaskState.ACCEPTED:
                 self._set_state(task, TaskState.EXPIRED, None, "nobody could take it before its deadline")

@@ -251,6 +251,27 @@ def _task_from_row(row: sqlite3.Row) -> StoredTask:
     )
 
 
+def _accepted(task: NewTask, now_unix: float) -> StoredTask:
+    """The row `submit_many` just inserted, without reading it back."""
+    return StoredTask(
+        id=task.id,
+        lat_deg=float(task.lat_deg),
+        lon_deg=float(task.lon_deg),
+        alt_m=float(task.alt_m),
+        east_m=float(task.east_m),
+        north_m=float(task.north_m),
+        release_s=float(task.release_s),
+        deadline_s=float(task.deadline_s),
+        service_s=float(task.service_s),
+        priority=int(task.priority),
+        state=TaskState.ACCEPTED,
+        vehicle_id=None,
+        reason=None,
+        created_unix=now_unix,
+        updated_unix=now_unix,
+    )
+
+
 def _event_from_row(row: sqlite3.Row) -> TaskEvent:
     mission_s = row["mission_s"]
     return TaskEvent(
@@ -417,12 +438,8 @@ class TaskStore:
         out: list[tuple[StoredTask, bool]] = []
         with self._transaction() as db:
             for task in tasks:
-                row = db.execute(f"SELECT {_TASK_COLUMNS} FROM tasks WHERE id = ?", (task.id,)).fetchone()
-                if row is not None:
-                    out.append((_task_from_row(row), False))
-                    continue
-                db.execute(
-                    f"INSERT INTO tasks ({_TASK_COLUMNS}) "
+                cursor = db.execute(
+                    f"INSERT OR IGNORE INTO tasks ({_TASK_COLUMNS}) "
                     "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, NULL, NULL, ?, ?)",
                     (
                         task.id,
@@ -440,8 +457,14 @@ class TaskStore:
                         now,
                     ),
                 )
+                if cursor.rowcount == 0:  # stored before (or twice in this burst), or refused
+                    row = db.execute(f"SELECT {_TASK_COLUMNS} FROM tasks WHERE id = ?", (task.id,)).fetchone()
+                    if row is None:  # OR IGNORE also skips a row the schema's checks refuse
+                        raise StoreError(f"{self.path}: task store write failed: task {task.id!r} refused")
+                    out.append((_task_from_row(row), False))
+                    continue
                 self._record(db, task.id, TaskState.ACCEPTED, None, None, now, mission_s)
-                out.append((self._get(db, task.id), True))
+                out.append((_accepted(task, now), True))
         return out
 
     def limit_size(self, max_bytes: int | None) -> None:
@@ -525,10 +548,21 @@ class TaskStore:
         rows = self._rows(f"SELECT {_TASK_COLUMNS} FROM tasks WHERE id = ?", (task_id,))
         return _task_from_row(rows[0]) if rows else None
 
-    def open_tasks(self) -> list[StoredTask]:
-        """The tasks not yet in a terminal state, by release time then id."""
-        rows = self._rows(f"SELECT {_TASK_COLUMNS} FROM tasks WHERE state NOT IN ({_TERMINAL_SQL}) {_ORDER}")
+    def open_tasks(self, *, due_by_s: float | None = None) -> list[StoredTask]:
+        """The tasks not yet in a terminal state, by release time then id; with `due_by_s`,
+        only those whose deadline is at or before it."""
+        where = f"state NOT IN ({_TERMINAL_SQL})"
+        if due_by_s is None:
+            rows = self._rows(f"SELECT {_TASK_COLUMNS} FROM tasks WHERE {where} {_ORDER}")
+        else:
+            rows = self._rows(
+                f"SELECT {_TASK_COLUMNS} FROM tasks WHERE {where} AND deadline_s <= ? {_ORDER}", (due_by_s,)
+            )
         return [_task_from_row(r) for r in rows]
+
+    def open_count(self) -> int:
+        """How many tasks are not yet in a terminal state."""
+        return int(self._rows(f"SELECT COUNT(*) FROM tasks WHERE state NOT IN ({_TERMINAL_SQL})")[0][0])
 
     def tasks(self, state: TaskState | None = None) -> list[StoredTask]:
         """All tasks, or those in `state`, by release time then id."""

@@ -45,7 +45,7 @@ async def test_a_full_store_refuses_new_work_keeps_flying_and_recovers(
     assert "full" in refusal.reason  # SQLite's own words: database or disk is full
     # What it holds it still serves: a resubmission is answered from the store...
     again = await submit(daemon, held)
-    assert again.state in ("assigned", "in_progress")
+    assert again.state in ("assigned", "in_progress", "completed"), again
     # ...and the vehicle flies the task to the end.
     await wait_until(lambda: mock.mission_state == MISSION_STATE_COMPLETE, 60.0, what="held flown")
     assert daemon.bus.connected
@@ -53,7 +53,8 @@ async def test_a_full_store_refuses_new_work_keeps_flying_and_recovers(
 
     daemon.store.limit_size(None)  # space is back
     await status_log.wait_state("held", "completed", 30.0)
-    check_sequence(status_log.states("held"))
+    changes = [m["state"] for m in status_log.by_task["held"] if "duplicate" not in (m.get("reason") or "")]
+    check_sequence(changes)  # the answers to resubmissions aside
     stored = daemon.store.get("held")
     assert stored is not None
     assert stored.state is TaskState.COMPLETED
