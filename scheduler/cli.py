@@ -523,10 +523,12 @@ def _load_faults(path: Path) -> FaultConfig | dict[int, FaultConfig]:
         raise ValueError(f"{path}: invalid faults: {format_validation_error(e)}") from e
 
 
-# train / evaluate live in their own module (they pull in torch only when run).
+# train / evaluate (and experiments) live in their own modules (torch is imported only when run).
+from scheduler.cli_experiments import register as _register_experiments  # noqa: E402
 from scheduler.cli_learn import register as _register_learning  # noqa: E402
 
 _register_learning(app, _fail)
+_register_experiments(app, _fail)
 
 
 def main() -> None:

@@ -1,0 +1,139 @@
+"""Sweeps: jobs on a process pool (or Ray), one result file per job, reruns skip, failures reported."""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from rich.console import Console
+from typer.testing import CliRunner
+
+from experiments.baselines_table import read_cached
+from experiments.profiles import PROFILES, run_profile
+from experiments.sweep import FAILED, Job, code_version, grid, run_sweep
+from policies.sim.paired import play
+from scheduler.cli import app
+
+QUIET = Console(file=io.StringIO(), width=120)
+
+
+def _metrics_sans_wall(path: Path) -> dict[str, float]:
+    raw = json.loads(path.read_text(encoding="utf-8"))["metrics"]
+    return {k: v for k, v in raw.items() if k != "wall_s"}
+
+
+def test_jobs_grid_key_and_command() -> None:
+    jobs = grid(["greedy", "ortools:limit=0.5"], [("temporal", 3), ("baseline", 10)], [1, 2])
+    assert len(jobs) == 8
+    job = Job("ortools:limit=0.5", "temporal", 3, 7)
+    assert job.key == "ortools_limit_0.5/temporal-n3-s7"
+    assert (
+        job.command
+        == "uavsched simulate --policy ortools:limit=0.5 --scenario temporal --n 3 --seed 7 --json"
+    )
+    assert job.result_path(Path("out")) == Path("out/episodes/ortools_limit_0.5/temporal-n3-s7.json")
+
+
+def test_a_sweep_writes_one_result_per_job_and_a_rerun_skips(tmp_path: Path) -> None:
+    jobs = grid(["greedy"], [("temporal", 3), ("multi_constraint", 3)], [100, 101])
+    report = run_sweep(jobs, tmp_path, workers=1, console=QUIET)
+    assert (report.total, report.played, report.skipped, report.failed) == (4, 4, 0, [])
+    version = code_version()
+    for job in jobs:
+        path = job.result_path(tmp_path)
+        payload = json.loads(path.read_text(encoding="utf-8"))
+        assert (payload["policy"], payload["scenario"], payload["n"], payload["seed"]) == (
+            job.policy,
+            job.scenario,
+            job.n,
+            job.seed,
+        )
+        assert payload["commit"] == version
+        assert payload["command"] == job.command
+        assert read_cached(path) is not None  # the baselines table reads it as its own
+        direct = play(job.policy, job.scenario, job.n, job.seed).as_dict()
+        assert _metrics_sans_wall(path) == {k: v for k, v in direct.items() if k != "wall_s"}
+    stamps = {j: j.result_path(tmp_path).stat().st_mtime_ns for j in jobs}
+    again = run_sweep([*jobs, Job("greedy", "temporal", 3, 102)], tmp_path, workers=1, console=QUIET)
+    assert (again.total, again.played, again.skipped) == (5, 1, 4)
+    assert {j: j.result_path(tmp_path).stat().st_mtime_ns for j in jobs} == stamps
+
+
+def test_a_failing_job_is_reported_with_its_log_and_the_sweep_goes_on(tmp_path: Path) -> None:
+    good = Job("greedy", "temporal", 3, 100)
+    bad = Job("no-such-policy", "temporal", 3, 100)
+    worse = Job("greedy", "no-such-scenario", 3, 100)
+    report = run_sweep([bad, good, worse], tmp_path, workers=1, console=QUIET)
+    assert report.played == 1
+    assert sorted(report.failed) == sorted([bad.key, worse.key])
+    assert good.result_path(tmp_path).is_file()
+    assert not bad.result_path(tmp_path).exists()
+    logs = sorted((tmp_path / FAILED).iterdir())
+    assert len(logs) == 2
+    text = (tmp_path / FAILED / f"{bad.key.replace('/', '__')}.log").read_text(encoding="utf-8")
+    assert "Traceback" in text
+    assert "no-such-policy" in text
+    assert bad.command in text
+    # Failed jobs are not marked done: the next run tries them again.
+    assert run_sweep([bad, good], tmp_path, workers=1, console=QUIET).failed == [bad.key]
+
+
+@pytest.mark.slow
+def test_quick_profile_end_to_end_on_a_process_pool(tmp_path: Path) -> None:
+    out = tmp_path / "reports"
+    result = CliRunner().invoke(app, ["experiments", "--profile", "quick", "--out", str(out), "--jobs", "2"])
+    assert result.exit_code == 0, result.output
+    profile = PROFILES["quick"]
+    summary = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+    assert summary["played"] == len(profile.jobs())
+    assert summary["failed"] == []
+    assert summary["backend"] == "process-pool"
+    for job in profile.jobs():
+        assert job.result_path(out).is_file()
+        assert str(job.result_path(out).relative_to(out)) in summary["results"]
+    table = (out / "summary.md").read_text(encoding="utf-8")
+    for policy in profile.policies:
+        assert f"| {policy} |" in table
+    assert "(missing episodes)" not in table
+    # The pool gives what one process gives, job for job.
+    serial = tmp_path / "serial"
+    run_profile(profile, serial, workers=1, console=QUIET)
+    for job in profile.jobs():
+        assert _metrics_sans_wall(job.result_path(out)) == _metrics_sans_wall(job.result_path(serial))
+    rerun = CliRunner().invoke(app, ["experiments", "--profile", "quick", "--out", str(out), "--jobs", "2"])
+    assert rerun.exit_code == 0
+    assert f"0 played, {len(profile.jobs())} already done" in rerun.output
+
+
+def test_unknown_profile_is_a_clean_error(tmp_path: Path) -> None:
+    result = CliRunner().invoke(app, ["experiments", "--profile", "nope", "--out", str(tmp_path)])
+    assert result.exit_code == 2
+    assert "unknown profile 'nope'" in result.output
+
+
+def test_ray_address_without_ray_says_how_to_get_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as on a machine without it
+    with pytest.raises(RuntimeError, match=r"uavsched\[ray\]"):
+        run_sweep(
+            [Job("greedy", "temporal", 3, 100)], tmp_path, workers=1, ray_address="local", console=QUIET
+        )
+    result = CliRunner().invoke(
+        app, ["experiments", "--profile", "quick", "--out", str(tmp_path), "--ray-address", "local"]
+    )
+    assert result.exit_code == 2
+    assert "uavsched[ray]" in result.output
+
+
+@pytest.mark.slow
+def test_ray_matches_the_pool(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    profile = PROFILES["quick"]
+    run_profile(profile, tmp_path / "pool", workers=2, console=QUIET)
+    run_profile(profile, tmp_path / "ray", workers=2, ray_address="local", console=QUIET)
+    for job in profile.jobs():
+        assert _metrics_sans_wall(job.result_path(tmp_path / "ray")) == _metrics_sans_wall(
+            job.result_path(tmp_path / "pool")
+        )
