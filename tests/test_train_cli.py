@@ -146,3 +146,62 @@ def test_train_unknown_scenario(tmp_path: Path) -> None:
 
 def test_train_bad_episodes(tmp_path: Path) -> None:
     _usage_error(["train", "--out", str(tmp_path / "never"), "--episodes", "0"], "--episodes")
+
+
+@pytest.mark.parametrize(
+    ("algo", "alignment", "policy_type"),
+    [("mappo", "fixed", "PpoPolicy"), ("ippo", "fixed", "PpoPolicy"), ("smdp", "async", "FlatSmdpPolicy")],
+)
+def test_train_each_learned_baseline_writes_a_loadable_checkpoint(
+    algo: str, alignment: str, policy_type: str, tmp_path: Path
+) -> None:
+    from policies.registry import load
+
+    out = tmp_path / algo
+    args = [
+        "train",
+        "--algo",
+        algo,
+        "--out",
+        str(out),
+        "--episodes",
+        "4",
+        "--scenario",
+        "baseline",
+        "--n",
+        "3",
+    ]
+    result = _invoke(args)
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert "trained 4 episodes" in result.stdout
+    manifest = load_manifest(out)
+    assert manifest.algorithm == algo
+    assert manifest.config.algo == algo
+    assert manifest.config.env.alignment == alignment
+    assert manifest.config.env.micro is False
+    assert manifest.episodes_trained == 4
+    assert manifest.command.startswith("uavsched ")
+    with (out / "metrics.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["episode"] for r in rows] == ["0", "1", "2", "3"]
+    assert any(float(r["macro_loss"]) != 0.0 for r in rows)  # it learned something
+    policy = load(out)
+    assert type(policy).__name__ == policy_type
+    assert policy.name.startswith(algo + ":")
+
+
+@pytest.mark.parametrize(
+    ("algo", "option", "reason"),
+    [
+        ("mappo", ["--no-hierarchy"], "--no-hierarchy does not apply to --algo mappo"),
+        ("ippo", ["--no-micro"], "no micro level"),
+        ("smdp", ["--demo-episodes", "5"], "--demo-episodes does not apply"),
+        ("mappo", ["--updates-per-episode", "3"], "--updates-per-episode"),
+    ],
+)
+def test_train_refuses_options_the_algorithm_has_no_use_for(
+    algo: str, option: list[str], reason: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "never"
+    _usage_error(["train", "--algo", algo, "--out", str(out), "--episodes", "1", *option], reason)
+    assert not out.exists()
