@@ -55,6 +55,8 @@ M = mavlink2
 FULL_SOC = 0.99
 PARAM_LIST_BURST = 20  # PARAM_VALUEs per burst of a list download (PX4: 20 per loop on UDP)
 PARAM_LIST_PAUSE_S = 0.01
+PHYSICS_MIN_WALL_STEP_S = 0.002  # a physics step covers at least this much wall time
+PHYSICS_MIN_WAKE_S = 0.01  # the physics loop wakes at most 100 times a wall second
 # Messages whose target_component, when set, must be ours (PX4 ignores the others' traffic).
 _AUTOPILOT_COMPONENTS = (0, M.MAV_COMP_ID_AUTOPILOT1)
 
@@ -556,17 +558,19 @@ class MockVehicle:
 
     async def _physics_loop(self) -> None:
         loop = asyncio.get_running_loop()
-        dt_sim = self.setup.physics_dt_s
-        # Not faster than 500 Hz wall: at high speedups each step covers more sim time.
-        period = max(dt_sim / self.setup.speedup, 0.002)
+        speedup = self.setup.speedup
+        # Steps of physics_dt_s, coarser above 50x (no finer than 2 ms of wall time each); several
+        # steps per wake-up above 10x, since a wake-up costs as much as a step and the loop is shared.
+        max_step = max(self.setup.physics_dt_s, PHYSICS_MIN_WALL_STEP_S * speedup)
+        period = max(self.setup.physics_dt_s / speedup, PHYSICS_MIN_WAKE_S)
         last = loop.time()
         while True:
             await asyncio.sleep(period)
             now = loop.time()
-            todo = (now - last) * self.setup.speedup
+            todo = (now - last) * speedup
             last = now
             while todo > 1e-9:
-                step = min(todo, max(dt_sim, period * self.setup.speedup))
+                step = min(todo, max_step)
                 self.step(step)
                 todo -= step
             self.missions.poll()
