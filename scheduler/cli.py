@@ -12,7 +12,7 @@ import logging
 import time
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
@@ -37,6 +37,9 @@ from policies.errors import PolicyLoadError
 from policies.registry import POLICY_HELP, UnknownPolicyError, load
 from policies.sim import EpisodeMetrics, EventSimulator, TickSimulator
 from scheduler import demo as uavsched_demo
+
+if TYPE_CHECKING:
+    from scheduler.config import MqttConfig
 
 app = typer.Typer(
     name="uavsched",
@@ -351,6 +354,51 @@ def run(
         raise _fail(str(e)) from e
 
 
+def _submit_broker(
+    config_path: Path | None,
+    fleet_id: str | None,
+    mqtt_url: str,
+    login: dict[str, object],
+    tls_files: dict[str, object],
+) -> tuple[str, MqttConfig]:
+    """The fleet and the broker settings of `submit`: --config's `mqtt` (or --mqtt), with the
+    options given on top. A submitter logs in as itself, not as the daemon: a --username or
+    --password-file replaces both of the config's credentials."""
+    from pydantic import ValidationError
+
+    from mock_vehicle.scenarios.io import format_validation_error
+    from scheduler.config import ConfigError, MqttConfig, load_config
+
+    settings: dict[str, object] = {"url": mqtt_url}
+    if config_path is not None:
+        try:
+            cfg = load_config(config_path)
+        except ConfigError as e:
+            raise _fail(str(e)) from e
+        fleet = cfg.fleet_id
+        settings = cfg.mqtt.model_dump(exclude={"client_id"}, exclude_none=True)
+        if any(v is not None for v in login.values()):
+            settings = {
+                k: v for k, v in settings.items() if k not in ("username", "password", "password_file")
+            }
+    elif fleet_id is not None:
+        fleet = fleet_id
+    else:
+        raise _fail("give --config or --fleet")
+    settings.update({k: v for k, v in {**login, **tls_files}.items() if v is not None})
+    try:
+        mq = MqttConfig.model_validate(settings)
+        mq.password_value()
+    except ValidationError as e:
+        raise _fail(f"broker settings: {format_validation_error(e)}") from e
+    except ConfigError as e:
+        raise _fail(str(e)) from e
+    problems = mq.check_tls_files()
+    if problems:
+        raise _fail("; ".join(problems))
+    return fleet, mq
+
+
 @app.command()
 def submit(
     task_id: Annotated[str, typer.Option("--id", help="Task id (letters, digits, _ . -).")],
@@ -367,13 +415,23 @@ def submit(
     ] = None,
     fleet_id: Annotated[str | None, typer.Option("--fleet", help="Fleet id (without --config).")] = None,
     mqtt_url: Annotated[
-        str, typer.Option("--mqtt", help="Broker (without --config).")
+        str, typer.Option("--mqtt", help="Broker (without --config): mqtt://HOST[:PORT] or mqtts://…")
     ] = "mqtt://127.0.0.1:1883",
+    username: Annotated[
+        str | None, typer.Option("--username", help="MQTT user (a submitter's; overrides --config's).")
+    ] = None,
+    password_file: Annotated[
+        Path | None, typer.Option("--password-file", help="File holding that user's password.")
+    ] = None,
+    ca_file: Annotated[
+        Path | None, typer.Option("--ca-file", help="CA to verify an mqtts:// broker.")
+    ] = None,
+    cert_file: Annotated[Path | None, typer.Option("--cert-file", help="TLS client certificate.")] = None,
+    key_file: Annotated[Path | None, typer.Option("--key-file", help="Its private key.")] = None,
     timeout_s: Annotated[float, typer.Option("--timeout", help="How long to wait for an answer (s).")] = 10.0,
 ) -> None:
     """Submit one task over MQTT and print the daemon's answer (accepted, or rejected with the reason)."""
     import asyncio
-    from urllib.parse import urlparse
 
     from pydantic import ValidationError
 
@@ -381,23 +439,13 @@ def submit(
     from scheduler.mqtt_api import TaskSubmit
     from scheduler.submit import submit_task
 
-    username = password = None
-    if config_path is not None:
-        from scheduler.config import ConfigError, load_config
-
-        try:
-            cfg = load_config(config_path)
-        except ConfigError as e:
-            raise _fail(str(e)) from e
-        host, port, fleet = cfg.mqtt.host, cfg.mqtt.port, cfg.fleet_id
-        username, password = cfg.mqtt.username, cfg.mqtt.password_value()
-    else:
-        if fleet_id is None:
-            raise _fail("give --config or --fleet")
-        parsed = urlparse(mqtt_url)
-        if parsed.hostname is None:
-            raise _fail(f"{mqtt_url!r}: expected mqtt://HOST:PORT")
-        host, port, fleet = parsed.hostname, parsed.port or 1883, fleet_id
+    fleet, mq = _submit_broker(
+        config_path,
+        fleet_id,
+        mqtt_url,
+        {"username": username, "password_file": password_file},
+        {"ca_file": ca_file, "cert_file": cert_file, "key_file": key_file},
+    )
     try:
         task = TaskSubmit(
             id=task_id,
@@ -414,7 +462,19 @@ def submit(
         raise _fail(format_validation_error(e)) from e
     try:
         status = asyncio.run(
-            submit_task(host, port, fleet, task, username=username, password=password, timeout_s=timeout_s)
+            submit_task(
+                mq.host,
+                mq.port,
+                fleet,
+                task,
+                username=mq.username,
+                password=mq.password_value(),
+                timeout_s=timeout_s,
+                tls=mq.tls,
+                tls_ca_file=mq.ca_file,
+                tls_cert_file=mq.cert_file,
+                tls_key_file=mq.key_file,
+            )
         )
     except BusError as e:
         raise _fail(str(e)) from e

@@ -298,3 +298,20 @@ def test_yaml_syntax_errors_are_one_line(tmp_path: Path) -> None:
     assert result.exit_code == 2
     assert "not valid YAML" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+# --- submit: the broker settings ---------------------------------------------------------------------------
+
+
+def test_submit_checks_its_tls_and_login_options_before_connecting(tmp_path: Path) -> None:
+    task = "submit --id t1 --lat 47.4 --lon 8.55 --deadline-in 600 --fleet demo".split()
+    message = _usage_error([*task, "--mqtt", "mqtts://broker.example", "--ca-file", str(tmp_path / "no.crt")])
+    assert "broker settings: ca_file: Value error, no such file" in message
+    message = _usage_error([*task, "--mqtt", "mqtt://broker.example", "--cert-file", str(tmp_path / "c")])
+    assert "cert_file" in message
+    empty = tmp_path / "empty.txt"
+    empty.write_text("\n", encoding="utf-8")
+    message = _usage_error([*task, "--username", "dispatch-demo", "--password-file", str(empty)])
+    assert "empty password file" in message
+    assert "a password needs a username" in _usage_error([*task, "--password-file", str(empty)])
+    assert "give --config or --fleet" in _usage_error(task[:-2])

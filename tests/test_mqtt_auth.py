@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import sys
+import time
 import uuid
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
@@ -23,7 +25,7 @@ import aiomqtt
 import pytest
 
 from scheduler.bus import MqttBus
-from scheduler.mqtt_api import TaskSubmit, Topics
+from scheduler.mqtt_api import TaskStatusMsg, TaskSubmit, Topics, parse_submit
 from scheduler.submit import submit_task
 from uavsched_testing.brokers import MosquittoBroker, MosquittoHandle
 from uavsched_testing.certs import Pki, make_pki
@@ -398,3 +400,33 @@ async def test_the_daemon_over_tls_with_its_certificate_end_to_end(
     assert b'"id":"tls-1"' in (seen[0].payload if isinstance(seen[0].payload, bytes) else b"")
     # The daemon is its certificate's common name, as user and as client id.
     assert "as uavsched-demo (p2, c0, k10, u'uavsched-demo')" in shipped.broker.log_text()
+
+
+async def test_uavsched_submit_logs_in_as_a_submitter_over_tls(shipped: Shipped, tmp_path: Path) -> None:
+    """`uavsched submit` as its own user (password file) with the CA: over the TLS
+    password listener to a stand-in daemon (the real one is above), which answers."""
+    password_file = tmp_path / "dispatch-password.txt"
+    password_file.write_text(USERS["dispatch-demo"] + "\n", encoding="utf-8")
+    daemon = daemon_bus(shipped, "uavsched-demo")
+
+    async def answer(_topic: str, payload: bytes) -> None:
+        task = parse_submit(payload)
+        status = TaskStatusMsg(id=task.id, state="accepted", at=time.time())
+        await daemon.publish(DEMO.status(task.id), status)
+
+    daemon.subscribe(DEMO.submit, answer)
+    async with daemon:
+        await daemon.wait_connected(WAIT_S)
+        cli = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "scheduler.cli", "submit",
+            "--id", "cli-1", "--lat", "47.4", "--lon", "8.55", "--deadline-in", "600",
+            "--fleet", "demo", "--mqtt", f"mqtts://{HOST}:{shipped.port(TLS_PASSWORD)}",
+            "--username", "dispatch-demo", "--password-file", str(password_file),
+            "--ca-file", str(shipped.pki.ca_file), "--timeout", "20",
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        out, err = await asyncio.wait_for(cli.communicate(), 60.0)
+    assert cli.returncode == 0, err.decode()
+    status = TaskStatusMsg.model_validate_json(out.decode().strip().splitlines()[-1])
+    assert (status.id, status.state) == ("cli-1", "accepted")
