@@ -59,7 +59,7 @@ def test_the_one_shot_plan_is_feasible_and_leaves_only_after_release() -> None:
     scenario = generate("baseline", 3, 5)
     snap = scenario_snapshot(scenario)
     inst = build_instance(snap, tasks=snap.tasks)
-    plan = RoutingModel(inst, "time", 2, depart_after_release=True).solve(1.0)
+    plan = RoutingModel(inst, "time", 2, depart_after_release=True).solve(3.0)
     assert plan is not None
     visits = [x for r in plan.routes for x in r if inst.is_task(x)]
     assert len(visits) == len(set(visits))
@@ -74,10 +74,10 @@ def test_the_one_shot_plan_is_feasible_and_leaves_only_after_release() -> None:
 
 @pytest.mark.parametrize(
     "options",
-    [{"method": "trips"}, {"method": "visits"}, {"method": "rolling", "replan_limit": "0.02"}],
+    [{"method": "trips"}, {"method": "visits"}, {"method": "rolling", "replan_limit": "5"}],
 )
 def test_the_oracle_flies_its_plan_without_invalid_actions(options: dict[str, str]) -> None:
-    policy = make_policy({"limit": "1", **options})
+    policy = make_policy({"limit": "3", **options})  # a first solution comes well within it
     metrics = EventSimulator(generate("baseline", 3, 5), policy, 5).run()
     assert policy.planned is not None
     assert 0 < policy.planned.tasks_planned <= policy.planned.tasks_total == metrics.tasks_total

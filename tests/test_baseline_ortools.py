@@ -16,7 +16,7 @@ from policies.sim.event_sim import EventSimulator
 
 def test_the_plan_meets_windows_and_energy_and_serves_each_task_once() -> None:
     inst = build_instance(hand_made())
-    plan = solve_instance(inst, limit_s=0.2)
+    plan = solve_instance(inst, limit_s=10.0, search="descent")  # the limit is a cap
     assert plan is not None
     visits = [x for r in plan.routes for x in r]
     assert len(visits) == len(set(visits))
@@ -32,8 +32,8 @@ def test_station_visits_let_a_low_vehicle_serve_what_one_charge_cannot() -> None
     low = [vehicle("a", 0.0, 0.0, soc=0.3, station_id="depot")]
     far = [task("t1", 2500.0, 2500.0, deadline=9000.0), task("t2", 0.0, 2500.0, deadline=9000.0)]
     inst = build_instance(snapshot(low, far, [station("depot", 0.0, 0.0)]))
-    without = solve_instance(inst, limit_s=0.2)
-    with_visits = solve_instance(inst, limit_s=0.5, station_copies=2)
+    without = solve_instance(inst, limit_s=10.0, search="descent")
+    with_visits = solve_instance(inst, limit_s=10.0, station_copies=2, search="descent")
     assert without is not None
     assert with_visits is not None
     served = sum(1 for x in with_visits.routes[0] if inst.is_task(x))
@@ -67,10 +67,9 @@ class Recorder:
         return actions
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", builtin_scenario_names())
-@pytest.mark.parametrize(
-    "options", [{"limit": "0.02"}, {"limit": "0.02", "speed": "slack", "charge": "visits"}]
-)
+@pytest.mark.parametrize("options", [{"limit": "5"}, {"limit": "5", "speed": "slack", "charge": "visits"}])
 def test_plays_every_scenario_without_invalid_actions(scenario: str, options: dict[str, str]) -> None:
     policy = Recorder(make_policy(options))
     metrics = EventSimulator(generate(scenario, 3, 7), policy, 7).run()
@@ -82,19 +81,19 @@ def test_plays_every_scenario_without_invalid_actions(scenario: str, options: di
 
 def test_speed_options_choose_the_leg_speed() -> None:
     snap = hand_made()
-    fast = make_policy({"speed": "fast", "limit": "0.05"}).decide(snap)
+    fast = make_policy({"speed": "fast", "limit": "5"}).decide(snap)
     assert fast["a"] == Serve(fast["a"].task_id, SpeedLevel.FAST)  # type: ignore[union-attr]
     # t2 closes at 340 s, ~2.1 km out: the route through it is tight, so its first leg is flown fast.
-    slack = make_policy({"speed": "slack", "limit": "0.05", "fast_slack": "600"}).decide(snap)
+    slack = make_policy({"speed": "slack", "limit": "5", "fast_slack": "600"}).decide(snap)
     assert isinstance(slack["a"], Serve)
     assert slack["a"].speed is SpeedLevel.FAST
-    cruise = make_policy({"limit": "0.05"}).decide(snap)
+    cruise = make_policy({"limit": "5"}).decide(snap)
     assert isinstance(cruise["a"], Serve)
     assert cruise["a"].speed is SpeedLevel.CRUISE
 
 
 def test_no_resolve_when_nothing_changed() -> None:
-    policy = make_policy({"limit": "0.05"})
+    policy = make_policy({"limit": "5"})
     snap = hand_made()
     policy.decide(snap)
     policy.decide(snap)

@@ -426,7 +426,7 @@ class ClairvoyantRolling(OrtoolsPolicy):
 
     def _solve(self, inst: RoutingInstance, previous: Sequence[Sequence[int]]) -> SolvedPlan | None:
         model = RoutingModel(inst, self.config.cost, 0, depart_after_release=True)
-        return model.solve(self.config.limit_s, previous)
+        return model.solve(self.config.limit_s, previous, self.config.search)
 
     def seed_plan(self, inst: RoutingInstance, limit_s: float) -> SolvedPlan | None:
         """The long solve at t = 0; its routes warm-start the first epoch."""

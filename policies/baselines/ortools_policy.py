@@ -17,8 +17,8 @@ greedy's reserve and margins) and solves a VRPTW with OR-Tools' routing library:
   with a free pad, lands when airborne with nothing to do. `charge=visits` instead lets
   the solver put station visits inside a route (copies of each station node; a visit's
   slack on the energy dimension resets the charge to the target, its service is the
-  charge time from the reserve, pad queues are not modelled); the clairvoyant plan uses
-  the same model.
+  charge time from the reserve, each station's pads a cumulative resource over the
+  visits); the clairvoyant `oracle:method=visits` uses the same model.
 
 Only the first step of each free vehicle's route is started (Serve, or Charge for a
 planned station visit); busy vehicles' routes reserve tasks for them without being
@@ -29,8 +29,11 @@ route at cruise (latest arrival − planned arrival, over its visits) is under
 
 Re-solving: the solve is skipped (the previous routes are reused) when neither the open
 unassigned tasks nor the free vehicles changed since the last one; otherwise the last
-plan, restricted to what still exists, warm-starts the search. Each solve runs guided
-local search for `limit` seconds at most (`ortools:limit=0.5`).
+plan, restricted to what still exists, warm-starts the search. Each solve stops at the
+first local optimum of OR-Tools' local search (`search=descent`, the default: it does not
+depend on how loaded the machine is, and usually ends well within the limit) or runs
+guided local search for the whole limit (`search=gls`); `limit` caps it (0.5 s by
+default, `ortools:limit=0.2`).
 """
 
 from __future__ import annotations
@@ -66,8 +69,8 @@ _BIG_TIME = 10_000_000
 class OrtoolsConfig:
     """How the policy plans; every field is an option of `make_policy`."""
 
-    limit_s: float = 0.2
-    search: str = "gls"  # gls | descent
+    limit_s: float = 0.5
+    search: str = "descent"  # descent | gls
     speed: str = "cruise"  # cruise | fast | slack
     fast_slack_s: float = 60.0
     cost: str = "time"  # time | energy
@@ -455,7 +458,7 @@ def config_from_options(options: Mapping[str, str], policy: str = "ortools") -> 
     )
     return OrtoolsConfig(
         limit_s=get_float(options, "limit", base.limit_s, min_value=0.01, max_value=600.0),
-        search=get_choice(options, "search", base.search, ("gls", "descent")),
+        search=get_choice(options, "search", base.search, ("descent", "gls")),
         speed=get_choice(options, "speed", base.speed, ("cruise", "fast", "slack")),
         fast_slack_s=get_float(options, "fast_slack", base.fast_slack_s, min_value=0.0),
         cost=get_choice(options, "cost", base.cost, ("time", "energy")),
