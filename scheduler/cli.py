@@ -437,7 +437,7 @@ def submit(
 
     from scheduler.bus import BusError
     from scheduler.mqtt_api import TaskSubmit
-    from scheduler.submit import submit_task
+    from scheduler.submit import submit_with
 
     fleet, mq = _submit_broker(
         config_path,
@@ -461,21 +461,7 @@ def submit(
 
         raise _fail(format_validation_error(e)) from e
     try:
-        status = asyncio.run(
-            submit_task(
-                mq.host,
-                mq.port,
-                fleet,
-                task,
-                username=mq.username,
-                password=mq.password_value(),
-                timeout_s=timeout_s,
-                tls=mq.tls,
-                tls_ca_file=mq.ca_file,
-                tls_cert_file=mq.cert_file,
-                tls_key_file=mq.key_file,
-            )
-        )
+        status = asyncio.run(submit_with(mq, fleet, task, timeout_s=timeout_s))
     except BusError as e:
         raise _fail(str(e)) from e
     typer.echo(status.model_dump_json())

@@ -6,11 +6,15 @@ import asyncio
 import logging
 import os
 import secrets
+from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
 from scheduler.bus import BusTimeout, MqttBus, time_limit
 from scheduler.mqtt_api import TaskStatusMsg, TaskSubmit, Topics
+
+if TYPE_CHECKING:
+    from scheduler.config import MqttConfig
 
 log = logging.getLogger(__name__)
 
@@ -97,3 +101,22 @@ async def submit_task(
             await asyncio.wait([answer], timeout=retry_every_s)
             if answer.done():
                 return answer.result()
+
+
+async def submit_with(
+    mq: MqttConfig, fleet_id: str, task: TaskSubmit, *, timeout_s: float = 10.0
+) -> TaskStatusMsg:
+    """`submit_task` with the broker, login and TLS settings of `mq` (a config's `mqtt`)."""
+    return await submit_task(
+        mq.host,
+        mq.port,
+        fleet_id,
+        task,
+        username=mq.username,
+        password=mq.password_value(),
+        timeout_s=timeout_s,
+        tls=mq.tls,
+        tls_ca_file=mq.ca_file,
+        tls_cert_file=mq.cert_file,
+        tls_key_file=mq.key_file,
+    )

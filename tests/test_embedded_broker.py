@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import socket
-from collections.abc import AsyncIterator
 from typing import Final
 
 import aiomqtt
 import pytest
 from aiomqtt.exceptions import MqttConnectError
+from mqtt_support import collecting
 
 from scheduler.bus import BusAuthError, MqttBus
 from scheduler.embedded_broker import EmbeddedBroker, EmbeddedBrokerError
@@ -49,24 +48,6 @@ def bus(
         reconnect_min_s=0.05,
         reconnect_max_s=0.2,
     )
-
-
-@contextlib.asynccontextmanager
-async def collecting(client: aiomqtt.Client) -> AsyncIterator[list[aiomqtt.Message]]:
-    """Every message `client` receives, in a list, while the block runs."""
-    got: list[aiomqtt.Message] = []
-
-    async def read() -> None:
-        async for message in client.messages:
-            got.append(message)
-
-    task = asyncio.create_task(read())
-    try:
-        yield got
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
 
 
 SENTINEL: Final = b"sentinel"

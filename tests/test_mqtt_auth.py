@@ -12,7 +12,6 @@ why ("Denied PUBLISH from <user>").
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import sys
 import time
 import uuid
@@ -23,6 +22,7 @@ from typing import Any
 
 import aiomqtt
 import pytest
+from mqtt_support import collecting
 
 from scheduler.bus import MqttBus
 from scheduler.mqtt_api import TaskStatusMsg, TaskSubmit, Topics, parse_submit
@@ -106,26 +106,6 @@ async def shipped(tmp_path: Path) -> AsyncIterator[Shipped]:
         await asyncio.to_thread(broker.close)
 
 
-@contextlib.asynccontextmanager
-async def receiving(client: aiomqtt.Client, *filters: str) -> AsyncIterator[list[aiomqtt.Message]]:
-    """Subscribe `client` to `filters` and collect what it receives while the block runs."""
-    for topic_filter in filters:
-        await client.subscribe(topic_filter, qos=1)
-    got: list[aiomqtt.Message] = []
-
-    async def read() -> None:
-        async for message in client.messages:
-            got.append(message)
-
-    task = asyncio.create_task(read())
-    try:
-        yield got
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-
-
 async def until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
     try:
         async with asyncio.timeout(timeout_s):
@@ -154,7 +134,7 @@ async def test_a_forged_status_from_a_submitter_is_refused(shipped: Shipped) -> 
     forged_topic = DEMO.status("t-1")
     async with (
         shipped.client("observer-demo") as observer,
-        receiving(observer, DEMO.status_filter) as seen,
+        collecting(observer, DEMO.status_filter) as seen,
         shipped.client("dispatch-demo") as forger,
         shipped.client("uavsched-demo") as daemon,
     ):
@@ -174,7 +154,7 @@ async def test_a_retained_vehicle_state_forged_by_a_submitter_is_not_kept(shippe
     # A retained message is sent on SUBSCRIBE, before anything published after the SUBACK.
     async with (
         shipped.client("observer-demo") as late,
-        receiving(late, DEMO.vehicle_state_filter) as seen,
+        collecting(late, DEMO.vehicle_state_filter) as seen,
         shipped.client("uavsched-demo") as daemon,
     ):
         await daemon.publish(DEMO.vehicle_state("uav1"), b"genuine", qos=1, retain=True)
@@ -187,7 +167,7 @@ async def test_the_daemon_may_publish_status_and_retained_state(shipped: Shipped
     async with shipped.client("uavsched-demo") as daemon:
         await daemon.publish(DEMO.vehicle_state("uav0"), state_msg("uav0", 80.0), qos=1, retain=True)
         await daemon.publish(DEMO.events, b"decision", qos=1)
-    async with shipped.client("observer-demo") as late, receiving(late, DEMO.vehicle_state_filter) as seen:
+    async with shipped.client("observer-demo") as late, collecting(late, DEMO.vehicle_state_filter) as seen:
         await until(lambda: len(seen) == 1, "the retained state")
     assert seen[0].payload == state_msg("uav0", 80.0)
     assert seen[0].retain
@@ -196,9 +176,9 @@ async def test_the_daemon_may_publish_status_and_retained_state(shipped: Shipped
 async def test_submitters_reach_only_their_own_fleet_and_observers_publish_nothing(shipped: Shipped) -> None:
     async with (
         shipped.client("uavsched-demo") as demo_daemon,
-        receiving(demo_daemon, DEMO.submit, DEMO.cancel) as demo_got,
+        collecting(demo_daemon, DEMO.submit, DEMO.cancel) as demo_got,
         shipped.client("uavsched-north") as north_daemon,
-        receiving(north_daemon, NORTH.submit, NORTH.cancel) as north_got,
+        collecting(north_daemon, NORTH.submit, NORTH.cancel) as north_got,
         shipped.client("dispatch-demo") as demo_dispatch,
         shipped.client("dispatch-north") as north_dispatch,
         shipped.client("observer-demo") as observer,
@@ -313,7 +293,7 @@ async def test_client_certificates_get_in_as_their_common_name(shipped: Shipped)
     port = shipped.port(TLS_CERT)
     as_daemon = aiomqtt.Client(HOST, port, identifier="d", tls_params=shipped.tls("uavsched-demo"))
     as_dispatch = aiomqtt.Client(HOST, port, identifier="s", tls_params=shipped.tls("dispatch-demo"))
-    async with as_daemon as daemon, receiving(daemon, DEMO.submit) as got, as_dispatch as dispatch:
+    async with as_daemon as daemon, collecting(daemon, DEMO.submit) as got, as_dispatch as dispatch:
         # The certificate's CN is the user: the ACL applies to it as to a password user.
         await dispatch.publish(forged_topic, b"forged", qos=1)
         await dispatch.publish(DEMO.submit, b"over TLS", qos=1)
@@ -383,7 +363,10 @@ async def test_the_daemon_over_tls_with_its_certificate_end_to_end(
     )
     assert daemon.config.mqtt.client_id == daemon.config.mqtt.default_client_id("demo")
     lat, lon = mock_fleet.to_geodetic(500.0, 500.0)
-    async with shipped.client("observer-demo") as observer, receiving(observer, DEMO.status("tls-1")) as seen:
+    async with (
+        shipped.client("observer-demo") as observer,
+        collecting(observer, DEMO.status("tls-1")) as seen,
+    ):
         status = await submit_task(
             HOST,
             shipped.port(TLS_PASSWORD),

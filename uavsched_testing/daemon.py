@@ -17,7 +17,7 @@ from policies.interface import Policy
 from scheduler.config import DaemonConfig
 from scheduler.daemon import Daemon
 from scheduler.mqtt_api import TaskStatusMsg, TaskSubmit
-from scheduler.submit import submit_task
+from scheduler.submit import submit_with
 from uavsched_testing.brokers import MqttBroker
 from uavsched_testing.defaults import ATTACH_TIMEOUT_S, DEFAULT_FLEET_ID, TEST_WATCHDOG_S
 from uavsched_testing.fleet import FleetHandle, vehicle_id
@@ -129,17 +129,4 @@ async def submit(
     `SubmitTimeout` when no answer comes within `timeout_s`.
     """
     config = target.config if isinstance(target, Daemon) else target
-    mq = config.mqtt
-    return await submit_task(
-        mq.host,
-        mq.port,
-        config.fleet_id,
-        task,
-        username=mq.username,
-        password=mq.password_value(),
-        timeout_s=timeout_s,
-        tls=mq.tls,
-        tls_ca_file=mq.ca_file,
-        tls_cert_file=mq.cert_file,
-        tls_key_file=mq.key_file,
-    )
+    return await submit_with(config.mqtt, config.fleet_id, task, timeout_s=timeout_s)
