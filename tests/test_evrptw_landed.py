@@ -394,3 +394,28 @@ def test_cli_import_rejects_a_bad_service(tmp_path: Path) -> None:
     )
     assert result.exit_code == 2
     assert "--service" in result.output
+
+
+def test_the_solver_instance_costs_a_landed_service() -> None:
+    """The baselines' routing instance: a landed task's stay holds the landing, the leg out of it
+    climbs, the way home takes off; a hovering one is as before."""
+    from policies.baselines.oracle import scenario_snapshot
+    from policies.baselines.routing import build_instance
+    from policies.estimates import spec_costs
+
+    landed = build_instance(scenario_snapshot(_one_task("landed", 120.0)), tasks=None)
+    hover = build_instance(scenario_snapshot(_one_task("hover", 120.0)), tasks=None)
+    c = spec_costs(VehicleSpec())
+    t, s, end = landed.task_nodes.start, landed.station_nodes.start, landed.end_node
+    assert landed.service_s[t] == pytest.approx(120.0 + c.landing_s)
+    assert hover.service_s[t] == pytest.approx(120.0)
+    assert landed.window_close_s[t] == pytest.approx(2000.0 - 120.0 - c.landing_s)
+    climb_s = c.cruise_alt_m / c.climb_rate_m_s
+    assert landed.travel_s[t, s] == pytest.approx(hover.travel_s[t, s] + climb_s)
+    margin = landed.config.energy_margin
+    assert landed.energy_j[t, s] == pytest.approx(
+        hover.energy_j[t, s] + (climb_s * c.climb_w + c.landing_j - 120.0 * c.hover_w) * margin
+    )
+    assert landed.energy_j[t, end] == pytest.approx(
+        hover.energy_j[t, end] + (c.takeoff_j + c.landing_j - 120.0 * c.hover_w) * margin
+    )

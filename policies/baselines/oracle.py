@@ -132,7 +132,16 @@ def scenario_snapshot(scenario: Scenario) -> FleetSnapshot:
         for v in scenario.fleet.vehicles
     ]
     tasks = tuple(
-        TaskView(t.id, t.east_m, t.north_m, t.release_s, t.deadline_s, t.service_s, t.priority)
+        TaskView(
+            t.id,
+            t.east_m,
+            t.north_m,
+            t.release_s,
+            t.deadline_s,
+            t.service_s,
+            t.priority,
+            service_landed=t.service_mode == "landed",
+        )
         for t in sorted(scenario.tasks, key=lambda t: (t.release_s, t.id))
     )
     return FleetSnapshot(

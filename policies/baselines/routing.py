@@ -25,7 +25,9 @@ the mean wind, at one planned airspeed (`RoutingConfig.speed`):
   altitude when i is on the ground and the landing when j is a station; arcs into
   the end take no time;
 - `service_s[i]`: the hover at a task, the charge at a station (from the reserve to
-  the charge target: an upper bound, pad queues not counted), 0 elsewhere;
+  the charge target: an upper bound, pad queues not counted), 0 elsewhere; a task
+  with a landed service stays for its landing and service, and the leg out of it
+  climbs (its energy, the landing's and the take-off's, in place of the hover's);
 - `energy_j[i, j]`: the service at i, the climb, the leg and the landing
   (× `energy_margin`); into the end from a task, the service there and the way home
   to the quickest station, landing included (`estimates.exit_energy_j`); from a start
@@ -368,6 +370,10 @@ def _assemble(
     climb_s = np.zeros(n_real)
     climb_s[:nv] = [max(0.0, c.cruise_alt_m - s.alt_m) / c.climb_rate_m_s for s in starts]
     climb_s[nv + nt :] = c.cruise_alt_m / c.climb_rate_m_s
+    # A landed service (Task.service_mode "landed") leaves the vehicle on the ground: the leg
+    # out of the task climbs, and the landing is part of the stay there.
+    landed = np.array([t.service_landed for t in tasks], dtype=np.bool_)
+    climb_s[nv : nv + nt] = np.where(landed, c.cruise_alt_m / c.climb_rate_m_s, 0.0)
     to_station = np.zeros(n_real, dtype=bool)
     to_station[nv + nt :] = True
     moving = leg_s > 0.0  # no climb nor landing for a zero-length arc (i → i, or start at a station)
@@ -379,7 +385,7 @@ def _assemble(
     target = np.array([1.0 if s.swap_time_s is not None else cfg.charge_target_soc for s in stations])
     cap_ref = float(caps.max()) if nv else snap.spec.battery_capacity_wh
     service = np.zeros(n_real + 1)
-    service[nv : nv + nt] = [t.service_s for t in tasks]
+    service[nv : nv + nt] = np.array([t.service_s for t in tasks]) + np.where(landed, c.landing_s, 0.0)
     service[nv + nt : n_real] = [
         charge_time_s(
             cfg.reserve_soc, min(float(target[k]), 0.99) if s.swap_time_s is None else 1.0, cap_ref, s.charger
@@ -387,7 +393,7 @@ def _assemble(
         for k, s in enumerate(stations)
     ]
     hover_j = np.zeros(n_real)
-    hover_j[nv : nv + nt] = service[nv : nv + nt] * c.hover_w
+    hover_j[nv : nv + nt] = np.where(landed, c.landing_j, service[nv : nv + nt] * c.hover_w)
 
     travel = np.zeros((n_real + 1, n_real + 1))
     travel[:n_real, :n_real] = leg_s * cfg.time_margin + up_s + land_s
@@ -399,6 +405,7 @@ def _assemble(
     st_n = np.array([s.north_m for s in stations])
     if nt:
         home = exit_energy_j(pe[nv : nv + nt], pn[nv : nv + nt], st_e, st_n, c, we, wn)
+        home = home + np.where(landed, c.takeoff_j, 0.0)
         energy[nv : nv + nt, n_real] = (hover_j[nv : nv + nt] + home) * cfg.energy_margin
     np.fill_diagonal(travel, 0.0)
     np.fill_diagonal(energy, 0.0)
@@ -407,7 +414,7 @@ def _assemble(
     w_close = np.full(n_real + 1, math.inf)
     w_open[:nv] = w_close[:nv] = [s.time_s for s in starts]
     w_open[nv : nv + nt] = [t.release_s for t in tasks]
-    w_close[nv : nv + nt] = [t.deadline_s - t.service_s for t in tasks]
+    w_close[nv : nv + nt] = np.array([t.deadline_s for t in tasks]) - service[nv : nv + nt]
     soc = np.array([s.soc for s in starts])
     budget = np.maximum(0.0, soc - cfg.reserve_soc) * caps * J_PER_WH
     charged = np.maximum(0.0, np.maximum(soc, cfg.charge_target_soc) - cfg.reserve_soc) * caps * J_PER_WH
