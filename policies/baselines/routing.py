@@ -316,7 +316,7 @@ def _start_after_task(
         else:
             rest_s = task.service_s  # when the service began is unknown: the whole of it
         t = now + min(rest_s, task.service_s)
-        used_j = (t - now) * c.hover_w
+        used_j = 0.0 if task.service_landed else (t - now) * c.hover_w
     else:
         airspeed, power_w = _airspeed_power(c, _speed_of(hint.action if hint is not None else None))
         climb_s = max(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
@@ -325,10 +325,16 @@ def _start_after_task(
             leg = math.hypot(task.east_m - e, task.north_m - n) / max(
                 1.0, math.hypot(float(f.vel_east_m_s[i]), float(f.vel_north_m_s[i]))
             )
-        t = now + climb_s + leg + task.service_s
-        used_j = climb_s * c.climb_w + leg * power_w + task.service_s * c.hover_w
+        stay_s, stay_j = (
+            (c.landing_s + task.service_s, c.landing_j)
+            if task.service_landed
+            else (task.service_s, task.service_s * c.hover_w)
+        )
+        t = now + climb_s + leg + stay_s
+        used_j = climb_s * c.climb_w + leg * power_w + stay_j
     soc_at = max(0.0, soc - used_j / (cap * J_PER_WH))
-    return VehicleStart(f.ids[i], i, False, t, task.east_m, task.north_m, c.cruise_alt_m, soc_at, cap)
+    alt_after = 0.0 if task.service_landed else c.cruise_alt_m  # a landed service ends on the ground
+    return VehicleStart(f.ids[i], i, False, t, task.east_m, task.north_m, alt_after, soc_at, cap)
 
 
 # ---------------------------------------------------------------- the instance
