@@ -36,6 +36,7 @@ UINT16_MAX: Final = 65535
 MAX_STREAM_HZ: Final = 50.0  # the fastest a stream may be asked for; PX4 also caps to what the link carries
 # PX4's "unlimited" streams (sent on every new sample): the mock's GPS gives a sample at 10 Hz.
 UNLIMITED_HZ: Final = 10.0
+BATCH_S: Final = 0.01  # streams due this close together go in one wake-up of the telemetry loop
 
 
 class StreamMode(StrEnum):
@@ -466,14 +467,18 @@ class StreamSchedule:
             self._next_due[msg_id] = now
 
     def due(self, now: float) -> tuple[list[int], float]:
-        """The streams due at `now` (their schedule advanced) and when the next one is due."""
+        """The streams due at `now` (their schedule advanced) and when the next one is due.
+
+        A stream due within BATCH_S goes now, with the others: one wake-up for several streams,
+        and no drift (its next time counts from when it was due)."""
         due: list[int] = []
         wake = now + 0.2
+        horizon = now + BATCH_S
         for msg_id, hz in self.rates_hz.items():
             if hz <= 0.0:
                 continue
             at = self._next_due.get(msg_id, now)
-            if at <= now:
+            if at <= horizon:
                 due.append(msg_id)
                 # Keep the schedule (no drift); skip ahead if it fell far behind.
                 at += 1.0 / hz

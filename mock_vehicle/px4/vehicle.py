@@ -56,7 +56,7 @@ FULL_SOC = 0.99
 PARAM_LIST_BURST = 20  # PARAM_VALUEs per burst of a list download (PX4: 20 per loop on UDP)
 PARAM_LIST_PAUSE_S = 0.01
 PHYSICS_MIN_WALL_STEP_S = 0.002  # a physics step covers at least this much wall time
-PHYSICS_MIN_WAKE_S = 0.01  # the physics loop wakes at most 100 times a wall second
+PHYSICS_MIN_WAKE_S = 0.02  # the physics loop wakes at most 50 times a wall second
 # Messages whose target_component, when set, must be ours (PX4 ignores the others' traffic).
 _AUTOPILOT_COMPONENTS = (0, M.MAV_COMP_ID_AUTOPILOT1)
 
