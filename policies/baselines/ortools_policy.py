@@ -23,9 +23,10 @@ greedy's reserve and margins) and solves a VRPTW with OR-Tools' routing library:
 Only the first step of each free vehicle's route is started (Serve, or Charge for a
 planned station visit); busy vehicles' routes reserve tasks for them without being
 sent. Speed (`speed=`): `cruise` plans and flies at cruise; `fast` plans and flies at
-maximum airspeed; `slack` plans at cruise and flies a leg fast when the tightest slack of the
-route at cruise (latest arrival − planned arrival, over its visits) is under
-`fast_slack` seconds (60 by default).
+maximum airspeed; `slack` plans at maximum airspeed (so it takes the tasks only a fast leg
+reaches) and flies a leg at cruise when the route's tightest slack (latest arrival −
+planned arrival, over its visits), less the delay cruise adds on this leg, stays at or
+above `fast_slack` seconds (60 by default).
 
 Re-solving: the solve is skipped (the previous routes are reused) when neither the open
 unassigned tasks nor the free vehicles changed since the last one; otherwise the last
@@ -45,6 +46,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
+from mock_vehicle.scenarios.model import VehicleSpec
 from policies.baselines.options import check_known, get_choice, get_float, get_int
 from policies.baselines.routing import (
     Commitment,
@@ -55,6 +57,7 @@ from policies.baselines.routing import (
     first_action,
     schedule_route,
 )
+from policies.estimates import leg_durations_s, spec_costs
 from policies.greedy import GreedyConfig, GreedyPolicy
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel, TaskView
 
@@ -312,7 +315,7 @@ class OrtoolsPolicy:
 
     def __init__(self, config: OrtoolsConfig | None = None) -> None:
         self.config = config or OrtoolsConfig()
-        plan_speed = SpeedLevel.FAST if self.config.speed == "fast" else SpeedLevel.CRUISE
+        plan_speed = SpeedLevel.CRUISE if self.config.speed == "cruise" else SpeedLevel.FAST
         self.routing_config = replace(self.config.routing, speed=plan_speed)
         self.greedy = GreedyPolicy(
             GreedyConfig(
@@ -322,6 +325,8 @@ class OrtoolsPolicy:
                 charge_target_soc=self.routing_config.charge_target_soc,
             )
         )
+        self._spec: VehicleSpec | None = None
+        self._wind = (0.0, 0.0)
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -333,6 +338,7 @@ class OrtoolsPolicy:
     def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
         if not snapshot.fleet.free.any():
             return {}
+        self._spec, self._wind = snapshot.spec, (snapshot.wind_east_m_s, snapshot.wind_north_m_s)
         inst = build_instance(
             snapshot, self.routing_config, self.commitments, tasks=self._plan_tasks(snapshot)
         )
@@ -412,13 +418,39 @@ class OrtoolsPolicy:
             return SpeedLevel.FAST
         if self.config.speed == "cruise" or not route or not inst.is_task(route[0]):
             return SpeedLevel.CRUISE
-        # The leg flown now shifts every later visit: the route's tightest slack decides.
+        # Planned at fast; flying this leg at cruise instead delays every later visit by the
+        # difference, so the route's tightest slack, less that delay, decides.
         sched = schedule_route(inst, k, route)
         slack = min(
             float(inst.window_close_s[node]) - arrive
             for node, arrive in zip(route, sched.arrival_s, strict=False)
         )
-        return SpeedLevel.FAST if slack < self.config.fast_slack_s else SpeedLevel.CRUISE
+        return (
+            SpeedLevel.FAST
+            if slack - self._cruise_delay_s(inst, k, route[0]) < self.config.fast_slack_s
+            else SpeedLevel.CRUISE
+        )
+
+    def _cruise_delay_s(self, inst: RoutingInstance, k: int, node: int) -> float:
+        start, task = inst.starts[k], inst.task_of(node)
+        spec = spec_costs(self._spec) if self._spec is not None else None
+        if spec is None:
+            return 0.0
+        legs = [
+            float(
+                leg_durations_s(
+                    np.array(start.east_m),
+                    np.array(start.north_m),
+                    np.array(task.east_m),
+                    np.array(task.north_m),
+                    airspeed,
+                    self._wind[0],
+                    self._wind[1],
+                )[0]
+            )
+            for airspeed in (spec.cruise_airspeed_m_s, spec.max_airspeed_m_s)
+        ]
+        return (legs[0] - legs[1]) * self.routing_config.time_margin
 
     @staticmethod
     def _energy_limited(inst: RoutingInstance, k: int) -> bool:
