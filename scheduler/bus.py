@@ -14,7 +14,9 @@ across connections, so a message the client has acknowledged is handled even if
 the connection drops right after, and a handler is never cancelled by a
 reconnect. The session is persistent (MQTT 3.1.1, clean_session off, fixed
 client id), so QoS 1 messages sent to the daemon's subscriptions while it was
-away are delivered when it is back.
+away are delivered when it is back; a reconnect that finds the session gone
+(taken over under the same id with a clean session, or a broker without
+persistence) is logged as an error and counted (`counters.sessions_lost`).
 
 `publish` never fails because the broker is away: the message waits in a
 bounded queue (the oldest are dropped, and counted, when it is full) and is
@@ -34,10 +36,12 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from contextlib import asynccontextmanager, suppress
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Final, Literal, Self
+from typing import Any, Final, Literal, Self
 
 import aiomqtt
+import paho.mqtt.client as mqtt
 from aiomqtt.exceptions import MqttConnectError
+from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
 from pydantic import BaseModel
 
@@ -106,6 +110,10 @@ class BusCounters:
     reconnects: int = 0
     """Connections made after the first one."""
     connect_failures: int = 0
+    sessions_lost: int = 0
+    """Reconnects of a persistent session that found the broker without it: what was queued for
+    the bus meanwhile is gone (another client took the client id with a clean session, or the
+    broker restarted without persistence)."""
 
 
 @dataclass(eq=False)
@@ -450,10 +458,10 @@ class MqttBus:
         ceiling = min(self._reconnect_max_s, self._reconnect_min_s * 2.0 ** min(failures, 30))
         return max(self._reconnect_min_s, ceiling * random.uniform(0.5, 1.0))
 
-    def _client(self) -> aiomqtt.Client:
+    def _client(self) -> _Client:
         # A fresh client per connection: paho keeps no half-sent state between connections,
         # our outbox is the only queue.
-        client = aiomqtt.Client(
+        client = _Client(
             self.host,
             self.port,
             queue_type=_forward_to(self._inbox),
@@ -479,6 +487,7 @@ class MqttBus:
                 raise BusAuthError(f"{exc.rc} (code {code})") from None
             raise
         try:
+            self._check_session(client)
             await self._subscribe_all(client)
             link = _Link(client)
             self._link = link
@@ -501,6 +510,20 @@ class MqttBus:
             self._on_link_down()
             with suppress(aiomqtt.MqttError):
                 await client.__aexit__(None, None, None)
+
+    def _check_session(self, client: _Client) -> None:
+        # Within one run a persistent session must still be there on a reconnect; if it is not,
+        # say so: the messages the broker held for it are lost (and someone may be using our id).
+        if self._persistent and self.counters.connects > 0 and client.session_present is False:
+            self.counters.sessions_lost += 1
+            log.error(
+                "MQTT %s:%d: the broker had no session for client id %r on reconnect: messages "
+                "queued for it while away are lost (another client used this id with a clean "
+                "session, or the broker restarted without persistence)",
+                self.host,
+                self.port,
+                self.client_id,
+            )
 
     def _on_link_down(self) -> None:
         self._link = None
@@ -564,6 +587,23 @@ class MqttBus:
                     self._outbox.popleft()
                 self.counters.publishes_sent += 1
                 item.resolve(True)
+
+
+class _Client(aiomqtt.Client):
+    """aiomqtt's client, keeping CONNACK's session-present flag (aiomqtt drops it)."""
+
+    session_present: bool | None = None
+
+    def _on_connect(
+        self,
+        client: mqtt.Client,
+        userdata: Any,
+        flags: mqtt.ConnectFlags,
+        reason_code: ReasonCode,
+        properties: Properties | None = None,
+    ) -> None:
+        self.session_present = bool(flags.session_present)
+        super()._on_connect(client, userdata, flags, reason_code, properties)
 
 
 def _forward_to(inbox: asyncio.Queue[aiomqtt.Message]) -> type[asyncio.Queue[aiomqtt.Message]]:

@@ -119,6 +119,7 @@ async def test_publishes_while_broker_is_down_are_queued_and_sent_in_order(broke
     # persistent session (saved by the broker on stop) keeps them even if it reconnects last.
     assert inbox.payloads == [b"m1", b"m2", b"m3", b"end"]
     assert pub.counters.reconnects == 1
+    assert (sub.counters.sessions_lost, pub.counters.sessions_lost) == (0, 0)  # kept over the restart
 
 
 @pytest.mark.mqtt_broker(persistence=False)
@@ -139,7 +140,24 @@ async def test_reconnects_and_resubscribes_after_restart(broker: MqttBroker) -> 
         await inbox.wait_for(1)
     assert inbox.payloads == [b"after restart"]
     assert bus.counters.reconnects == 1
+    assert bus.counters.sessions_lost == 1  # the broker forgot it, and the bus said so
     assert bus.last_error is None
+
+
+# mosquitto: amqtt does not drop the first client when a second connects with its id.
+@pytest.mark.mqtt_broker("mosquitto")
+async def test_a_session_taken_over_with_a_clean_session_is_reported(broker: MqttBroker) -> None:
+    bus = make_bus(broker.port, "daemon")
+    bus.subscribe("uavsched/demo/tasks/submit", Inbox().handler)
+    async with bus:
+        await bus.wait_connected(WAIT_S)
+        # Another client with the bus's id and a clean session: the broker drops the bus and
+        # throws its session away, queued messages and all.
+        async with aiomqtt.Client(HOST, broker.port, identifier=bus.client_id, clean_session=True):
+            await until(lambda: bus.counters.reconnects >= 1 or not bus.connected)
+        await until(lambda: bus.counters.sessions_lost >= 1)
+        await bus.wait_connected(WAIT_S)
+    assert bus.counters.sessions_lost >= 1
 
 
 async def test_subscribe_while_connected(broker: MqttBroker) -> None:

@@ -249,7 +249,7 @@ async def test_connecting_with_the_daemons_client_id_takes_nothing_over(shipped:
         # broker drops the old connection before it answers the new one) and sent them to the thief.
         await until(lambda: len(got) == 2, "both submits at the daemon")
         assert bus.connected
-        assert (bus.counters.connects, bus.counters.reconnects) == (1, 0)
+        assert (bus.counters.connects, bus.counters.reconnects, bus.counters.sessions_lost) == (1, 0, 0)
     assert got == [daemon_id.encode(), b"uavsched-demo"]
     assert "as dispatch-demo" in shipped.broker.log_text()  # the thief's id became its user name
 
