@@ -51,7 +51,7 @@ DEFAULT_POLICIES = (
     "ippo",
     "smdp",
 )
-DEFAULT_SETTINGS = ("multi_constraint:10", "multi_constraint:50", "temporal:10", "baseline:10")
+DEFAULT_SETTINGS = ("multi_constraint:10", "temporal:10", "baseline:10", "multi_constraint:50")
 
 
 def slug(spec: str) -> str:
@@ -125,28 +125,43 @@ def parse_settings(items: list[str]) -> list[tuple[str, int]]:
 
 def run_missing(
     specs: list[str], settings: list[tuple[str, int]], seeds: list[int], cache: Path, jobs: int
-) -> int:
-    jobs_todo = [
-        (spec, scenario, n, seed)
-        for spec in specs
-        for scenario, n in settings
-        for seed in seeds
-        if read_cached(cache_path(cache, spec, scenario, n, seed)) is None
-    ]
-    print(f"{len(jobs_todo)} episodes to play ({jobs} worker(s))", flush=True)
+) -> tuple[int, dict[str, str]]:
+    """Play what the cache lacks, setting by setting (the cheap settings first, so a partial
+    run has whole rows); a policy that raises is reported and dropped, the run goes on."""
+    played, failed = 0, {}
     started = time.perf_counter()
+    for scenario, n in settings:
+        for spec in specs:
+            if spec in failed:
+                continue
+            todo = [s for s in seeds if read_cached(cache_path(cache, spec, scenario, n, s)) is None]
+            if not todo:
+                continue
+            print(f"{spec} {scenario} N={n}: {len(todo)} episodes ({jobs} worker(s))", flush=True)
 
-    def done(i: int, m: EpisodeMetrics) -> None:
-        spec, scenario, n, seed = jobs_todo[i]
-        write_cached(cache_path(cache, spec, scenario, n, seed), spec, scenario, n, seed, m)
-        print(
-            f"  [{time.perf_counter() - started:7.0f} s] {spec} {scenario} N={n} seed {seed}: "
-            f"completion {m.completion_rate:.3f}, {m.energy_wh:.0f} Wh, {m.wall_s:.1f} s",
-            flush=True,
-        )
+            def done(
+                i: int,
+                m: EpisodeMetrics,
+                spec: str = spec,
+                scenario: str = scenario,
+                n: int = n,
+                todo: list[int] = todo,
+            ) -> None:
+                seed = todo[i]
+                write_cached(cache_path(cache, spec, scenario, n, seed), spec, scenario, n, seed, m)
+                print(
+                    f"  [{time.perf_counter() - started:7.0f} s] {spec} {scenario} N={n} seed {seed}: "
+                    f"completion {m.completion_rate:.3f}, {m.energy_wh:.0f} Wh, {m.wall_s:.1f} s",
+                    flush=True,
+                )
 
-    play_many(jobs_todo, jobs, done)
-    return len(jobs_todo)
+            try:
+                play_many([(spec, scenario, n, s) for s in todo], jobs, done)
+            except Exception as err:  # one broken policy must not stop the others' rows
+                failed[spec] = f"{type(err).__name__}: {err}"
+                print(f"  {spec} failed: {failed[spec]}", flush=True)
+            played += len(todo)
+    return played, failed
 
 
 def _fmt_ci(c: PairedComparison) -> tuple[str, str]:
@@ -220,7 +235,8 @@ def main() -> None:
     for spec, why in skipped.items():
         print(f"skipped {spec}: {why}", flush=True)
     started = time.perf_counter()
-    played = 0 if a.table_only else run_missing(specs, settings, seeds, a.cache, a.jobs)
+    played, failed = (0, {}) if a.table_only else run_missing(specs, settings, seeds, a.cache, a.jobs)
+    skipped.update({spec: f"failed while playing: {why}" for spec, why in failed.items()})
     wall = time.perf_counter() - started
     text, rows = table(specs, settings, seeds, a.cache, a.reference)
     command = "python " + " ".join(shlex.quote(x) for x in sys.argv)
