@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import random
 from collections.abc import Mapping
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -108,8 +109,7 @@ def test_plan_respects_windows_and_energy() -> None:
 
 def test_charging_rule_inserts_a_station_when_energy_stops_a_task() -> None:
     snap = scenario_snapshot(_static(3, 4))
-    low = snap.fleet
-    tired = type(low)(**{**low.__dict__, "soc": np.full(len(low), 0.2)})
+    tired = replace(snap.fleet, soc=np.full(len(snap.fleet), 0.2))
     snap = FleetSnapshot(snap.time_s, tired, snap.tasks, snap.stations, snap.spec)
     inst = build_instance(snap, GaConfig().routing)
     best = evolve(inst, GaConfig(population=16), generations=10, rng_seed=2)
