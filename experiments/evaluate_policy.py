@@ -1,4 +1,4 @@
-"""A policy beside the greedy dispatcher on held-out seeds, at several fleet sizes.
+"""A policy beside a baseline (greedy by default; any registry spec) on held-out seeds, at several N.
 
     .venv/bin/python experiments/evaluate_policy.py --policy policies/pretrained/ahsmdp-multi_constraint \
         --scenario multi_constraint --n 10 20 50 --seeds 100-104 \
@@ -18,10 +18,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from policies.greedy import GreedyPolicy
-from policies.registry import load
-from policies.sim.evaluate import evaluate, parse_seeds
+from policies.sim.evaluate import parse_seeds
 from policies.sim.metrics import aggregate
+from policies.sim.paired import evaluate_spec
 
 KEYS = ("completion_rate", "failure_rate", "energy_wh", "makespan_s", "vehicles_lost", "tasks_expired")
 
@@ -32,14 +31,16 @@ def main() -> None:
     ap.add_argument("--scenario", default="multi_constraint")
     ap.add_argument("--n", type=int, nargs="+", default=[10, 20, 50])
     ap.add_argument("--seeds", default="100-104")
+    ap.add_argument("--baseline", default="greedy", help="the policy beside it (a registry spec)")
+    ap.add_argument("--jobs", type=int, default=1, help="episodes in parallel (worker processes)")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args()
     seeds = parse_seeds(a.seeds)
     rows: list[dict[str, Any]] = []
     for n in a.n:
-        for name, factory in (("policy", lambda: load(a.policy)), ("greedy", GreedyPolicy)):
+        for name, spec in (("policy", a.policy), (a.baseline, a.baseline)):
             started = time.perf_counter()
-            stats = aggregate(evaluate(factory, a.scenario, n, seeds))
+            stats = aggregate(evaluate_spec(spec, a.scenario, n, seeds, a.jobs))
             rows.append(
                 {
                     "n": n,
