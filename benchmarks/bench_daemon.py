@@ -3,9 +3,11 @@
 Two phases, in this one process, with mosquitto in a child process (queue settings as
 docs/daemon.md asks):
 
-1. Intake: `--flood` submissions published as fast as `--clients` MQTT clients can, to a
-   daemon whose vehicles are not there (nothing but intake runs); the intake rate is the
-   submissions answered per second, first publish to last answer. Run twice side by side: the
+1. Intake: `--flood` submissions published by `--clients` MQTT clients while the daemon is
+   away (the broker queues them for its persistent session, as it would during a burst
+   faster than the daemon); the intake rate is the submissions answered per second, from the
+   daemon's start to the last answer; its vehicles are absent, so intake is all it does.
+   Run twice side by side: the
    baseline commits each submission in its own transaction (`intake_batch_max = 1`, the old
    behaviour's one fsync per submission), the daemon as shipped commits a burst per
    transaction. Reported: both rates and their ratio.
@@ -107,15 +109,18 @@ def bodies(scenario: Scenario, prefix: str, n: int, seed: int) -> list[tuple[str
 async def intake_rate(
     scenario: Scenario, broker: Broker, tmp: Path, n: int, clients: int, batch_max: int, label: str
 ) -> float:
-    """Submissions answered per second for a burst of `n` (vehicles absent: intake only)."""
-    cfg = config(scenario, broker, tmp / f"intake-{label}.db", free_udp_port(), f"intake-{label}",
+    """Submissions taken in per second: `n` published while the daemon is away (the broker
+    queues them for its persistent session), then the time from its start to the last answer.
+    The daemon's vehicles are absent: intake is all it does."""
+    fleet = f"intake-{label}"
+    cfg = config(scenario, broker, tmp / f"{fleet}.db", free_udp_port(), fleet,
                  max_open_tasks=n + 1, max_pending_submissions=n + 1)  # fmt: skip
-    work = bodies(scenario, "i", n, seed=1)
+    async with Daemon(cfg):
+        pass  # the broker now keeps a session, with its subscriptions, for this client id
     answered: set[str] = set()
     done = asyncio.Event()
-    async with Daemon(cfg) as daemon, aiomqtt.Client("127.0.0.1", broker.port) as watcher:
-        daemon.intake_batch_max = batch_max
-        await watcher.subscribe(f"uavsched/intake-{label}/tasks/+/status", qos=1)
+    async with aiomqtt.Client("127.0.0.1", broker.port) as watcher:
+        await watcher.subscribe(f"uavsched/{fleet}/tasks/+/status", qos=1)
 
         async def watch() -> None:
             async for msg in watcher.messages:
@@ -126,15 +131,19 @@ async def intake_rate(
         async def publish(part: list[tuple[str, bytes]]) -> None:
             async with aiomqtt.Client("127.0.0.1", broker.port) as client:
                 for _, body in part:
-                    await client.publish(f"uavsched/intake-{label}/tasks/submit", body, qos=1)
+                    await client.publish(f"uavsched/{fleet}/tasks/submit", body, qos=1)
 
-        reader = asyncio.create_task(watch())
-        start = time.monotonic()
+        work = bodies(scenario, "i", n, seed=1)
         await asyncio.gather(*(publish(work[i::clients]) for i in range(clients)))
-        await asyncio.wait_for(done.wait(), timeout=max(60.0, n / 20.0))
-        elapsed = time.monotonic() - start
+        reader = asyncio.create_task(watch())
+        daemon = Daemon(cfg)
+        daemon.intake_batch_max = batch_max
+        start = time.monotonic()
+        async with daemon:
+            await asyncio.wait_for(done.wait(), timeout=max(60.0, n / 10.0))
+            elapsed = time.monotonic() - start
+            stored = sum(daemon.store.counts().values())
         reader.cancel()
-        stored = sum(daemon.store.counts().values())
     if stored != n:
         raise RuntimeError(f"intake {label}: {stored} of {n} stored")
     return n / elapsed

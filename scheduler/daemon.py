@@ -548,6 +548,7 @@ class Daemon:
             except StoreWriteError as err:
                 log.error("task %s: cannot record %s yet, kept in memory: %s", task.id, state, err)
             else:
+                self._open_count -= state in TERMINAL
                 self._publish_status(updated)
                 return updated
         return self._keep_unwritten(current, state, vehicle_id, reason, mission_s)
@@ -565,6 +566,7 @@ class Daemon:
             return current
         vehicle = None if state is TaskState.ACCEPTED else (vehicle_id or current.vehicle_id)
         updated = replace(current, state=state, vehicle_id=vehicle, reason=reason)
+        self._open_count -= state in TERMINAL
         self._unwritten[current.id] = updated
         self._unwritten_log.append((current.id, state, vehicle_id, reason, mission_s))
         return updated
@@ -706,7 +708,8 @@ class Daemon:
         )
 
     def _expire(self, now: float) -> None:
-        self._open_count = self.store.open_count()
+        if not self._intake:  # while a burst is being committed, the store already counts it
+            self._open_count = self.store.open_count()
         for due in self.store.open_tasks(due_by_s=now):  # only those past their deadline: cheap
             task = self._unwritten.get(due.id, due)
             if task.state in TERMINAL or task.id in self._intake:
