@@ -467,6 +467,8 @@ def render_docs() -> str:
         "- `lat: Input should be less than or equal to 90`",
         "- `unknown field 'colour'`",
         "- `give exactly one of deadline and deadline_in_s`",
+        "- `overloaded: the fleet has 5000 open tasks, its limit; submit again later`",
+        "- `the task store cannot take new work now (database or disk is full)`",
         "",
         "## Payloads",
         "",
