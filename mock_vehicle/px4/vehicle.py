@@ -11,7 +11,8 @@ simulator, so the two agree on durations and energy.
 
 This module is the flight state machine. What goes on the wire is elsewhere:
 the streams and their rates in `streams.py`, command semantics in
-`commands.py`, the parameter table in `params.py`, missions in `mission.py`.
+`commands.py`, the parameter table in `params.py` and its protocol in
+`param_protocol.py`, missions in `mission.py`.
 
 Behaviour the mock does not have: no preflight auto-disarm, no geofence, no
 orbit, no offboard, no RC; MANUAL/ALTCTL/POSCTL hold position.
@@ -31,7 +32,6 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.codec import MavlinkCodec, MavMessage, SigningConfig
-from mavlink_bridge.params import decode_param_value, encode_param_value, param_name
 from mavlink_bridge.transport import Address, UdpTransport
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.physics.battery import battery_drain_rate_w, usable_capacity_wh
@@ -43,6 +43,7 @@ from mock_vehicle.px4 import commands, streams
 from mock_vehicle.px4.faults import FaultConfig, FaultState
 from mock_vehicle.px4.mission import RELATIVE_FRAMES, MissionServer, StoredItem
 from mock_vehicle.px4.modes import Px4Mode
+from mock_vehicle.px4.param_protocol import ParamServer
 from mock_vehicle.px4.params import ParamTable, default_params
 from mock_vehicle.px4.sensors import Attitude, steady_attitude
 from mock_vehicle.px4.stations import PadStation, StationRegistry
@@ -53,8 +54,6 @@ log = logging.getLogger(__name__)
 
 M = mavlink2
 FULL_SOC = 0.99
-PARAM_LIST_BURST = 20  # PARAM_VALUEs per burst of a list download (PX4: 20 per loop on UDP)
-PARAM_LIST_PAUSE_S = 0.01
 PHYSICS_MIN_WALL_STEP_S = 0.002  # a physics step covers at least this much wall time
 PHYSICS_MIN_WAKE_S = 0.02  # the physics loop wakes at most 50 times a wall second
 # Messages whose target_component, when set, must be ours (PX4 ignores the others' traffic).
@@ -173,7 +172,9 @@ class MockVehicle:
         self.boot_unix_s = time.time()
         self._transport: UdpTransport | None = None
         self._tasks: list[asyncio.Task[None]] = []
-        self._param_list: asyncio.Task[None] | None = None
+        self.param_server = ParamServer(
+            self.mav, self._send, self.params, self._param_changed, f"mock{self.sysid}"
+        )
         self.missions = MissionServer(
             self.mav,
             self._send,
@@ -196,9 +197,7 @@ class MockVehicle:
         ]
 
     async def stop(self) -> None:
-        if self._param_list is not None:
-            self._tasks.append(self._param_list)
-            self._param_list = None
+        await self.param_server.stop()
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
@@ -286,7 +285,7 @@ class MockVehicle:
         elif kind == "MISSION_SET_CURRENT":
             self.set_current(msg.seq)
         elif kind.startswith("PARAM_"):
-            self._param(msg)
+            self.param_server.handle(msg)
         elif kind == "SET_MODE":
             mode = Px4Mode.from_custom_mode(msg.custom_mode)
             if mode is not None:
@@ -474,79 +473,7 @@ class MockVehicle:
             up = self.up_m
         return east, north, up
 
-    # ---- parameters ----
-
-    def _param_value(self, name: str) -> MavMessage | None:
-        p = self.params.get(name)
-        if p is None:
-            return None
-        return self.mav.param_value_encode(
-            name.encode(), encode_param_value(p.value, p.param_type), p.param_type, len(self.params),
-            self.params.index_of(name),
-        )  # fmt: skip
-
-    def _param(self, msg: MavMessage) -> None:
-        kind = msg.get_type()
-        if kind == "PARAM_REQUEST_LIST":
-            if self._param_list is not None:
-                self._param_list.cancel()  # a repeated request starts the list again, as in PX4
-            self._param_list = asyncio.create_task(self._send_param_list(), name=f"mock{self.sysid}-params")
-        elif kind == "PARAM_REQUEST_READ":
-            name = param_name(msg.param_id)
-            if msg.param_index >= 0:
-                by_index = self.params.by_index(msg.param_index)
-                name = by_index.name if by_index is not None else ""
-            reply = self._param_value(name)
-            if reply is None:
-                self._param_error(msg, name, msg.param_index if msg.param_index >= 0 else -1)
-            else:
-                self._send(reply)
-        elif kind == "PARAM_SET":
-            self._param_set(msg)
-
-    async def _send_param_list(self) -> None:
-        """The whole table, PARAM_LIST_BURST at a time, as PX4 paces it on a UDP link: all at
-        once would overflow a client's socket buffer (300 datagrams and more)."""
-        for i, p in enumerate(self.params):
-            reply = self._param_value(p.name)
-            if reply is not None:
-                self._send(reply)
-            if i % PARAM_LIST_BURST == PARAM_LIST_BURST - 1:
-                await asyncio.sleep(PARAM_LIST_PAUSE_S)
-
-    def _param_set(self, msg: MavMessage) -> None:
-        name = param_name(msg.param_id)
-        known = self.params.get(name)
-        if known is None:
-            self._param_error(msg, name, -1)
-            return
-        if msg.param_type != known.param_type:
-            # PX4 logs a type mismatch and answers nothing; the client times out (MAVSDK: WRONG_TYPE
-            # is its own check, against the type it read).
-            log.warning("%s: PARAM_SET %s with type %d, not %d", self.setup.name, name, msg.param_type,
-                        known.param_type)  # fmt: skip
-            return
-        value = decode_param_value(msg.param_value, known.param_type)
-        if math.isfinite(value):
-            self.params.set(name, value)
-            self._param_changed(name)
-        # a NaN or infinite value is refused: the echo carries the value kept
-        reply = self._param_value(name)
-        if reply is not None:
-            self._send(reply)
-
-    def _param_error(self, msg: MavMessage, name: str, index: int) -> None:
-        """An unknown parameter: PX4 answers PARAM_ERROR DOES_NOT_EXIST to the asker (and logs it)."""
-        log.info("%s: unknown parameter %r (index %d)", self.setup.name, name, index)
-        self._send(
-            self.mav.param_error_encode(
-                msg.get_srcSystem(),
-                msg.get_srcComponent(),
-                name.encode()[:16],
-                index,
-                M.MAV_PARAM_ERROR_DOES_NOT_EXIST,
-            )
-        )
+    # ---- parameters (the protocol: param_protocol.py) ----
 
     def _param_changed(self, name: str) -> None:
         if name == "MPC_XY_CRUISE":
