@@ -315,3 +315,32 @@ def test_submit_checks_its_tls_and_login_options_before_connecting(tmp_path: Pat
     assert "empty password file" in message
     assert "a password needs a username" in _usage_error([*task, "--password-file", str(empty)])
     assert "give --config or --fleet" in _usage_error(task[:-2])
+
+
+def test_submit_with_a_config_logs_in_as_itself_and_keeps_the_tls_settings(tmp_path: Path) -> None:
+    from scheduler.cli import _submit_broker
+
+    config = {
+        "fleet_id": "demo",
+        "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},
+        "area": {"width_m": 2000.0, "height_m": 1500.0},
+        "vehicles": [{"id": "v1", "url": "udpin://127.0.0.1:14601"}],
+        "stations": [{"id": "s1", "lat_deg": 47.40, "lon_deg": 8.55}],
+        "mqtt": {"url": "mqtts://broker.example", "username": "uavsched-demo", "password": "daemon-pw"},
+    }
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(config), encoding="utf-8")
+    secret = tmp_path / "dispatch.txt"
+    secret.write_text("dispatch-pw\n", encoding="utf-8")
+    login = {"username": "dispatch-demo", "password_file": secret}
+    fleet, mq = _submit_broker(path, None, "mqtt://ignored", login, {"ca_file": None})
+    assert fleet == "demo"
+    assert (mq.url, mq.tls, mq.username, mq.password_value()) == (
+        "mqtts://broker.example",
+        True,
+        "dispatch-demo",
+        "dispatch-pw",
+    )
+    # No login given: the config's is used as it stands.
+    _, as_configured = _submit_broker(path, None, "mqtt://ignored", {"username": None}, {})
+    assert (as_configured.username, as_configured.password_value()) == ("uavsched-demo", "daemon-pw")
