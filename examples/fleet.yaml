@@ -12,8 +12,14 @@ stations:
   - {id: depot, lat_deg: 47.397742, lon_deg: 8.545594, pads: 2, charge_power_w: 400.0}   # PX4 SITL home
 mqtt:
   url: "mqtt://127.0.0.1:1883"
-  # username: uavsched
+  # A broker that enforces who may do what: examples/mosquitto/, docs/operations.md.
+  # username: uavsched-demo
   # password_file: mqtt-password.txt          # or UAVSCHED_MQTT__PASSWORD
+  # url: "mqtts://broker.example.org:8884"    # TLS; with the broker's CA and a client certificate:
+  # ca_file: ca.crt
+  # cert_file: uavsched-demo.crt
+  # key_file: uavsched-demo.key                # mode 0600
+  # client_id: ...                             # default: derived from the password or key
 policy: greedy
 store_path: uavsched.db
 time_scale: 1.0          # mission seconds per wall second: 1 for real vehicles, the mock's --speedup otherwise
