@@ -188,7 +188,7 @@ def _ray(
     jobs: Sequence[Job], version: str, address: str, workers: int, on_done: Callable[[Outcome], None]
 ) -> None:
     try:
-        import ray  # type: ignore[import-not-found]
+        import ray  # type: ignore[import-not-found, unused-ignore]
     except ImportError as err:
         raise RuntimeError("--ray-address needs Ray: pip install 'uavsched[ray]'") from err
     started_here = not ray.is_initialized()
