@@ -98,3 +98,22 @@ def test_the_oracle_flies_its_plan_without_invalid_actions(options: dict[str, st
 def test_bad_options_are_named(options: dict[str, str], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         make_policy(options)
+
+
+def test_options_reach_the_config() -> None:
+    cfg = make_policy(
+        {
+            "limit": "30",
+            "method": "rolling",
+            "trip": "600",
+            "copies": "2",
+            "replan_limit": "0.3",
+            "lookahead": "120",
+            "reserve": "0.1",
+            "energy_margin": "1.3",
+            "time_margin": "1.1",
+        }
+    ).config
+    assert (cfg.limit_s, cfg.method, cfg.trip_s, cfg.station_copies) == (30.0, "rolling", 600.0, 2)
+    assert (cfg.replan_limit_s, cfg.lookahead_s) == (0.3, 120.0)
+    assert (cfg.routing.reserve_soc, cfg.routing.energy_margin, cfg.routing.time_margin) == (0.1, 1.3, 1.1)

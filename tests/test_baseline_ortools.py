@@ -87,7 +87,7 @@ def test_speed_options_choose_the_leg_speed() -> None:
     slack = make_policy({"speed": "slack", "limit": "5", "fast_slack": "600"}).decide(snap)
     assert isinstance(slack["a"], Serve)
     assert slack["a"].speed is SpeedLevel.FAST
-    cruise = make_policy({"limit": "5"}).decide(snap)
+    cruise = make_policy({"speed": "cruise", "limit": "5"}).decide(snap)
     assert isinstance(cruise["a"], Serve)
     assert cruise["a"].speed is SpeedLevel.CRUISE
 
@@ -115,3 +115,36 @@ def test_no_resolve_when_nothing_changed() -> None:
 def test_bad_options_are_named(options: dict[str, str], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         make_policy(options)
+
+
+def test_options_reach_the_config() -> None:
+    cfg = make_policy(
+        {
+            "limit": "0.3",
+            "search": "gls",
+            "speed": "fast",
+            "fast_slack": "90",
+            "cost": "energy",
+            "charge": "visits",
+            "copies": "3",
+            "reserve": "0.1",
+            "energy_margin": "1.3",
+            "time_margin": "1.1",
+        }
+    ).config
+    assert (cfg.limit_s, cfg.search, cfg.speed, cfg.fast_slack_s, cfg.cost) == (
+        0.3,
+        "gls",
+        "fast",
+        90.0,
+        "energy",
+    )
+    assert (cfg.charge, cfg.station_copies) == ("visits", 3)
+    assert (cfg.routing.reserve_soc, cfg.routing.energy_margin, cfg.routing.time_margin) == (0.1, 1.3, 1.1)
+    default = make_policy({}).config
+    assert (default.limit_s, default.search, default.speed, default.charge) == (
+        0.5,
+        "descent",
+        "slack",
+        "rule",
+    )

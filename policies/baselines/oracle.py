@@ -85,7 +85,7 @@ class OracleConfig:
     station_copies: int = 3
     method: str = "trips"  # trips | visits | rolling (see the module docstring)
     trip_s: float = 900.0  # trips: the longest trip, so that vehicles charge and go again
-    replan_limit_s: float = 0.2
+    replan_limit_s: float = 0.5
     lookahead_s: float = math.inf  # replan: plan the tasks released within this many seconds
     routing: RoutingConfig = field(default_factory=RoutingConfig)
 
@@ -434,7 +434,8 @@ class ClairvoyantRolling(OrtoolsPolicy):
         return known + [t for t in self.future if now + 1e-6 < t.release_s <= ahead]
 
     def _solve(self, inst: RoutingInstance, previous: Sequence[Sequence[int]]) -> SolvedPlan | None:
-        model = RoutingModel(inst, self.config.cost, 0, depart_after_release=True)
+        future = any(t.release_s > inst.time_s + 1e-6 for t in inst.tasks)
+        model = RoutingModel(inst, self.config.cost, 0, depart_after_release=future)
         return model.solve(self.config.limit_s, previous, self.config.search)
 
     def seed_plan(self, inst: RoutingInstance, limit_s: float) -> SolvedPlan | None:
@@ -472,6 +473,7 @@ def config_from_options(options: Mapping[str, str]) -> OracleConfig:
         replan_limit_s=get_float(
             options, "replan_limit", base.replan_limit_s, min_value=0.01, max_value=60.0
         ),
+        lookahead_s=get_float(options, "lookahead", base.lookahead_s, min_value=0.0),
         routing=RoutingConfig(
             reserve_soc=get_float(options, "reserve", r.reserve_soc, min_value=0.0, max_value=0.5),
             energy_margin=get_float(options, "energy_margin", r.energy_margin, min_value=1.0, max_value=3.0),

@@ -23,7 +23,7 @@ greedy's reserve and margins) and solves a VRPTW with OR-Tools' routing library:
 Only the first step of each free vehicle's route is started (Serve, or Charge for a
 planned station visit); busy vehicles' routes reserve tasks for them without being
 sent. Speed (`speed=`): `cruise` plans and flies at cruise; `fast` plans and flies at
-maximum airspeed; `slack` plans at maximum airspeed (so it takes the tasks only a fast leg
+maximum airspeed; `slack` (the default) plans at maximum airspeed (so it takes the tasks only a fast leg
 reaches) and flies a leg at cruise when the route's tightest slack (latest arrival −
 planned arrival, over its visits), less the delay cruise adds on this leg, stays at or
 above `fast_slack` seconds (60 by default).
@@ -74,7 +74,7 @@ class OrtoolsConfig:
 
     limit_s: float = 0.5
     search: str = "descent"  # descent | gls
-    speed: str = "cruise"  # cruise | fast | slack
+    speed: str = "slack"  # slack | cruise | fast
     fast_slack_s: float = 60.0
     cost: str = "time"  # time | energy
     charge: str = "rule"  # rule | visits
@@ -379,7 +379,8 @@ class OrtoolsPolicy:
             if inst.tasks:
                 plan = self._solve(inst, previous)
                 self.solves += 1
-            routes = list(plan.routes) if plan is not None else [() for _ in inst.starts]
+            # No solution within the limit (a loaded machine): keep the last plan's routes.
+            routes = list(plan.routes) if plan is not None else [tuple(r) for r in previous]
             self._plan = {s.vehicle_id: self._ids(inst, r) for s, r in zip(inst.starts, routes, strict=True)}
             self._key = key
             return routes
