@@ -37,6 +37,7 @@ import contextlib
 import logging
 import math
 import time
+from collections import Counter
 from collections.abc import Coroutine, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
@@ -148,6 +149,7 @@ class Daemon:
         # The wall clock once; then the monotonic clock (a clock step must not move deadlines).
         self._clock_anchor = (time.time() - self.epoch_unix, time.monotonic())
         self.vehicles = {e.id: TrackedVehicle(e) for e in config.vehicles}
+        self._station_of: dict[str, tuple[mb.VehicleState, str | None]] = {}  # see _at_station
         self.stations = {s.id: (s, *config.to_local(s.lat_deg, s.lon_deg)) for s in config.stations}
         self._wake = asyncio.Event()
         self._stopped = asyncio.Event()
@@ -764,13 +766,11 @@ class Daemon:
                 self._decision(tv, "charge", None, ruling.station_id, f"safety: {ruling.reason}")
 
     def _station_facts(self) -> list[StationFacts]:
-        out = []
-        for sid, (st, east, north) in self.stations.items():
-            busy = sum(
-                1 for tv in self.vehicles.values() if self._at_station(tv) == sid and self._charging(tv)
-            )
-            out.append(StationFacts(sid, east, north, st.pads - busy))
-        return out
+        busy = Counter(self._at_station(tv) for tv in self.vehicles.values() if self._charging(tv))
+        return [
+            StationFacts(sid, east, north, st.pads - busy[sid])
+            for sid, (st, east, north) in self.stations.items()
+        ]
 
     def _decision(
         self,
@@ -803,11 +803,23 @@ class Daemon:
         s = tv.state
         if s is None or s.in_air or math.isnan(s.lat_deg):
             return None
+        # Asked for every vehicle once per station in each pass (the supervisor's and the
+        # snapshot's pad counts): with 50 vehicles that was most of the event loop's time.
+        # A VehicleState is replaced whole on every update, so the answer holds while it does.
+        cached = self._station_of.get(tv.id)
+        if cached is not None and cached[0] is s:
+            return cached[1]
         east, north = self._local(s)
-        for sid, (_, se, sn) in self.stations.items():
-            if math.hypot(se - east, sn - north) <= NEAR_M:
-                return sid
-        return None
+        found = next(
+            (
+                sid
+                for sid, (_, se, sn) in self.stations.items()
+                if math.hypot(se - east, sn - north) <= NEAR_M
+            ),
+            None,
+        )
+        self._station_of[tv.id] = (s, found)
+        return found
 
     def _charging(self, tv: TrackedVehicle) -> bool:
         s = tv.state
