@@ -5,7 +5,7 @@ same shared instance (`policies.baselines.routing`) as OR-Tools, written as a
 prize-collecting VRPTW:
 
 - **clients** are the open unassigned tasks, optional (`required=False`) with a prize
-  far above any route cost, so the solver serves as many as it can before it minimises
+  above any one task's detour cost, so the solver serves as many as it can before it minimises
   cost; their time windows are on arrival, [release, deadline − service], relative to
   now; the service duration is the task's hover;
 - **depots**: one start depot per vehicle, where and when it is expected free (a busy
@@ -46,12 +46,14 @@ from pyvrp import (
     Client,
     Depot,
     Location,
+    PenaltyParams,
     ProblemData,
     Route,
     Solution,
     VehicleType,
 )
 from pyvrp import solve as pyvrp_solve
+from pyvrp.solve import SolveParams
 from pyvrp.stop import MaxIterations, MaxRuntime, StoppingCriterion
 
 from policies.baselines.options import check_known, get_choice, get_float, get_int
@@ -59,7 +61,13 @@ from policies.baselines.ortools_policy import OrtoolsConfig, OrtoolsPolicy, Solv
 from policies.baselines.routing import RoutingConfig, RoutingInstance, schedule_route
 
 ENERGY_UNIT_J = 10.0
-PRIZE = 10_000_000  # above any route cost in either unit: serving a task always comes first
+# A task's prize: above any one task's detour cost (a vehicle's whole budget, < 30 000 energy
+# units at 80 Wh; an episode's seconds), so serving a task comes first — yet not so far above
+# that an infeasible route (a late arrival, an over-spent budget: penalised per unit by PyVRP,
+# up to MAX_PENALTY) becomes worth its prize. With 10^7 PyVRP returned time-warped routes on
+# temporal (validation seeds): their penalty stayed below the prize.
+PRIZE = 100_000
+MAX_PENALTY = 1e9
 _UNREACHABLE = 1_000_000_000  # an arc that cannot be flown
 
 I64 = NDArray[np.int64]
@@ -164,8 +172,15 @@ def solve_pyvrp(
     if not pd.task_nodes:
         return SolvedPlan(empty, 0, tuple(inst.task_nodes))
     initial = _initial(pd, previous) if previous else None
+    params = SolveParams(penalty=PenaltyParams(max_penalty=MAX_PENALTY))
     result = pyvrp_solve(
-        pd.data, stop, seed=seed, collect_stats=False, display=False, initial_solution=initial
+        pd.data,
+        stop,
+        seed=seed,
+        collect_stats=False,
+        display=False,
+        params=params,
+        initial_solution=initial,
     )
     routes: list[tuple[int, ...]] = [() for _ in inst.starts]
     for r in result.best.routes():
