@@ -129,7 +129,7 @@ def test_ray_address_without_ray_says_how_to_get_it(tmp_path: Path, monkeypatch:
 
 @pytest.mark.slow
 def test_ray_matches_the_pool(tmp_path: Path) -> None:
-    pytest.importorskip("ray")
+    # Ray is a dev dependency: a missing package fails this test rather than skipping it.
     profile = PROFILES["quick"]
     run_profile(profile, tmp_path / "pool", workers=2, console=QUIET)
     run_profile(profile, tmp_path / "ray", workers=2, ray_address="local", console=QUIET)
