@@ -52,7 +52,7 @@ from policies.baselines.routing import (
     build_instance,
     commitment_for,
 )
-from policies.greedy import GreedyConfig, GreedyPolicy
+from policies.greedy import GreedyPolicy
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel
 
 TOURNAMENT = 3
@@ -334,15 +334,7 @@ class GaPolicy:
     def __init__(self, config: GaConfig | None = None) -> None:
         self.config = config or GaConfig()
         self.name = "ga-replan" if self.config.replan else "ga"
-        r = self.config.routing
-        self.greedy = GreedyPolicy(
-            GreedyConfig(
-                reserve_soc=r.reserve_soc,
-                energy_margin=r.energy_margin,
-                time_margin=r.time_margin,
-                charge_target_soc=r.charge_target_soc,
-            )
-        )
+        self.greedy = GreedyPolicy(self.config.routing.greedy_config())
         self.reset(0)
 
     def reset(self, seed: int) -> None:

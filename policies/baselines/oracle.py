@@ -58,7 +58,7 @@ from policies.baselines.routing import (
     schedule_route,
 )
 from policies.estimates import spec_costs
-from policies.greedy import GreedyConfig, GreedyPolicy
+from policies.greedy import GreedyPolicy
 from policies.interface import (
     Charge,
     FleetArrays,
@@ -177,15 +177,7 @@ class OraclePolicy:
 
     def __init__(self, config: OracleConfig | None = None) -> None:
         self.config = config or OracleConfig()
-        r = self.config.routing
-        self.greedy = GreedyPolicy(
-            GreedyConfig(
-                reserve_soc=r.reserve_soc,
-                energy_margin=r.energy_margin,
-                time_margin=r.time_margin,
-                charge_target_soc=r.charge_target_soc,
-            )
-        )
+        self.greedy = GreedyPolicy(self.config.routing.greedy_config())
         self.reset(0)
 
     def reset(self, seed: int) -> None:

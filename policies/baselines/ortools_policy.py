@@ -58,7 +58,7 @@ from policies.baselines.routing import (
     schedule_route,
 )
 from policies.estimates import leg_durations_s, spec_costs
-from policies.greedy import GreedyConfig, GreedyPolicy
+from policies.greedy import GreedyPolicy
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel, TaskView
 
 # Integer units of the OR-Tools dimensions.
@@ -317,14 +317,7 @@ class OrtoolsPolicy:
         self.config = config or OrtoolsConfig()
         plan_speed = SpeedLevel.CRUISE if self.config.speed == "cruise" else SpeedLevel.FAST
         self.routing_config = replace(self.config.routing, speed=plan_speed)
-        self.greedy = GreedyPolicy(
-            GreedyConfig(
-                reserve_soc=self.routing_config.reserve_soc,
-                energy_margin=self.routing_config.energy_margin,
-                time_margin=self.routing_config.time_margin,
-                charge_target_soc=self.routing_config.charge_target_soc,
-            )
-        )
+        self.greedy = GreedyPolicy(self.routing_config.greedy_config())
         self._spec: VehicleSpec | None = None
         self._wind = (0.0, 0.0)
         self.reset(0)

@@ -95,6 +95,15 @@ class RoutingConfig:
         if not self.reserve_soc < self.charge_target_soc <= 1.0:
             raise ValueError("RoutingConfig.charge_target_soc must be in (reserve_soc, 1]")
 
+    def greedy_config(self) -> GreedyConfig:
+        """Greedy's rule with these margins: the charging and idle fallback every solver uses."""
+        return GreedyConfig(
+            reserve_soc=self.reserve_soc,
+            energy_margin=self.energy_margin,
+            time_margin=self.time_margin,
+            charge_target_soc=self.charge_target_soc,
+        )
+
 
 @dataclass(frozen=True)
 class Commitment:
