@@ -95,6 +95,17 @@ def free_udp_port() -> int:
         return port
 
 
+def recv_until(conn: Any, kind: str | list[str], pred: Callable[[Msg], bool], timeout_s: float) -> Msg:
+    """The first `kind` message on a mavutil connection that satisfies `pred`; fails loudly on a timeout."""
+    types = [kind] if isinstance(kind, str) else kind
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        m = conn.recv_match(type=types, blocking=True, timeout=left)
+        if m is not None and pred(m):
+            return m
+    raise AssertionError(f"no {'/'.join(types)} within {timeout_s} s")
+
+
 class Gcs:
     """A pymavlink ground station listening on its own port; blocking helpers that fail loudly."""
 
@@ -109,13 +120,7 @@ class Gcs:
     def recv(
         self, kind: str | list[str], pred: Callable[[Msg], bool] = lambda _m: True, timeout_s: float = 5.0
     ) -> Msg:
-        types = [kind] if isinstance(kind, str) else kind
-        deadline = time.monotonic() + timeout_s
-        while (left := deadline - time.monotonic()) > 0:
-            m = self.conn.recv_match(type=types, blocking=True, timeout=left)
-            if m is not None and pred(m):
-                return m
-        raise AssertionError(f"no {'/'.join(types)} within {timeout_s} s")
+        return recv_until(self.conn, kind, pred, timeout_s)
 
     def seen_types(self, wanted: set[str], timeout_s: float) -> set[str]:
         """The message types of `wanted` heard until all were, or the timeout passed."""

@@ -17,6 +17,7 @@ from dataclasses import astuple, dataclass
 from typing import Any, TypeVar
 
 import pytest
+from px4_support import recv_until
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 from vehicle_thread import VehicleThread
@@ -64,13 +65,7 @@ class Gcs:
     def recv(
         self, kind: str | list[str], pred: Callable[[Msg], bool] = lambda _m: True, timeout_s: float = 3.0
     ) -> Msg:
-        types = [kind] if isinstance(kind, str) else kind
-        deadline = time.monotonic() + timeout_s
-        while (left := deadline - time.monotonic()) > 0:
-            m = self.conn.recv_match(type=types, blocking=True, timeout=left)
-            if m is not None and pred(m):
-                return m
-        raise AssertionError(f"no {'/'.join(types)} within {timeout_s} s")
+        return recv_until(self.conn, kind, pred, timeout_s)
 
     def collect(self, kind: str, seconds: float) -> list[Msg]:
         out: list[Msg] = []
