@@ -91,6 +91,7 @@ NEAR_M = 8.0  # within this of a target, a vehicle is there
 CRUISE_ALT_M = 30.0
 INTAKE_BATCH_MAX = 500  # submissions per store transaction
 PUBLISH_BATCH = 64  # statuses handed to the bus at once
+EXIT_DRAIN_S = 5.0  # what the publisher gets to send its queue on exit
 INTAKE_WAKE_S = 0.25  # new tasks reach the dispatcher within this (vehicle events: at once)
 MISSION_STATE_NO_MISSION = 1
 MISSION_STATE_NOT_STARTED = 2
@@ -234,13 +235,32 @@ class Daemon:
         self._wake.set()
         # Vehicles keep flying their missions and the store keeps the tasks: a restart
         # picks them up. Stop our own loops, let the publisher send what is queued.
+        log.info("stopping: vehicles keep their missions, the store keeps the tasks")
         for task in self._tasks:
             task.cancel()
         self._outbox.put_nowait(("", None, False))
         try:
+            await self._drain_outbox()
             await self._stack.aclose()
         finally:
             self.store.close()
+        log.info("stopped")
+
+    async def _drain_outbox(self) -> None:
+        """Give the publisher `EXIT_DRAIN_S` to send what is queued, then stop it: a broker
+        that does not acknowledge must not keep the daemon from exiting. What is left unsent
+        was committed to the store first; subscribers see it on the task's next change."""
+        publisher = getattr(self, "_publisher_task", None)
+        if publisher is None or publisher.done():
+            return
+        done, _ = await asyncio.wait({publisher}, timeout=EXIT_DRAIN_S)
+        if not done:
+            log.warning(
+                "stopping: status messages not acknowledged within %g s (%d still queued)",
+                EXIT_DRAIN_S,
+                self._outbox.qsize(),
+            )
+            publisher.cancel()
 
     def stop(self) -> None:
         self._stopped.set()

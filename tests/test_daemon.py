@@ -203,11 +203,29 @@ def start_daemon_process(config_path: Path) -> Any:
     import subprocess
     import sys
 
-    return subprocess.Popen(
-        [sys.executable, "-m", "scheduler.cli", "run", "--config", str(config_path)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
+    # Its log goes to a file beside the config: a pipe nobody reads fills up (64 KiB), the daemon
+    # blocks on a log write and then cannot exit on SIGTERM.
+    with (config_path.parent / "daemon.log").open("ab") as log:
+        return subprocess.Popen(
+            [sys.executable, "-m", "scheduler.cli", "run", "--config", str(config_path)],
+            stdout=subprocess.DEVNULL,
+            stderr=log,
+        )
+
+
+async def stop_daemon_process(proc: Any, log_path: Path, timeout_s: float = 20.0) -> None:
+    """SIGTERM, then wait; a daemon that does not exit in time is killed and its log tail shown."""
+    import signal
+    import subprocess
+
+    proc.send_signal(signal.SIGTERM)
+    try:
+        await asyncio.to_thread(proc.wait, timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        await asyncio.to_thread(proc.wait, 10)
+        tail = log_path.read_text(errors="replace")[-4000:] if log_path.exists() else ""
+        pytest.fail(f"the daemon did not exit within {timeout_s:g} s of SIGTERM; its log ends:\n{tail}")
 
 
 @pytest.mark.slow
@@ -245,10 +263,9 @@ async def test_kill_9_and_restart_loses_no_task_and_serves_none_twice(
         proc = start_daemon_process(cfg_path)
         await log.wait_terminal(ids, timeout_s=180.0)
     finally:
-        proc.send_signal(_signal.SIGTERM)
         # Off the loop: the daemon sends what it has queued before it exits, and an embedded
         # broker, on this loop, must be there to take it.
-        await asyncio.to_thread(proc.wait, 20)
+        await stop_daemon_process(proc, cfg_path.parent / "daemon.log")
     assert first_answers == dict.fromkeys(ids, "accepted")
     for task_id in ids:
         states = log.states(task_id)
