@@ -225,6 +225,10 @@ class FleetSnapshot:
     def task(self, task_id: str) -> TaskView:
         return self._tasks_by_id[task_id]
 
+    def find_task(self, task_id: str) -> TaskView | None:
+        """The open task `task_id`, or None when it is not open (finished, or unknown)."""
+        return self._tasks_by_id.get(task_id)
+
     def station(self, station_id: str) -> StationView:
         return self._stations_by_id[station_id]
 

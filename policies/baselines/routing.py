@@ -55,7 +55,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mock_vehicle.physics.charging import charge_time_s
-from mock_vehicle.physics.leg import J_PER_WH
+from mock_vehicle.physics.leg import J_PER_WH, MIN_GROUND_SPEED_M_S
 from policies.estimates import SpecCosts, exit_energy_j, leg_durations_s, spec_costs
 from policies.greedy import GreedyConfig
 from policies.interface import (
@@ -203,8 +203,19 @@ class RoutingInstance:
 def _leg_s(
     c: SpecCosts, e0: float, n0: float, e1: float, n1: float, airspeed: float, we: float, wn: float
 ) -> float:
-    dur, _ = leg_durations_s(np.array(e0), np.array(n0), np.array(e1), np.array(n1), airspeed, we, wn)
-    return float(dur)
+    """One leg's duration (s; inf if unflyable): `leg_durations_s` for scalars, without numpy's
+    per-call cost (it runs once per busy vehicle per epoch)."""
+    de, dn = e1 - e0, n1 - n0
+    dist = math.hypot(de, dn)
+    if dist <= 0.0:
+        return 0.0
+    ue, un = de / dist, dn / dist
+    cross = ue * wn - un * we
+    disc = airspeed * airspeed - cross * cross
+    if disc <= 0.0:
+        return math.inf
+    vg = ue * we + un * wn + math.sqrt(disc)
+    return dist / vg if vg > MIN_GROUND_SPEED_M_S else math.inf
 
 
 def _speed_of(action: MacroAction | None) -> SpeedLevel:
@@ -270,7 +281,7 @@ def expected_start(
     cap_j = cap * J_PER_WH
     task_id = f.task_id[i]
     if task_id is not None:
-        task = next((t for t in snap.tasks if t.id == task_id), None)
+        task = snap.find_task(task_id)
         if task is not None:
             return _start_after_task(snap, i, task, c, config, hint)
     # Not on a task: on the way to a station, landing, queued or charging.

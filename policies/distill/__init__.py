@@ -1,0 +1,1 @@
+"""A learned allocator distilled from the rolling-horizon solver (DAgger), flown without search."""

@@ -1,0 +1,143 @@
+"""The distilled allocator as a policy: the solver's rolling-horizon view, a learned score
+per (free vehicle, task), no search.
+
+At an epoch it builds the same `RoutingInstance` the `ortools` baseline plans on, scores
+every candidate (`features.py`, `model.py`) — each free vehicle's soonest-arriving offered
+tasks, and a "no task" entry per vehicle — and picks the top entry, removes that vehicle
+and that task, and picks again, until a "no task" entry is on top. A vehicle
+without a task follows the charging rule `ortools` uses (greedy's idle rule), so the
+student and its teacher differ only in what is learned: which task, and how fast.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from policies.baselines.options import check_known
+from policies.baselines.routing import (
+    Commitment,
+    RoutingConfig,
+    RoutingInstance,
+    build_instance,
+    commitment_for,
+)
+from policies.distill.features import Candidates, FlatCandidates, candidates, flatten
+from policies.distill.model import AllocatorNet, load
+from policies.greedy import GreedyPolicy
+from policies.interface import Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel
+
+PER_VEHICLE = 8  # tasks offered to each free vehicle: its soonest-arriving offered ones
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "pretrained" / "distilled"
+
+
+class DistilledPolicy:
+    """Scores candidates with a trained `AllocatorNet` (see the module docstring)."""
+
+    name = "distilled"
+
+    def __init__(
+        self, net: AllocatorNet, routing: RoutingConfig | None = None, per_vehicle: int = PER_VEHICLE
+    ) -> None:
+        self.net = net
+        self.per_vehicle = per_vehicle
+        # Legs planned at maximum airspeed, as the teacher plans them (ortools speed=slack).
+        self.routing_config = replace(routing or RoutingConfig(), speed=SpeedLevel.FAST)
+        self.greedy = GreedyPolicy(self.routing_config.greedy_config())
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self.commitments: dict[str, Commitment] = {}
+
+    def instance(self, snapshot: FleetSnapshot) -> RoutingInstance:
+        return build_instance(snapshot, self.routing_config, self.commitments)
+
+    def logits(self, flat: FlatCandidates) -> tuple[np.ndarray, np.ndarray]:
+        """(score, fast) logits of every entry of the flat candidate list."""
+        x = self.net.normalise(flat.features)
+        return self.net.score(x), self.net.fast(x)
+
+    def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
+        if not snapshot.fleet.free.any():
+            return {}
+        inst = self.instance(snapshot)
+        return self.act(snapshot, inst, candidates(inst))
+
+    def choose(self, flat: FlatCandidates) -> list[tuple[int, int, bool]]:
+        """(vehicle row, task column, fast) picks, best first: the top entry of what is
+        left, until a "no task" entry is the top one (every vehicle still free idles)."""
+        score, fast = self.logits(flat)
+        alive = np.ones(len(score), dtype=np.bool_)
+        picks: list[tuple[int, int, bool]] = []
+        while alive.any():
+            best = int(np.argmax(np.where(alive, score, -np.inf)))
+            row, col = int(flat.rows[best]), int(flat.cols[best])
+            if col < 0:
+                break
+            picks.append((row, col, bool(fast[best] > 0.0)))
+            alive &= (flat.rows != row) & (flat.cols != col)
+            alive[flat.rows == row] = False
+        return picks
+
+    def act(
+        self, snapshot: FleetSnapshot, inst: RoutingInstance, cands: Candidates
+    ) -> dict[str, MacroAction]:
+        picks = {row: (col, fast) for row, col, fast in self.choose(flatten(cands, self.per_vehicle))}
+        actions: dict[str, MacroAction] = {}
+        claims: dict[str, int] = {}
+        for row, k in enumerate(cands.starts):
+            start = inst.starts[k]
+            action: MacroAction
+            if row in picks:
+                col, fast = picks[row]
+                action = Serve(inst.tasks[col].id, SpeedLevel.FAST if fast else SpeedLevel.CRUISE)
+                self.commitments[start.vehicle_id] = commitment_for(inst, k, [inst.task_nodes[col]], action)
+            else:
+                view = snapshot.vehicle(start.vehicle_id)
+                action = self.greedy.idle_action(snapshot, view, _energy_limited(inst, k), claims)
+                if isinstance(action, Charge):
+                    claims[action.station_id] = claims.get(action.station_id, 0) + 1
+                    self.commitments[start.vehicle_id] = Commitment(action, inst.time_s, inst.time_s)
+            actions[start.vehicle_id] = action
+        return actions
+
+
+def _energy_limited(inst: RoutingInstance, k: int) -> bool:
+    """Greedy's test, as `ortools` applies it: some open task could be reached on time but
+    not within the charge."""
+    tasks = np.asarray(inst.task_nodes, dtype=np.int64)
+    if tasks.size == 0:
+        return False
+    start = inst.starts[k]
+    on_time = start.time_s + inst.travel_s[k, tasks] <= inst.window_close_s[tasks]
+    need = inst.energy_j[k, tasks] + inst.energy_j[tasks, inst.end_node]
+    return bool((on_time & (need > inst.energy_budget_j[k])).any())
+
+
+def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> tuple[int, int] | None:
+    """The candidate index of a teacher's action for start `k` (the last index: "no task")
+    and whether it flies fast (1) or not (0); None for an action outside the candidates."""
+    nt = len(inst.tasks)
+    if isinstance(action, Serve):
+        node = inst._task_node.get(action.task_id)
+        if node is None:
+            return None
+        return node - inst.task_nodes.start, int(action.speed is SpeedLevel.FAST)
+    if action is None or isinstance(action, Charge | Hold):
+        return nt, 0
+    return None
+
+
+OPTIONS = ("checkpoint",)
+
+
+def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
+    check_known(options, OPTIONS, "distilled")
+    path = Path(options.get("checkpoint", str(DEFAULT_CHECKPOINT)))
+    if path.name == "manifest.json":
+        path = path.parent
+    net, _ = load(path)
+    return DistilledPolicy(net)
