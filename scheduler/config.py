@@ -431,7 +431,9 @@ class ThresholdsConfig(_Model):
 
     battery_critical_pct: Percent = 15.0  # at or below: go to charge now
     battery_reserve_pct: Annotated[float, Field(ge=0.0, lt=100.0)] = 8.0  # kept on arrival
-    command_failures_out_of_service: Annotated[int, Field(ge=1)] = 3
+    command_failures_out_of_service: Annotated[int, Field(ge=1)] = 3  # refusals in a row
+    command_timeouts_out_of_service: Annotated[int, Field(ge=1)] = 8  # unanswered in a row
+    command_retry_backoff_s: PositiveFloat = 5.0  # first pause after an unanswered one; doubles
     heartbeat_timeout_s: PositiveFloat = 3.0
 
     @model_validator(mode="after")

@@ -83,7 +83,14 @@ from scheduler.store import (
     TaskState,
     TaskStore,
 )
-from scheduler.supervisor import OverrideKind, StationFacts, VehicleFacts, safety_override
+from scheduler.supervisor import (
+    OverrideKind,
+    StationFacts,
+    VehicleFacts,
+    is_transient,
+    retry_backoff_s,
+    safety_override,
+)
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +132,9 @@ class TrackedVehicle:
     job: Job | None = None
     in_service: bool = True
     reason: str | None = None
-    failures: int = 0
+    failures: int = 0  # refused commands or uploads in a row
+    timeouts: int = 0  # unanswered ones in a row (see supervisor.is_transient)
+    retry_after_s: float = 0.0  # monotonic: not dispatched before (backing off after a timeout)
     published: tuple[object, ...] = field(default_factory=tuple)
     last_event_s: float | None = None  # monotonic time of the last event that ended a job
     recovering: bool = True  # until we know what it was doing before a restart: not free
@@ -724,6 +733,7 @@ class Daemon:
             and tv.in_service
             and not tv.recovering
             and tv.job is None
+            and time.monotonic() >= tv.retry_after_s
             and s.link_up
             and not math.isnan(s.lat_deg)
             and not math.isnan(s.battery_remaining_pct)
@@ -764,10 +774,12 @@ class Daemon:
                 tv.job is not None and tv.job.kind == "charge",
                 tv.failures,
                 at_station=not s.in_air and self._at_station(tv) is not None,
+                consecutive_timeouts=tv.timeouts,
             )
             ruling = safety_override(
                 facts, stations, battery_critical_pct=th.battery_critical_pct,
                 failures_out_of_service=th.command_failures_out_of_service,
+                timeouts_out_of_service=th.command_timeouts_out_of_service,
             )  # fmt: skip
             if ruling is None:
                 continue
@@ -935,6 +947,21 @@ class Daemon:
             if task is not None:
                 self._release(task, release_reason)
 
+    def _count_failure(self, tv: TrackedVehicle, err: mb.BridgeError) -> None:
+        """A refusal counts toward out of service at once; an unanswered command pauses the
+        vehicle (backing off) and counts toward a longer limit (supervisor.is_transient)."""
+        if is_transient(err):
+            tv.timeouts += 1
+            pause_s = retry_backoff_s(tv.timeouts, self.config.thresholds.command_retry_backoff_s)
+            tv.retry_after_s = time.monotonic() + pause_s
+            asyncio.get_running_loop().call_later(pause_s, self._wake.set)
+            log.warning(
+                "vehicle %s: %s (unanswered %d in a row; retry in %g s)", tv.id, err, tv.timeouts, pause_s
+            )
+        else:
+            tv.failures += 1
+            log.warning("vehicle %s: %s (refused %d in a row)", tv.id, err, tv.failures)
+
     async def _run_job(self, tv: TrackedVehicle, job: Job, speed: SpeedLevel, resume: bool) -> None:
         vehicle = tv.vehicle
         if vehicle is None:
@@ -945,7 +972,7 @@ class Daemon:
                 await self._serve(tv, vehicle, job, speed, resume)
             else:
                 await self._charge(tv, vehicle, job)
-            tv.failures = 0
+            tv.failures = tv.timeouts = 0
         except asyncio.CancelledError:
             raise
         except JobAborted as err:
@@ -957,8 +984,7 @@ class Daemon:
             elif task is not None:
                 self._release(task, err.reason)
         except mb.BridgeError as err:
-            tv.failures += 1
-            log.warning("vehicle %s: %s (failure %d)", tv.id, err, tv.failures)
+            self._count_failure(tv, err)
             task = self._held_by(job.task_id, tv) if job.task_id is not None else None
             if task is not None:
                 self._release(task, f"vehicle {tv.id}: {err}")

@@ -4,7 +4,27 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from scheduler.supervisor import Override, OverrideKind, StationFacts, VehicleFacts, safety_override
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavlink_bridge.errors import (
+    BridgeError,
+    CommandDenied,
+    CommandTemporarilyRejected,
+    CommandTimeout,
+    CommandUnsupported,
+    MissionTimeout,
+    MissionTransferError,
+)
+from scheduler.supervisor import (
+    Override,
+    OverrideKind,
+    StationFacts,
+    VehicleFacts,
+    is_transient,
+    retry_backoff_s,
+    safety_override,
+)
 
 STATIONS = [StationFacts("near", 100.0, 0.0, pads_free=0), StationFacts("far", 900.0, 0.0, pads_free=1)]
 BASE = VehicleFacts(
@@ -59,3 +79,35 @@ def test_lost_link_releases_and_repeated_failures_take_it_out_of_service() -> No
     failing = rule(replace(BASE, consecutive_failures=3))
     assert failing is not None
     assert failing.kind is OverrideKind.OUT_OF_SERVICE
+
+
+def test_unanswered_commands_back_off_before_they_take_a_vehicle_out_of_service() -> None:
+    def ruled(timeouts: int) -> Override | None:
+        facts = replace(BASE, consecutive_timeouts=timeouts)
+        return safety_override(
+            facts, STATIONS, battery_critical_pct=15.0, failures_out_of_service=3, timeouts_out_of_service=8
+        )
+
+    assert ruled(7) is None  # 3 was the limit for any failure: packet loss took vehicles out
+    out = ruled(8)
+    assert out is not None
+    assert out.kind is OverrideKind.OUT_OF_SERVICE
+    assert "8 commands or uploads unanswered" in out.reason
+    assert [retry_backoff_s(n, 5.0) for n in (1, 2, 3, 4, 5, 6, 9)] == [5, 10, 20, 40, 60, 60, 60]
+
+
+@pytest.mark.parametrize(
+    ("err", "transient"),
+    [
+        (CommandTimeout(400, 4, 0.5), True),
+        (CommandTemporarilyRejected(400, mavlink2.MAV_RESULT_TEMPORARILY_REJECTED), True),
+        (MissionTimeout("upload"), True),
+        (MissionTransferError("upload", mavlink2.MAV_MISSION_ERROR, 0, "accepted before the end"), True),
+        (CommandDenied(400, mavlink2.MAV_RESULT_DENIED), False),
+        (CommandUnsupported(400, mavlink2.MAV_RESULT_UNSUPPORTED), False),
+        (MissionTransferError("upload", mavlink2.MAV_MISSION_NO_SPACE), False),
+        (MissionTransferError("upload", mavlink2.MAV_MISSION_INVALID_SEQUENCE), False),
+    ],
+)
+def test_refusals_and_unanswered_commands_are_told_apart(err: BridgeError, transient: bool) -> None:
+    assert is_transient(err) is transient
