@@ -3,8 +3,9 @@ per (free vehicle, task), no search.
 
 At an epoch it builds the same `RoutingInstance` the `ortools` baseline plans on, scores
 every candidate (`features.py`, `model.py`) — each free vehicle's soonest-arriving offered
-tasks, and a "no task" entry per vehicle — and picks the top entry, removes that vehicle
-and that task, and picks again, until a "no task" entry is on top. A vehicle
+tasks, and a "no task" entry per vehicle — and picks the top (vehicle, task) entry,
+removes that vehicle and that task, and picks again, until the "no task" entries together
+outweigh the pairs left (`DistilledPolicy.choose`). A vehicle
 without a task follows the charging rule `ortools` uses (greedy's idle rule), so the
 student and its teacher differ only in what is learned: which task, and how fast.
 """
@@ -67,19 +68,23 @@ class DistilledPolicy:
         return self.act(snapshot, inst, candidates(inst))
 
     def choose(self, flat: FlatCandidates) -> list[tuple[int, int, bool]]:
-        """(vehicle row, task column, fast) picks, best first: the top entry of what is
-        left, until a "no task" entry is the top one (every vehicle still free idles)."""
+        """(vehicle row, task column, fast) picks in order. At each step the softmax over what
+        is left splits into "pick some (vehicle, task)" (the mass of every pair entry) and
+        "stop" (the mass of every "no task" entry): as trained (`dagger.fit`), stop when
+        stopping weighs more, else take the top pair, drop its vehicle and task, go on."""
         score, fast = self.logits(flat)
         alive = np.ones(len(score), dtype=np.bool_)
+        is_pair = flat.cols >= 0
         picks: list[tuple[int, int, bool]] = []
-        while alive.any():
-            best = int(np.argmax(np.where(alive, score, -np.inf)))
-            row, col = int(flat.rows[best]), int(flat.cols[best])
-            if col < 0:
+        while (alive & is_pair).any():
+            pairs = np.where(alive & is_pair, score, -np.inf)
+            stops = score[alive & ~is_pair]
+            if stops.size and _logsumexp(stops) >= _logsumexp(pairs[np.isfinite(pairs)]):
                 break
+            best = int(np.argmax(pairs))
+            row, col = int(flat.rows[best]), int(flat.cols[best])
             picks.append((row, col, bool(fast[best] > 0.0)))
             alive &= (flat.rows != row) & (flat.cols != col)
-            alive[flat.rows == row] = False
         return picks
 
     def act(
@@ -103,6 +108,11 @@ class DistilledPolicy:
                     self.commitments[start.vehicle_id] = Commitment(action, inst.time_s, inst.time_s)
             actions[start.vehicle_id] = action
         return actions
+
+
+def _logsumexp(x: np.ndarray) -> float:
+    top = float(np.max(x))
+    return top + float(np.log(np.sum(np.exp(x - top))))
 
 
 def _energy_limited(inst: RoutingInstance, k: int) -> bool:
