@@ -1019,6 +1019,7 @@ class Daemon:
             self._upload_started(tv)
             await v.upload_mission(items)
             watch = MissionWatch(expected=len(items))
+            self._check_take_off(v.state)
             if not v.state.armed:
                 await v.arm()
             await v.start_mission()
@@ -1086,6 +1087,7 @@ class Daemon:
                     mb.Land(st.lat_deg, st.lon_deg),
                 ]
             )
+            self._check_take_off(v.state)
             if not v.state.armed:
                 await v.arm()
             await v.start_mission()
@@ -1102,6 +1104,16 @@ class Daemon:
             ),
             self.wall_seconds(6 * 3600.0),
         )  # fmt: skip
+
+    def _check_take_off(self, s: mb.VehicleState) -> None:
+        """Refuse to start a mission from the ground on a pack at or below the critical level.
+        PX4's own failsafe may have landed the vehicle while its job's upload was under way (a
+        loaded machine: seconds), still armed for a moment after touchdown; starting the
+        mission then takes it up again on a pack it cannot land with. The supervisor then
+        rules on it (charge where it sits, or out of service)."""
+        pct, critical = s.battery_remaining_pct, self.config.thresholds.battery_critical_pct
+        if not s.in_air and not math.isnan(pct) and pct <= critical:
+            raise JobAborted(f"battery critical ({pct:.0f} %) on the ground: not taking off")
 
     def _held_by(self, task_id: str, tv: TrackedVehicle) -> StoredTask | None:
         """The task if this vehicle still holds it (it may have been released and handed on)."""
