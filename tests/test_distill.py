@@ -253,3 +253,11 @@ def test_seeds_of_training_episodes_never_meet_validation_or_test_seeds() -> Non
     assert not seeds & {episode_seed(DaggerConfig(seed=3), i, e) for i in range(5) for e in range(40)}
     with pytest.raises(ValueError, match="1000 episodes"):
         episode_seed(config, 0, 1000)
+
+
+def test_a_negative_stop_margin_serves_where_the_stop_mass_was_ahead() -> None:
+    snap = two_tasks()
+    net = linear_net({"no_task": 1.0})  # every pair scores 0, every "no task" entry 1
+    assert all(not isinstance(x, Serve) for x in DistilledPolicy(net).decide(snap).values())
+    eager = DistilledPolicy(net, stop_margin=-2.0).decide(snap)
+    assert sorted(x.task_id for x in eager.values() if isinstance(x, Serve)) == ["near_a", "near_b"]

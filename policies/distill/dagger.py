@@ -68,6 +68,9 @@ class DaggerConfig:
     val_scenarios: tuple[str, ...] = ("multi_constraint", "temporal")
     val_n: int = 10
     val_seeds: tuple[int, ...] = tuple(range(1000, 1010))
+    # Stop margins tried on the validation seeds after each fit (policy.DistilledPolicy);
+    # the best is flown in the next iteration's rollouts and kept in the checkpoint.
+    stop_margins: tuple[float, ...] = (0.0, -1.0, -2.0, -3.0, -5.0)
     jobs: int = 2
 
     def __post_init__(self) -> None:
@@ -212,13 +215,13 @@ def _episode_setting(config: DaggerConfig, iteration: int, episode: int) -> tupl
 
 
 def collect_episode(
-    config: DaggerConfig, iteration: int, episode: int, net: AllocatorNet | None
+    config: DaggerConfig, iteration: int, episode: int, net: AllocatorNet | None, stop_margin: float = 0.0
 ) -> tuple[list[Sample], int, EpisodeMetrics, str, int]:
     """One episode of the mixture; its samples, the labels dropped, and its metrics."""
     from policies.registry import load
 
     scenario, n, seed = _episode_setting(config, iteration, episode)
-    student = DistilledPolicy(net) if net is not None else None
+    student = DistilledPolicy(net, stop_margin=stop_margin) if net is not None else None
     mixture = _Mixture(load(config.teacher), student, config.beta(iteration), random.Random(seed + 7))
     metrics = EventSimulator(generate(scenario, n, seed), mixture, seed).run()
     return mixture.samples, mixture.dropped, metrics, scenario, n
@@ -284,17 +287,27 @@ def fit(samples: Sequence[Sample], config: DaggerConfig, seed: int) -> tuple[All
     return from_torch(score, fast, mean, std), last
 
 
-def validate(net: AllocatorNet, config: DaggerConfig) -> dict[str, float]:
-    """Mean completion and energy of the student on the validation seeds, per scenario."""
+def validate(net: AllocatorNet, config: DaggerConfig, stop_margin: float = 0.0) -> dict[str, float]:
+    """Mean completion and energy of the student on the validation seeds, per scenario, and
+    `completion`: their mean over the scenarios."""
     out: dict[str, float] = {}
     for scenario in config.val_scenarios:
         runs = [
-            EventSimulator(generate(scenario, config.val_n, s), DistilledPolicy(net), s).run()
+            EventSimulator(
+                generate(scenario, config.val_n, s), DistilledPolicy(net, stop_margin=stop_margin), s
+            ).run()
             for s in config.val_seeds
         ]
         out[f"{scenario}.completion"] = float(np.mean([r.completion_rate for r in runs]))
         out[f"{scenario}.energy_wh"] = float(np.mean([r.energy_wh for r in runs]))
+    out["completion"] = float(np.mean([out[f"{s}.completion"] for s in config.val_scenarios]))
     return out
+
+
+def tune_stop_margin(net: AllocatorNet, config: DaggerConfig) -> tuple[float, dict[str, float]]:
+    """The margin of `config.stop_margins` that validates best (the first of equals)."""
+    results = [(m, validate(net, config, m)) for m in config.stop_margins]
+    return max(results, key=lambda r: r[1]["completion"])
 
 
 def train(
@@ -310,12 +323,13 @@ def train(
     data: list[Sample] = []
     history: list[dict[str, Any]] = []
     net: AllocatorNet | None = None
-    best: tuple[float, AllocatorNet | None, int] = (-math.inf, None, -1)
+    best: tuple[float, AllocatorNet | None, int, float] = (-math.inf, None, -1, 0.0)
+    margin = 0.0
     ctx = get_context("spawn")
     with ProcessPoolExecutor(max_workers=config.jobs, mp_context=ctx) as pool:
         for it in range(config.iterations):
             futures = [
-                pool.submit(collect_episode, config, it, e, net if it > 0 else None)
+                pool.submit(collect_episode, config, it, e, net if it > 0 else None, margin)
                 for e in range(config.episodes_per_iteration)
             ]
             completions, dropped = [], 0
@@ -327,8 +341,8 @@ def train(
                 if on_progress is not None:
                     on_progress(f"iteration {it} episodes", done, len(futures))
             net, loss = fit(data, config, config.seed * 1000 + it)
-            val = validate(net, config)
-            score = float(np.mean([v for k, v in val.items() if k.endswith("completion")]))
+            margin, val = tune_stop_margin(net, config)
+            score = val["completion"]
             row = {
                 "iteration": it,
                 "beta": config.beta(it),
@@ -336,15 +350,17 @@ def train(
                 "labels_dropped": dropped,
                 "mixture_completion": float(np.mean(completions)),
                 "loss": loss,
+                "stop_margin": margin,
                 "validation": val,
                 "wall_s": time.monotonic() - started,
             }
             history.append(row)
             log.info("dagger iteration %d: %s", it, row)
             if score > best[0]:
-                best = (score, net, it)
+                best = (score, net, it, margin)
     assert best[1] is not None  # iterations >= 1
     provenance = {
+        "stop_margin": best[3],
         "config": asdict(config),
         "history": history,
         "chosen_iteration": best[2],

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policies.baselines.options import check_known
+from policies.baselines.options import check_known, get_float
 from policies.baselines.routing import (
     Commitment,
     RoutingConfig,
@@ -41,10 +41,19 @@ class DistilledPolicy:
     name = "distilled"
 
     def __init__(
-        self, net: AllocatorNet, routing: RoutingConfig | None = None, per_vehicle: int = PER_VEHICLE
+        self,
+        net: AllocatorNet,
+        routing: RoutingConfig | None = None,
+        per_vehicle: int = PER_VEHICLE,
+        stop_margin: float = 0.0,
     ) -> None:
         self.net = net
         self.per_vehicle = per_vehicle
+        # Added to the stop mass's log before the comparison (< 0: serve more readily). A
+        # missed stop costs little (a task flown that a busier vehicle would have taken), a
+        # wrong stop costs a task; the checkpoint's manifest carries the value tuned on the
+        # validation seeds.
+        self.stop_margin = stop_margin
         # Legs planned at maximum airspeed, as the teacher plans them (ortools speed=slack).
         self.routing_config = replace(routing or RoutingConfig(), speed=SpeedLevel.FAST)
         self.greedy = GreedyPolicy(self.routing_config.greedy_config())
@@ -79,7 +88,7 @@ class DistilledPolicy:
         while (alive & is_pair).any():
             pairs = np.where(alive & is_pair, score, -np.inf)
             stops = score[alive & ~is_pair]
-            if stops.size and _logsumexp(stops) >= _logsumexp(pairs[np.isfinite(pairs)]):
+            if stops.size and _logsumexp(stops) + self.stop_margin >= _logsumexp(pairs[np.isfinite(pairs)]):
                 break
             best = int(np.argmax(pairs))
             row, col = int(flat.rows[best]), int(flat.cols[best])
@@ -141,13 +150,16 @@ def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> t
     return None
 
 
-OPTIONS = ("checkpoint",)
+OPTIONS = ("checkpoint", "stop_margin")
 
 
 def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
+    """`distilled[:checkpoint=DIR,stop_margin=X]`: the shipped checkpoint by default, and the
+    stop margin its manifest gives (tuned on the validation seeds) unless one is given."""
     check_known(options, OPTIONS, "distilled")
     path = Path(options.get("checkpoint", str(DEFAULT_CHECKPOINT)))
     if path.name == "manifest.json":
         path = path.parent
-    net, _ = load(path)
-    return DistilledPolicy(net)
+    net, manifest = load(path)
+    margin = get_float(options, "stop_margin", float(manifest.get("stop_margin", 0.0)))
+    return DistilledPolicy(net, stop_margin=margin)
