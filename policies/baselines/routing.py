@@ -200,7 +200,7 @@ class RoutingInstance:
 # ---------------------------------------------------------------- busy vehicles
 
 
-def _leg_s(
+def leg_time_s(
     c: SpecCosts, e0: float, n0: float, e1: float, n1: float, airspeed: float, we: float, wn: float
 ) -> float:
     """One leg's duration (s; inf if unflyable): `leg_durations_s` for scalars, without numpy's
@@ -303,9 +303,9 @@ def expected_start(
     elif alt > 0.0:
         climb_s = max(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
         airspeed, power_w = _airspeed_power(c, _speed_of(action))
-        leg = _leg_s(c, e, n, st.east_m, st.north_m, airspeed, we, wn)
+        leg = leg_time_s(c, e, n, st.east_m, st.north_m, airspeed, we, wn)
         if not math.isfinite(leg):
-            leg = _leg_s(c, e, n, st.east_m, st.north_m, c.max_airspeed_m_s, we, wn)
+            leg = leg_time_s(c, e, n, st.east_m, st.north_m, c.max_airspeed_m_s, we, wn)
         t += climb_s + leg + c.landing_s
         used_j += climb_s * c.climb_w + leg * power_w + c.landing_j
     soc_at = max(0.0, soc - used_j / cap_j)
@@ -340,7 +340,9 @@ def _start_after_task(
     else:
         airspeed, power_w = _airspeed_power(c, _speed_of(hint.action if hint is not None else None))
         climb_s = max(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
-        leg = _leg_s(c, e, n, task.east_m, task.north_m, airspeed, snap.wind_east_m_s, snap.wind_north_m_s)
+        leg = leg_time_s(
+            c, e, n, task.east_m, task.north_m, airspeed, snap.wind_east_m_s, snap.wind_north_m_s
+        )
         if not math.isfinite(leg):
             leg = math.hypot(task.east_m - e, task.north_m - n) / max(
                 1.0, math.hypot(float(f.vel_east_m_s[i]), float(f.vel_north_m_s[i]))

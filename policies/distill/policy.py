@@ -12,22 +12,25 @@ student and its teacher differ only in what is learned: which task, and how fast
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from policies.baselines.options import check_known, get_float
+from policies.baselines.options import check_known, get_choice, get_float
 from policies.baselines.routing import (
     Commitment,
     RoutingConfig,
     RoutingInstance,
     build_instance,
     commitment_for,
+    leg_time_s,
 )
 from policies.distill.features import Candidates, FlatCandidates, candidates, flatten
 from policies.distill.model import AllocatorNet, load
+from policies.estimates import spec_costs
 from policies.greedy import GreedyPolicy
 from policies.interface import Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel
 
@@ -46,8 +49,14 @@ class DistilledPolicy:
         routing: RoutingConfig | None = None,
         per_vehicle: int = PER_VEHICLE,
         stop_margin: float = 0.0,
+        speed: str = "learned",
+        fast_slack_s: float = 60.0,
     ) -> None:
+        if speed not in SPEED_RULES:
+            raise ValueError(f"speed must be one of {', '.join(SPEED_RULES)}, not {speed!r}")
         self.net = net
+        self.speed = speed
+        self.fast_slack_s = fast_slack_s
         self.per_vehicle = per_vehicle
         # Added to the stop mass's log before the comparison (< 0: serve more readily). A
         # missed stop costs little (a task flown that a busier vehicle would have taken), a
@@ -107,6 +116,7 @@ class DistilledPolicy:
             action: MacroAction
             if row in picks:
                 col, fast = picks[row]
+                fast = self._fast(snapshot, inst, k, col, fast)
                 action = Serve(inst.tasks[col].id, SpeedLevel.FAST if fast else SpeedLevel.CRUISE)
                 self.commitments[start.vehicle_id] = commitment_for(inst, k, [inst.task_nodes[col]], action)
             else:
@@ -117,6 +127,30 @@ class DistilledPolicy:
                     self.commitments[start.vehicle_id] = Commitment(action, inst.time_s, inst.time_s)
             actions[start.vehicle_id] = action
         return actions
+
+    def _fast(self, snap: FleetSnapshot, inst: RoutingInstance, k: int, col: int, learned: bool) -> bool:
+        """The leg's speed: the speed head's (`learned`), the teacher's slack rule on this one
+        task (`slack`: fast when the slack left after flying it at cruise is under
+        `fast_slack_s`), or fast only when both say so (`both`)."""
+        if self.speed == "learned":
+            return learned
+        node = inst.task_nodes[col]
+        start = inst.starts[k]
+        arrive_fast = start.time_s + float(inst.travel_s[k, node])
+        slack = float(inst.window_close_s[node]) - max(arrive_fast, float(inst.window_open_s[node]))
+        c = spec_costs(snap.spec)
+        task = inst.tasks[col]
+        we, wn = snap.wind_east_m_s, snap.wind_north_m_s
+        legs = [
+            leg_time_s(c, start.east_m, start.north_m, task.east_m, task.north_m, v, we, wn)
+            for v in (c.cruise_airspeed_m_s, c.max_airspeed_m_s)
+        ]
+        delay = (legs[0] - legs[1]) * self.routing_config.time_margin
+        rule = not math.isfinite(delay) or slack - delay < self.fast_slack_s
+        return rule if self.speed == "slack" else (rule and learned)
+
+
+SPEED_RULES = ("learned", "slack", "both")
 
 
 def _logsumexp(x: np.ndarray) -> float:
@@ -150,7 +184,7 @@ def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> t
     return None
 
 
-OPTIONS = ("checkpoint", "stop_margin")
+OPTIONS = ("checkpoint", "stop_margin", "speed")
 
 
 def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
@@ -162,4 +196,5 @@ def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
         path = path.parent
     net, manifest = load(path)
     margin = get_float(options, "stop_margin", float(manifest.get("stop_margin", 0.0)))
-    return DistilledPolicy(net, stop_margin=margin)
+    speed = get_choice(options, "speed", str(manifest.get("speed", "learned")), SPEED_RULES)
+    return DistilledPolicy(net, stop_margin=margin, speed=speed)
