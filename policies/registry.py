@@ -121,6 +121,12 @@ REGISTRY: dict[str, PolicyEntry] = {
         _learned("ippo", "IPPO: independent PPO on local observations"),
         _learned("smdp", "flat SMDP Q-learning: variable durations, no macro/micro split"),
         PolicyEntry(
+            "distilled",
+            "learned allocator distilled from the ortools rolling horizon (DAgger), no search",
+            "policies.distill.policy",
+            hint="train one with `python -m experiments.train_distilled` (docs/distilled.md)",
+        ),
+        PolicyEntry(
             "pretrained",
             "the shipped AH-SMDP checkpoint (policies/pretrained/ahsmdp-multi_constraint)",
             checkpoint=PRETRAINED_POLICY,

@@ -41,6 +41,7 @@ EXPECTED = {
     "mappo",
     "ippo",
     "smdp",
+    "distilled",
     "pretrained",
 }
 
