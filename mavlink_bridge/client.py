@@ -48,6 +48,7 @@ M = mavlink2
 NAN = math.nan
 FORCE_MAGIC = 21196
 PREARM_CHECK = 0x10000000
+REBOOT_SLACK_MS = 1000  # how far back the autopilot clock may seem to go without a reboot
 MISSION_MESSAGES = frozenset(
     {
         "MISSION_REQUEST",
@@ -211,7 +212,21 @@ class Vehicle:
         if name != old.mode:
             self._emit(EventKind.MODE_CHANGED, mode=name)
 
+    def _on_boot_time(self, time_boot_ms: int) -> None:
+        """A clock that goes back by more than REBOOT_SLACK_MS (reordered UDP packets go back
+        by less) is a new boot: counted, and told as an event."""
+        last = self._state.time_boot_ms
+        if last >= 0 and time_boot_ms < last - REBOOT_SLACK_MS:
+            self._update(time_boot_ms=time_boot_ms, boot_count=self._state.boot_count + 1)
+            self._emit(EventKind.REBOOTED)
+        elif time_boot_ms > last:
+            self._state = self._state.evolve(time_boot_ms=time_boot_ms)
+
+    def _on_system_time(self, msg: MavMessage) -> None:
+        self._on_boot_time(int(msg.time_boot_ms))
+
     def _on_global_position(self, msg: MavMessage) -> None:
+        self._on_boot_time(int(msg.time_boot_ms))
         self._update(
             lat_deg=msg.lat / 1e7,
             lon_deg=msg.lon / 1e7,
@@ -682,4 +697,5 @@ _TELEMETRY: dict[str, Callable[[Vehicle, MavMessage], None]] = {
     "HOME_POSITION": Vehicle._on_home,
     "STATUSTEXT": Vehicle._on_statustext,
     "WIND_COV": Vehicle._on_wind_cov,
+    "SYSTEM_TIME": Vehicle._on_system_time,
 }

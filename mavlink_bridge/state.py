@@ -67,6 +67,10 @@ class VehicleState:
     wind_var_horiz_m2_s2: float = math.nan
     last_heard_s: float = 0.0  # monotonic clock
     link_up: bool = True
+    # The autopilot's clock (time_boot_ms of GLOBAL_POSITION_INT and SYSTEM_TIME), and how many
+    # times it went back since the link first heard the vehicle: a reboot, however quick.
+    time_boot_ms: int = -1
+    boot_count: int = 0
 
     @property
     def in_air(self) -> bool:
@@ -100,6 +104,7 @@ class EventKind(StrEnum):
     LINK_LOST = "link_lost"
     LINK_REGAINED = "link_regained"
     STATUSTEXT = "statustext"
+    REBOOTED = "rebooted"  # time_boot_ms went back
 
 
 @dataclass(frozen=True)

@@ -1018,13 +1018,13 @@ class Daemon:
             items.append(mb.Waypoint(lat, lon, alt, hold_s=task.service_s, acceptance_radius_m=2.0))
             self._upload_started(tv)
             await v.upload_mission(items)
-            watch = MissionWatch(expected=len(items))
+            watch = MissionWatch(expected=len(items), boot_count=v.state.boot_count)
             self._check_take_off(v.state)
             if not v.state.armed:
                 await v.arm()
             await v.start_mission()
         else:
-            watch = MissionWatch()
+            watch = MissionWatch(boot_count=v.state.boot_count)
         # In progress once it is over the place, done when the mission completes.
         deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
         east, north = task.east_m, task.north_m
@@ -1141,13 +1141,20 @@ class MissionWatch:
     mission (`expected` items, the count we uploaded; for a mission found after a restart, the
     first count seen), a different count (replaced from another ground station, cleared by a
     reboot) means it is not ours any more, and so does a mission back at not-started after we
-    saw it under way (PX4 keeps the mission over a reboot but starts it over, disarmed)."""
+    saw it under way (PX4 keeps the mission over a reboot but starts it over, disarmed); and
+    any reboot the bridge saw (the autopilot's clock went back), also one that kept the same
+    item count."""
 
     expected: int | None = None
     confirmed: bool = False
     under_way: bool = False
+    boot_count: int | None = None  # the vehicle's boot count when the watch began
 
     def off_mission(self, s: mb.VehicleState) -> str | None:
+        if self.boot_count is None:
+            self.boot_count = s.boot_count
+        elif s.boot_count != self.boot_count:
+            return "the vehicle rebooted (its clock went back) while flying our mission"
         if not self.confirmed:
             # Telemetry from before our upload may still show the old mission: wait for ours.
             if s.mission_total > 0 and s.mission_total == (self.expected or s.mission_total):
