@@ -52,6 +52,7 @@ Handler = Callable[[str, bytes], Awaitable[None]]
 
 DEFAULT_MAX_QUEUED: Final = 10_000
 SEND_WINDOW: Final = 64  # publishes awaiting their acknowledgement at once
+DISCONNECT_TIMEOUT_S: Final = 2.0  # the broker's goodbye waited for on close
 
 # CONNACK codes that no retry can fix: 3.1.1's 4 and 5, and their MQTT 5 reason codes
 # (bad user name or password, not authorized, banned, bad authentication method).
@@ -508,8 +509,11 @@ class MqttBus:
             log.warning("MQTT connection to %s:%d lost: %s", self.host, self.port, link.why)
         finally:
             self._on_link_down()
-            with suppress(aiomqtt.MqttError):
-                await client.__aexit__(None, None, None)
+            # aiomqtt waits up to its I/O timeout (10 s) for the broker's goodbye; a stopping
+            # daemon waits DISCONNECT_TIMEOUT_S, then drops the connection.
+            with suppress(aiomqtt.MqttError, TimeoutError):
+                async with asyncio.timeout(DISCONNECT_TIMEOUT_S):
+                    await client.__aexit__(None, None, None)
 
     def _check_session(self, client: _Client) -> None:
         # Within one run a persistent session must still be there on a reconnect; if it is not,

@@ -337,6 +337,10 @@ def run(
     from scheduler.logs import setup_logging
 
     setup_logging(config.log_level, config.log_format)
+    import faulthandler
+
+    # `kill -USR1 <pid>`: every thread's stack to stderr, for a daemon that seems stuck.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
 
     async def main() -> None:
         async with Daemon(config) as daemon:

@@ -99,6 +99,7 @@ CRUISE_ALT_M = 30.0
 INTAKE_BATCH_MAX = 500  # submissions per store transaction
 PUBLISH_BATCH = 64  # statuses handed to the bus at once
 EXIT_DRAIN_S = 5.0  # what the publisher gets to send its queue on exit
+EXIT_TASKS_S = 3.0  # what cancelled loops and jobs get to finish on exit
 INTAKE_WAKE_S = 0.25  # new tasks reach the dispatcher within this (vehicle events: at once)
 MISSION_STATE_NO_MISSION = 1
 MISSION_STATE_NOT_STARTED = 2
@@ -250,10 +251,25 @@ class Daemon:
         self._outbox.put_nowait(("", None, False))
         try:
             await self._drain_outbox()
+            await self._await_cancelled()
             await self._stack.aclose()
         finally:
             self.store.close()
         log.info("stopped")
+
+    async def _await_cancelled(self) -> None:
+        """Wait `EXIT_TASKS_S` for the cancelled loops and jobs to end; name (with where each
+        one waits) and cancel again whatever has not, so a stop is bounded and says why."""
+        tasks = [t for t in self._tasks if not t.done()]
+        if not tasks:
+            return
+        _, pending = await asyncio.wait(tasks, timeout=EXIT_TASKS_S)
+        for task in pending:
+            where = "; ".join(f"{f.f_code.co_filename}:{f.f_lineno}" for f in task.get_stack(limit=3))
+            log.warning(
+                "stopping: task %s still running after %g s (at %s)", task.get_name(), EXIT_TASKS_S, where
+            )
+            task.cancel()
 
     async def _drain_outbox(self) -> None:
         """Give the publisher `EXIT_DRAIN_S` to send what is queued, then stop it: a broker

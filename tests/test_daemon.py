@@ -222,6 +222,8 @@ async def stop_daemon_process(proc: Any, log_path: Path, timeout_s: float = 20.0
     try:
         await asyncio.to_thread(proc.wait, timeout_s)
     except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)  # the daemon dumps every thread's stack into its log
+        await asyncio.sleep(1.0)
         proc.kill()
         await asyncio.to_thread(proc.wait, 10)
         tail = log_path.read_text(errors="replace")[-4000:] if log_path.exists() else ""
