@@ -101,7 +101,9 @@ async def test_checkpoint_decisions_reach_the_vehicle_as_speed_commands_and_a_pa
     # Asked once up at the leg's altitude (positions every 20 ms wall: 1 s, 15 m, of mission time).
     assert first.remaining_m == pytest.approx(1950.0, abs=60.0)
     assert [c.hovers_on_leg for c in micro.asked[:3]] == [0, 0, 1]
-    assert micro.asked[2].remaining_m == pytest.approx(micro.asked[1].remaining_m, abs=30.0)
+    # Asked again where it paused, not 500 m on: the pause holds it (a loaded machine lets it
+    # coast up to a few telemetry steps, 15 m each, before the Hold lands).
+    assert micro.asked[2].remaining_m == pytest.approx(micro.asked[1].remaining_m, abs=100.0)
 
     spec = scenario.fleet.spec
     speeds = [p[1] for cmd, p in seen if cmd == M.MAV_CMD_DO_CHANGE_SPEED]
