@@ -102,6 +102,10 @@ def test_random_masked_rollout_reaches_termination() -> None:
 def test_a_lost_vehicle_terminates_alone() -> None:
     env = UavFleetParallelEnv(RECKLESS, seed=0)
     obs, _ = env.reset(seed=0)
+    # The random actions are seeded (gymnasium's spaces draw from their own generator): with
+    # these, a vehicle is lost while the others fly on (some seeds lose none alone).
+    for i, agent in enumerate(env.possible_agents):
+        env.action_space(agent).seed(100 + i)
     lost_alone = False
     while env.agents:
         obs, rewards, terminated, _, _ = env.step(masked_random(env, obs))
