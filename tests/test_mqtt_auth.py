@@ -326,7 +326,15 @@ async def test_tls_refuses_missing_and_foreign_certificates_and_plain_mqtt(
     with caplog.at_level("ERROR", logger="mqtt"):
         outcomes = await asyncio.gather(*(refused(tls) for tls in refusals.values()))
     assert outcomes == [True] * len(refusals)
-    for reason in refusals:  # and each for its reason, as paho logged it
+    # And each for its reason, as paho logged it. With TLS 1.3 the broker's alert can lose the
+    # race with its hang-up (paho then logs a reset or an EOF): a refusal is retried until its
+    # alert is seen, at most 5 times; every attempt must be refused.
+    for reason, tls in refusals.items():
+        for _ in range(5):
+            if reason in caplog.text:
+                break
+            with caplog.at_level("ERROR", logger="mqtt"):
+                assert await refused(tls)
         assert reason in caplog.text, reason
     # And the client checks the broker: with another CA as its trust, the handshake fails.
     rogue_trust = aiomqtt.TLSParameters(ca_certs=str(shipped.rogue.ca_file))
