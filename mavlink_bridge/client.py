@@ -212,22 +212,26 @@ class Vehicle:
         if name != old.mode:
             self._emit(EventKind.MODE_CHANGED, mode=name)
 
-    def _on_boot_time(self, time_boot_ms: int) -> None:
-        """A clock that goes back by more than REBOOT_SLACK_MS (reordered UDP packets go back
-        by less) is a new boot: counted, and told as an event."""
+    def _boot_time(self, time_boot_ms: int) -> dict[str, int]:
+        """The state changes of a clock reading, for the message's own update: a clock that
+        goes back by more than REBOOT_SLACK_MS (reordered UDP packets go back by less) is a
+        new boot, counted (`_told_reboots` then emits the event)."""
         last = self._state.time_boot_ms
         if last >= 0 and time_boot_ms < last - REBOOT_SLACK_MS:
-            self._update(time_boot_ms=time_boot_ms, boot_count=self._state.boot_count + 1)
+            return {"time_boot_ms": time_boot_ms, "boot_count": self._state.boot_count + 1}
+        return {"time_boot_ms": time_boot_ms} if time_boot_ms > last else {}
+
+    def _told_reboots(self, old: VehicleState) -> None:
+        if self._state.boot_count != old.boot_count:
             self._emit(EventKind.REBOOTED)
-        elif time_boot_ms > last:
-            self._state = self._state.evolve(time_boot_ms=time_boot_ms)
 
     def _on_system_time(self, msg: MavMessage) -> None:
-        self._on_boot_time(int(msg.time_boot_ms))
+        changes = self._boot_time(int(msg.time_boot_ms))
+        if changes:
+            self._told_reboots(self._update(**changes))
 
     def _on_global_position(self, msg: MavMessage) -> None:
-        self._on_boot_time(int(msg.time_boot_ms))
-        self._update(
+        old = self._update(
             lat_deg=msg.lat / 1e7,
             lon_deg=msg.lon / 1e7,
             alt_amsl_m=msg.alt / 1000.0,
@@ -236,7 +240,9 @@ class Vehicle:
             vel_east_m_s=msg.vy / 100.0,
             vel_down_m_s=msg.vz / 100.0,
             heading_deg=NAN if msg.hdg == 65535 else msg.hdg / 100.0,
+            **self._boot_time(int(msg.time_boot_ms)),
         )
+        self._told_reboots(old)
 
     def _on_extended_sys_state(self, msg: MavMessage) -> None:
         landed = LANDED_FROM_MAVLINK.get(msg.landed_state, LandedState.UNKNOWN)

@@ -54,6 +54,7 @@ from policies.baselines.routing import (
     RoutingInstance,
     build_instance,
     commitment_for,
+    energy_limited,
     first_action,
     schedule_route,
 )
@@ -344,7 +345,7 @@ class OrtoolsPolicy:
             action = first_action(inst, routes[k], self._speed(inst, k, routes[k]), k)
             if action is None:
                 view = snapshot.vehicle(start.vehicle_id)
-                action = self.greedy.idle_action(snapshot, view, self._energy_limited(inst, k), claims)
+                action = self.greedy.idle_action(snapshot, view, energy_limited(inst, k), claims)
                 if isinstance(action, Charge):
                     claims[action.station_id] = claims.get(action.station_id, 0) + 1
             actions[start.vehicle_id] = action
@@ -445,17 +446,6 @@ class OrtoolsPolicy:
             for airspeed in (spec.cruise_airspeed_m_s, spec.max_airspeed_m_s)
         ]
         return (legs[0] - legs[1]) * self.routing_config.time_margin
-
-    @staticmethod
-    def _energy_limited(inst: RoutingInstance, k: int) -> bool:
-        """Greedy's test: some open task could be reached on time but not within the charge."""
-        tasks = np.asarray(inst.task_nodes, dtype=np.int64)
-        if tasks.size == 0:
-            return False
-        start = inst.starts[k]
-        on_time = start.time_s + inst.travel_s[k, tasks] <= inst.window_close_s[tasks]
-        need = inst.energy_j[k, tasks] + inst.energy_j[tasks, inst.end_node]
-        return bool((on_time & (need > inst.energy_budget_j[k])).any())
 
 
 OPTIONS = (

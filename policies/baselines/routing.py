@@ -549,6 +549,18 @@ def first_action(
     raise ValueError(f"route starts at node {node}, which is neither a task nor a station")
 
 
+def energy_limited(inst: RoutingInstance, k: int) -> bool:
+    """Greedy's test for start `k`: some open task could be reached on time but not within
+    the charge (what makes its idle rule send a vehicle to charge)."""
+    tasks = np.asarray(inst.task_nodes, dtype=np.int64)
+    if tasks.size == 0:
+        return False
+    start = inst.starts[k]
+    on_time = start.time_s + inst.travel_s[k, tasks] <= inst.window_close_s[tasks]
+    need = inst.energy_j[k, tasks] + inst.energy_j[tasks, inst.end_node]
+    return bool((on_time & (need > inst.energy_budget_j[k])).any())
+
+
 def commitment_for(inst: RoutingInstance, k: int, route: Sequence[int], action: MacroAction) -> Commitment:
     """The record a policy keeps of `action`, sent to start k now: when it expects it free
     (for a Serve: the planned arrival plus the service; otherwise now, unknown)."""

@@ -34,11 +34,9 @@ from numpy.typing import NDArray
 
 from mock_vehicle.scenarios import generate
 from policies.baselines.routing import (
-    Commitment,
     RoutingConfig,
     RoutingInstance,
     build_instance,
-    commitment_for,
 )
 from policies.distill.features import N_FEATURES, Candidates, candidates, flatten
 from policies.distill.model import AllocatorNet, from_torch, save, torch_mlp
@@ -109,10 +107,9 @@ class Sample:
             remaining = s < len(self.picks)
             target = alive & ((self.equiv >= s) if remaining else (self.cols < 0))
             out.append((alive.copy(), target))
-            if s < len(self.picks):
+            if remaining:  # that pick's vehicle and task are taken
                 e = self.picks[s]
                 alive &= (self.rows != self.rows[e]) & (self.cols != self.cols[e])
-                alive[self.rows == self.rows[e]] = False
         return out
 
 
@@ -184,13 +181,9 @@ class _Mixture:
         if self.student is None or self.rng.random() < self.beta:
             return taught
         acted = self.student.act(snapshot, inst, cands)
-        for vid, action in acted.items():  # tell the teacher what was sent instead
-            start = inst.start_index(vid)
-            if isinstance(action, Serve) and start is not None:
-                node = inst.node_of_task(action.task_id)
-                self.teacher.commitments[vid] = commitment_for(inst, start, [node], action)
-            elif isinstance(action, Charge):
-                self.teacher.commitments[vid] = Commitment(action, inst.time_s, inst.time_s)
+        # Tell the teacher what was sent instead: the student's own record of it.
+        sent = {v: self.student.commitments[v] for v, a in acted.items() if isinstance(a, Serve | Charge)}
+        self.teacher.commitments.update(sent)
         return acted
 
     @property

@@ -26,6 +26,7 @@ from policies.baselines.routing import (
     RoutingInstance,
     build_instance,
     commitment_for,
+    energy_limited,
     leg_time_s,
 )
 from policies.distill.features import Candidates, FlatCandidates, candidates, flatten
@@ -121,7 +122,7 @@ class DistilledPolicy:
                 self.commitments[start.vehicle_id] = commitment_for(inst, k, [inst.task_nodes[col]], action)
             else:
                 view = snapshot.vehicle(start.vehicle_id)
-                action = self.greedy.idle_action(snapshot, view, _energy_limited(inst, k), claims)
+                action = self.greedy.idle_action(snapshot, view, energy_limited(inst, k), claims)
                 if isinstance(action, Charge):
                     claims[action.station_id] = claims.get(action.station_id, 0) + 1
                     self.commitments[start.vehicle_id] = Commitment(action, inst.time_s, inst.time_s)
@@ -156,18 +157,6 @@ SPEED_RULES = ("learned", "slack", "both")
 def _logsumexp(x: np.ndarray) -> float:
     top = float(np.max(x))
     return top + float(np.log(np.sum(np.exp(x - top))))
-
-
-def _energy_limited(inst: RoutingInstance, k: int) -> bool:
-    """Greedy's test, as `ortools` applies it: some open task could be reached on time but
-    not within the charge."""
-    tasks = np.asarray(inst.task_nodes, dtype=np.int64)
-    if tasks.size == 0:
-        return False
-    start = inst.starts[k]
-    on_time = start.time_s + inst.travel_s[k, tasks] <= inst.window_close_s[tasks]
-    need = inst.energy_j[k, tasks] + inst.energy_j[tasks, inst.end_node]
-    return bool((on_time & (need > inst.energy_budget_j[k])).any())
 
 
 def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> tuple[int, int] | None:
