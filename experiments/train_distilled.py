@@ -33,19 +33,30 @@ def main(argv: list[str] | None = None) -> int:
         default=DaggerConfig.beta_decay,
         help="β per iteration (the chance the teacher flies an epoch) = decay^i; 1: behaviour cloning",
     )
+    ap.add_argument(
+        "--mask-features",
+        nargs="+",
+        default=[],
+        metavar="NAME",
+        help="features the network may not read (an ablation; names as in the manifest)",
+    )
     ap.add_argument("--quick", action="store_true", help="a smoke run: 1 iteration, 2 small episodes")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     for seed in args.seeds:
-        config = DaggerConfig(
-            seed=seed,
-            teacher=args.teacher,
-            iterations=args.iterations,
-            episodes_per_iteration=args.episodes,
-            sizes=tuple(args.sizes),
-            jobs=args.jobs,
-            beta_decay=args.beta_decay,
-        )
+        try:
+            config = DaggerConfig(
+                seed=seed,
+                teacher=args.teacher,
+                iterations=args.iterations,
+                episodes_per_iteration=args.episodes,
+                sizes=tuple(args.sizes),
+                jobs=args.jobs,
+                beta_decay=args.beta_decay,
+                masked_features=tuple(args.mask_features),
+            )
+        except ValueError as err:
+            ap.error(str(err))
         if args.quick:
             config = replace(
                 config, iterations=1, episodes_per_iteration=2, sizes=(3,), fit_epochs=2, val_seeds=(1000,)

@@ -222,6 +222,38 @@ def test_fit_recovers_the_teachers_rule_on_held_out_epochs() -> None:
     assert agree / len(held_out) > 0.85
 
 
+def test_a_masked_feature_is_not_read_in_training_or_at_inference() -> None:
+    # The synthetic teacher picks by slack: with slack masked the fit cannot recover the
+    # rule, and the net's outputs no longer depend on that column at all.
+    config = DaggerConfig(fit_epochs=30, hidden=32, batch=64, masked_features=("slack",))
+    net, _ = fit(synthetic_samples(600, 1), config, seed=0)
+    x = np.random.default_rng(3).normal(size=(50, N_FEATURES))
+    moved = x.copy()
+    moved[:, col("slack")] += 10.0
+    assert np.allclose(net.score(moved), net.score(x))
+    assert np.allclose(net.fast(moved), net.fast(x))
+    unmoved_other = x.copy()
+    unmoved_other[:, col("travel")] += 10.0
+    assert not np.allclose(net.score(unmoved_other), net.score(x))  # other inputs still count
+    policy = DistilledPolicy(net)
+    held_out = synthetic_samples(200, 2)
+    agree = sum(
+        [
+            (r, c)
+            for r, c, _ in policy.choose(
+                FlatCandidates(
+                    s.features.astype(np.float64), s.rows.astype(np.int64), s.cols.astype(np.int64)
+                )
+            )
+        ]
+        == [(0, int(s.cols[s.picks[0]]))]
+        for s in held_out
+    )
+    assert agree / len(held_out) < 0.6
+    with pytest.raises(ValueError, match="unknown feature"):
+        DaggerConfig(masked_features=("no_such_feature",))
+
+
 def test_checkpoint_round_trip_and_clear_errors(tmp_path: Path) -> None:
     net = linear_net({"travel": -1.0})
     save(net, tmp_path / "ck", {"config": {"seed": 3}})

@@ -40,7 +40,7 @@ from policies.baselines.routing import (
 )
 from policies.distill.epoch import epoch_of
 from policies.distill.features import N_FEATURES, Candidates, candidates, flatten
-from policies.distill.model import AllocatorNet, from_torch, save, torch_mlp
+from policies.distill.model import AllocatorNet, feature_names, from_torch, mask_inputs, save, torch_mlp
 from policies.distill.policy import PER_VEHICLE, DistilledPolicy, expert_label
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel
 from policies.sim.event_sim import EventSimulator
@@ -71,6 +71,9 @@ class DaggerConfig:
     # the best is flown in the next iteration's rollouts and kept in the checkpoint.
     stop_margins: tuple[float, ...] = (0.0, -1.0, -2.0, -3.0, -5.0)
     jobs: int = 2
+    # Features the network may not read (an ablation): zero at its input in training, and
+    # their first-layer weights zeroed in the checkpoint, so inference ignores them too.
+    masked_features: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.episodes_per_iteration < 1:
@@ -79,6 +82,9 @@ class DaggerConfig:
             raise ValueError("beta_start and beta_decay must lie in [0, 1]")
         if not self.sizes or min(self.sizes) < 1 or not self.scenarios:
             raise ValueError("sizes must be >= 1 and scenarios non-empty")
+        unknown = sorted(set(self.masked_features) - set(feature_names()))
+        if unknown:
+            raise ValueError(f"masked_features: unknown feature(s) {unknown}; known: {feature_names()}")
 
     def beta(self, iteration: int) -> float:
         return self.beta_start * self.beta_decay**iteration
@@ -255,6 +261,13 @@ def fit(samples: Sequence[Sample], config: DaggerConfig, seed: int) -> tuple[All
     mean = stacked.mean(axis=0).astype(np.float64)
     std = np.maximum(stacked.std(axis=0), 1e-3).astype(np.float64)
     mean_t, std_t = torch.from_numpy(mean).float(), torch.from_numpy(std).float()
+    masked = [feature_names().index(f) for f in config.masked_features]
+    keep = torch.ones(N_FEATURES)
+    keep[masked] = 0.0
+
+    def norm(v: Any) -> Any:
+        return (v - mean_t) / std_t * keep
+
     score = torch_mlp([N_FEATURES, config.hidden, config.hidden, 1])
     fast = torch_mlp([N_FEATURES, config.hidden // 2, 1])
     params = [*score.parameters(), *fast.parameters()]
@@ -266,20 +279,18 @@ def fit(samples: Sequence[Sample], config: DaggerConfig, seed: int) -> tuple[All
             g["lr"] = config.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * epoch / config.fit_epochs)))
         total, count = 0.0, 0
         for x, alive, target, px, pf in _batches(samples, config.batch, rng):
-            logits = score((x - mean_t) / std_t).squeeze(-1).masked_fill(~alive, -1e9)
+            logits = score(norm(x)).squeeze(-1).masked_fill(~alive, -1e9)
             hit = logits.masked_fill(~target, -1e9)
             loss = (torch.logsumexp(logits, dim=1) - torch.logsumexp(hit, dim=1)).mean()
             if len(pf):
-                bce = torch.nn.functional.binary_cross_entropy_with_logits(
-                    fast((px - mean_t) / std_t).squeeze(-1), pf
-                )
+                bce = torch.nn.functional.binary_cross_entropy_with_logits(fast(norm(px)).squeeze(-1), pf)
                 loss = loss + 0.5 * bce
             opt.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
             opt.step()
             total, count = total + float(loss.detach()) * len(x), count + len(x)
         last = total / max(count, 1)
-    return from_torch(score, fast, mean, std), last
+    return mask_inputs(from_torch(score, fast, mean, std), masked), last
 
 
 def validate(net: AllocatorNet, config: DaggerConfig, stop_margin: float = 0.0) -> dict[str, float]:

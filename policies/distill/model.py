@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -129,6 +129,20 @@ def from_torch(score: Any, fast: Any, mean: FloatArray, std: FloatArray) -> Allo
         )
 
     return AllocatorNet(layers(score), layers(fast), mean, std)
+
+
+def mask_inputs(net: AllocatorNet, columns: Sequence[int]) -> AllocatorNet:
+    """The net with the first-layer weights of `columns` zeroed in both heads: those inputs
+    then change nothing, whatever their value (a feature ablation)."""
+    if not columns:
+        return net
+
+    def masked(mlp: Mlp) -> Mlp:
+        first = mlp.weights[0].copy()
+        first[list(columns), :] = 0.0
+        return Mlp((first, *mlp.weights[1:]), mlp.biases)
+
+    return replace(net, score=masked(net.score), fast=masked(net.fast))
 
 
 def torch_mlp(sizes: Sequence[int]) -> Any:
