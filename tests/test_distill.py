@@ -294,3 +294,32 @@ def test_a_negative_stop_margin_serves_where_the_stop_mass_was_ahead() -> None:
     assert all(not isinstance(x, Serve) for x in DistilledPolicy(net).decide(snap).values())
     eager = DistilledPolicy(net, stop_margin=-2.0).decide(snap)
     assert sorted(x.task_id for x in eager.values() if isinstance(x, Serve)) == ["near_a", "near_b"]
+
+
+def busy_neighbour() -> FleetSnapshot:
+    """a at the depot and b 2 km east, free; c busy serving 4 km east; one task 300 m past
+    c (c reaches it over a much shorter leg once done) and one just past b."""
+    fleet = [
+        vehicle("a", 0.0),
+        vehicle("b", 2000.0, alt_m=30.0, status=VehicleStatus.HOLDING),
+        vehicle("c", 4000.0, alt_m=30.0, status=VehicleStatus.SERVING, free=False, task_id="busy"),
+    ]
+    tasks = [
+        TaskView("near_c", 4300.0, 0.0, 0.0, 3000.0, 60.0, 1),
+        TaskView("near_b", 2500.0, 0.0, 0.0, 3000.0, 60.0, 1),
+        TaskView("busy", 4000.0, 0.0, 0.0, 3000.0, 60.0, 1, assigned_to="c"),
+    ]
+    return snapshot(fleet, tasks)
+
+
+def test_defer_leaves_a_task_to_the_busy_vehicle_that_reaches_it_sooner_in_time() -> None:
+    served_by = {}
+    for defer_s in (None, 60.0, 2950.0):
+        # Serve whatever is offered: "no task" scores far below any pair.
+        policy = DistilledPolicy(linear_net({"travel": -1.0, "no_task": -50.0}), defer_s=defer_s)
+        actions = policy.decide(busy_neighbour())
+        served_by[defer_s] = {a.task_id: v for v, a in actions.items() if isinstance(a, Serve)}
+    assert set(served_by[None]) == {"near_c", "near_b"}  # without defer both are flown now
+    assert served_by[60.0] == {"near_b": "b"}  # near_c is left to c
+    # c would arrive after close − 2950 s: no deferral, a free vehicle takes it now.
+    assert set(served_by[2950.0]) == {"near_c", "near_b"}

@@ -56,6 +56,7 @@ class DistilledPolicy:
         micro: MicroHook | None = None,
         speed_source: object | None = None,
         lean: bool = True,
+        defer_s: float | None = None,
     ) -> None:
         if speed not in SPEED_RULES:
             raise ValueError(f"speed must be one of {', '.join(SPEED_RULES)}, not {speed!r}")
@@ -79,6 +80,11 @@ class DistilledPolicy:
         # False: read the epoch off the whole built instance, as DAgger does (the reference
         # the lean path is held equal to; `distilled:path=instance` in the benchmark).
         self.lean = lean
+        # `defer=S`: leave a task to a busy vehicle that reaches it over a shorter leg than
+        # the free one, S seconds before its window closes, on its charge (what the
+        # teacher's "no task" often means). Off by default: on the validation seeds it
+        # saves energy where windows are lax and costs completion under wind (docs).
+        self.defer_s = defer_s
         warm_up()  # compiled now, not at the first decision
         self.reset(0)
 
@@ -116,8 +122,23 @@ class DistilledPolicy:
         count = pick_order(score.astype(np.float64), flat.rows, flat.cols, self.stop_margin, order)
         return [(int(flat.rows[e]), int(flat.cols[e]), bool(fast[e] > 0.0)) for e in order[:count]]
 
+    def deferred(self, epoch: Epoch, cands: Candidates) -> Candidates:
+        """The candidates without the pairs `defer_s` leaves to a busy vehicle."""
+        busy = np.flatnonzero(~epoch.free)
+        if self.defer_s is None or busy.size == 0 or not epoch.tasks:
+            return cands
+        arrive = np.maximum(epoch.start_time_s[busy, None] + epoch.leg_s[busy], epoch.window_open_s)
+        in_time = arrive <= epoch.window_close_s - self.defer_s
+        on_charge = epoch.leg_j[busy] + epoch.home_j <= epoch.energy_budget_j[busy, None]
+        busy_leg_s = np.where(in_time & on_charge, epoch.leg_s[busy], np.inf).min(axis=0)
+        free_leg_s = epoch.leg_s[np.asarray(cands.starts, dtype=np.int64)]  # (free, tasks)
+        mask = cands.mask.copy()
+        mask[:, :-1] &= ~(busy_leg_s < free_leg_s)
+        return replace(cands, mask=mask)
+
     def act(self, snapshot: FleetSnapshot, epoch: Epoch, cands: Candidates) -> dict[str, MacroAction]:
-        picks = {row: (col, fast) for row, col, fast in self.choose(flatten(cands, self.per_vehicle))}
+        offered = self.deferred(epoch, cands)
+        picks = {row: (col, fast) for row, col, fast in self.choose(flatten(offered, self.per_vehicle))}
         actions: dict[str, MacroAction] = {}
         claims: dict[str, int] = {}
         for row, k in enumerate(cands.starts):
@@ -184,12 +205,12 @@ def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> t
     return None
 
 
-OPTIONS = ("checkpoint", "stop_margin", "speed", "micro", "path")
+OPTIONS = ("checkpoint", "stop_margin", "speed", "micro", "path", "defer")
 PATHS = ("lean", "instance")
 
 
 def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
-    """`distilled[:checkpoint=DIR,stop_margin=X,speed=…,micro=CKPT,path=lean|instance]`: the
+    """`distilled[:checkpoint=DIR,stop_margin=X,speed=…,micro=CKPT,path=lean|instance,defer=S]`: the
     shipped checkpoint by default, and the stop margin its manifest gives (tuned on the
     validation seeds) unless one is given; `micro=CKPT` flies the legs with an AH-SMDP
     checkpoint's micro level (`pretrained`: the shipped one); `path=instance` reads each
@@ -202,7 +223,8 @@ def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
     margin = get_float(options, "stop_margin", float(manifest.get("stop_margin", 0.0)))
     speed = get_choice(options, "speed", str(manifest.get("speed", "learned")), SPEED_RULES)
     lean = get_choice(options, "path", "lean", PATHS) == "lean"
-    policy = DistilledPolicy(net, stop_margin=margin, speed=speed, lean=lean)
+    defer = get_float(options, "defer", 0.0, min_value=0.0) if "defer" in options else None
+    policy = DistilledPolicy(net, stop_margin=margin, speed=speed, lean=lean, defer_s=defer)
     if "micro" in options:
         policy.micro, policy._speed_source = _micro_level(options["micro"])
     return policy
