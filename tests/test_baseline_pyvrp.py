@@ -114,3 +114,13 @@ def test_options() -> None:
         load("pyvrp:charge=visits")
     with pytest.raises(PolicyOptionError, match="cost='money'"):
         load("pyvrp:cost=money")
+
+
+def test_pyvrp_flies_with_the_same_speed_rule_as_ortools_by_default() -> None:
+    # A fair comparison gives both solvers the same speed control: with cruise on every leg
+    # (the old default) pyvrp lost 0.12 of temporal's completion to ortools' slack rule.
+    from policies.baselines.ortools_policy import OrtoolsConfig
+
+    policy = make_policy({})
+    assert policy.config.speed == OrtoolsConfig().speed == "slack"
+    assert make_policy({"speed": "cruise"}).config.speed == "cruise"

@@ -243,7 +243,10 @@ def make_policy(options: Mapping[str, str]) -> PyvrpPolicy:
     config = PyvrpConfig(limit, iters, get_choice(options, "cost", base.cost, ("energy", "time")))
     rolling = OrtoolsConfig(
         limit_s=limit,
-        speed=get_choice(options, "speed", "cruise", ("cruise", "fast", "slack")),
+        # The same speed rule as `ortools` by default (fast where the slack needs it): with
+        # cruise, its old default, every leg was planned and flown slow and temporal's
+        # tight windows cost it 0.12 of completion against ortools (docs/baselines.md).
+        speed=get_choice(options, "speed", OrtoolsConfig().speed, ("cruise", "fast", "slack")),
         fast_slack_s=get_float(options, "fast_slack", 60.0, min_value=0.0),
         routing=routing,
     )
