@@ -43,7 +43,10 @@ def micro_tier(e_ratio: float, rho_time: float, mask_cfg: MaskingConfig, reward_
     """Which tier of Algorithm 1 applies."""
     if e_ratio <= mask_cfg.e_critical:
         return Tier.SAFETY
-    if e_ratio <= mask_cfg.e_low and omega_energy(e_ratio, reward_cfg) > mask_cfg.omega_e_threshold:
+    # The shield reads the adaptive ω_e curve even when the reward's weights are static (the
+    # H-SMDP ablation): an ablation of the reward must not also switch off a safety clause.
+    shield_cfg = reward_cfg if reward_cfg.adaptive else reward_cfg.model_copy(update={"adaptive": True})
+    if e_ratio <= mask_cfg.e_low and omega_energy(e_ratio, shield_cfg) > mask_cfg.omega_e_threshold:
         return Tier.SAFETY
     if rho_time > mask_cfg.rho_urgent:
         return Tier.DEADLINE

@@ -173,9 +173,11 @@ def test_low_battery_needs_the_energy_weight_above_threshold() -> None:
     assert micro_tier(0.15, 0.2, cfg, DEFAULT) == Tier.FREE
     assert micro_tier(0.10, 0.2, cfg, DEFAULT) == Tier.SAFETY
     assert _open(micro_mask(0.15, 0.2, False, cfg, DEFAULT)) == set(range(N_MICRO_ACTIONS))
-    # With static weights ω_e = 1 never exceeds 5: only the critical level shields.
-    assert micro_tier(0.12, 0.2, MASK, STATIC) == Tier.FREE
+    # Static reward weights (the H-SMDP ablation) leave the shield as it is: it reads the
+    # adaptive ω_e curve, so the ablation changes the reward and nothing else.
+    assert micro_tier(0.12, 0.2, MASK, STATIC) == micro_tier(0.12, 0.2, MASK, DEFAULT) == Tier.SAFETY
     assert micro_tier(0.08, 0.2, MASK, STATIC) == Tier.SAFETY
+    assert micro_tier(0.1501, 0.2, MASK, STATIC) == Tier.FREE
     # Just above E_low the shield is off whatever ω_e is.
     assert micro_tier(0.1501, 0.2, MASK, DEFAULT) == Tier.FREE
 

@@ -1,0 +1,233 @@
+"""Ablations of the shipped recipe (the paper's Table 2, for the distilled allocator): each
+variant changes exactly one thing against `distilled:micro=pretrained` trained by DAgger,
+and each is played with three training seeds on the test seeds.
+
+    python -m experiments.distilled_ablations --jobs 2 \
+        --out experiments/results/distilled/ablations/table.md
+
+Episodes are cached with `experiments/baselines_table.py`'s cache (one JSON per policy,
+scenario, N and seed), so the shipped recipe's and the solver's episodes are shared with
+the tables of docs/experiments.md and a rerun plays only what is missing. The variants'
+checkpoints are trained by the commands in `VARIANTS` (docs/experiments.md has their wall
+times). Nothing here is tuned: the test seeds only report.
+
+Per setting and variant: completion and energy averaged over the test seeds for each
+training seed, then mean ± std over the training seeds; Δ completion against the shipped
+recipe paired per test seed (each side first averaged over its training seeds) with its
+95 % Student-t interval over the test seeds; the energy ratio to the shipped recipe; and
+the paper's degradation ratio (shipped − variant) / shipped of completion.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from experiments.baselines_table import ROOT, cache_path, parse_settings, read_cached, run_missing
+from policies.sim.evaluate import parse_seeds
+from policies.sim.paired import mean_interval
+
+CHECKPOINTS = "experiments/results/distilled/checkpoints"
+ABLATIONS = "experiments/results/distilled/ablations"
+TRAIN = "python -m experiments.train_distilled --seeds 0 1 2 --iterations 5 --episodes 32"
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    change: str  # the one thing it changes against the shipped recipe
+    spec: str  # a policy spec with {seed} for the training seed
+    trained_by: str  # the command that trains its checkpoints ("" when it reuses the shipped ones)
+
+
+VARIANTS = (
+    Variant(
+        "shipped recipe",
+        "DAgger (β = 0.5^i), stop margin tuned on validation seeds, all 25 features, "
+        "the AH-SMDP micro level flying the legs",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained",
+        f"{TRAIN} --out {CHECKPOINTS}",
+    ),
+    Variant(
+        "behaviour cloning",
+        "the teacher flies every epoch of every iteration (β = 1): same data volume, no DAgger",
+        f"distilled:checkpoint={ABLATIONS}/bc/seed-{{seed}},micro=pretrained",
+        f"{TRAIN} --beta-decay 1 --out {ABLATIONS}/bc",
+    ),
+    Variant(
+        "no busy-vehicle features",
+        "the five features that compare with every vehicle, busy ones at their expected "
+        "free time and place, masked (lead/shorter than others, earlier others, only me, "
+        "best lead); the free-vehicle comparisons stay",
+        f"distilled:checkpoint={ABLATIONS}/no-busy-features/seed-{{seed}},micro=pretrained",
+        f"{TRAIN} --mask-features lead_over_others shorter_than_others earlier_others only_me "
+        f"best_lead --out {ABLATIONS}/no-busy-features",
+    ),
+    Variant(
+        "stop margin 0",
+        "the shipped checkpoints flown with the untuned margin 0 (their DAgger rollouts "
+        "used the tuned one: not retrained)",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,stop_margin=0",
+        "",
+    ),
+    Variant(
+        "no micro level",
+        "the allocator's own speed head picks each leg's speed; nothing adapts a leg in flight",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}}",
+        "",
+    ),
+    Variant(
+        "+ defer 600 s",
+        "one rule added: a task is left to a busy vehicle that reaches it over a shorter leg "
+        "600 s before its window closes (`defer=600`)",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,defer=600",
+        "",
+    ),
+)
+DEFAULT_SETTINGS = ("multi_constraint:10", "temporal:10", "baseline:10", "multi_constraint:20", "temporal:20")
+
+
+def specs_of(variant: Variant, training_seeds: list[int]) -> list[str]:
+    return [variant.spec.format(seed=s) for s in training_seeds]
+
+
+def checkpoint_of(spec: str) -> Path:
+    return ROOT / spec.split("checkpoint=", 1)[1].split(",", 1)[0]
+
+
+def _over_training(runs: list[list[float]]) -> list[float]:
+    """Per test seed, the mean over the training seeds."""
+    return [statistics.fmean(col) for col in zip(*runs, strict=True)]
+
+
+def setting_rows(
+    scenario: str, n: int, seeds: list[int], training_seeds: list[int], cache: Path
+) -> list[dict[str, Any]]:
+    """One row per variant of one setting (None where episodes are missing)."""
+
+    def per_test_seed(v: Variant, key: str) -> list[list[float]] | None:
+        out = []
+        for spec in specs_of(v, training_seeds):
+            ms = [read_cached(cache_path(cache, spec, scenario, n, s)) for s in seeds]
+            if any(m is None for m in ms):
+                return None
+            out.append([float(getattr(m, key)) for m in ms if m is not None])
+        return out
+
+    full_c = per_test_seed(VARIANTS[0], "completion_rate")
+    full_e = per_test_seed(VARIANTS[0], "energy_wh")
+    rows: list[dict[str, Any]] = []
+    for v in VARIANTS:
+        comp, energy = per_test_seed(v, "completion_rate"), per_test_seed(v, "energy_wh")
+        lost = per_test_seed(v, "vehicles_lost")
+        if comp is None or energy is None or lost is None:
+            rows.append({"scenario": scenario, "n": n, "variant": v.name, "missing": True})
+            continue
+        by_training = [statistics.fmean(c) for c in comp]
+        energy_by_training = [statistics.fmean(e) for e in energy]
+        row: dict[str, Any] = {
+            "scenario": scenario,
+            "n": n,
+            "variant": v.name,
+            "completion_mean": statistics.fmean(by_training),
+            "completion_std": statistics.stdev(by_training) if len(by_training) > 1 else 0.0,
+            "energy_wh": statistics.fmean(energy_by_training),
+            "energy_std": statistics.stdev(energy_by_training) if len(energy_by_training) > 1 else 0.0,
+            "vehicles_lost": int(sum(sum(x) for x in lost)),
+        }
+        if v is not VARIANTS[0] and full_c is not None and full_e is not None:
+            diffs = [a - b for a, b in zip(_over_training(comp), _over_training(full_c), strict=True)]
+            ci = mean_interval(diffs)
+            full_mean = statistics.fmean(_over_training(full_c))
+            full_energy = statistics.fmean(_over_training(full_e))
+            row.update(
+                delta=ci.mean,
+                delta_low=ci.low,
+                delta_high=ci.high,
+                degradation=(full_mean - row["completion_mean"]) / full_mean if full_mean else 0.0,
+                energy_ratio=row["energy_wh"] / full_energy if full_energy else 0.0,
+            )
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| setting | variant | completion (± std over training seeds) | energy Wh | lost "
+        "| Δ completion vs shipped [95 % CI] | degradation | energy ratio |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        setting = f"{r['scenario']} N={r['n']}"
+        if r.get("missing"):
+            lines.append(f"| {setting} | {r['variant']} | (missing episodes) | | | | | |")
+            continue
+        delta = degradation = ratio = "—"
+        if "delta" in r:
+            delta = f"{r['delta']:+.3f} [{r['delta_low']:+.3f}, {r['delta_high']:+.3f}]"
+            degradation = f"{r['degradation']:+.3f}"
+            ratio = f"{r['energy_ratio']:.2f}×"
+        lines.append(
+            f"| {setting} | {r['variant']} | {r['completion_mean']:.3f} ± {r['completion_std']:.3f} "
+            f"| {r['energy_wh']:.0f} ± {r['energy_std']:.0f} | {r['vehicles_lost']} | {delta} "
+            f"| {degradation} | {ratio} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS), help="SCENARIO:N ...")
+    ap.add_argument("--seeds", default="2000-2029", help="test seeds")
+    ap.add_argument("--training-seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--cache", type=Path, default=ROOT / "experiments" / "results" / "baselines" / "episodes")
+    ap.add_argument("--out", type=Path, default=None, help="write the Markdown table (and a .json) here")
+    ap.add_argument("--table-only", action="store_true", help="play nothing; tabulate what is cached")
+    a = ap.parse_args(argv)
+    seeds = parse_seeds(a.seeds)
+    settings = parse_settings(a.settings)
+    specs = [spec for v in VARIANTS for spec in specs_of(v, a.training_seeds)]
+    missing = sorted(
+        {str(checkpoint_of(spec)) for spec in specs if not (checkpoint_of(spec) / "manifest.json").is_file()}
+    )
+    if missing:
+        ap.error(
+            "checkpoints not trained yet: " + ", ".join(missing) + " (VARIANTS gives each one's command)"
+        )
+    started = time.perf_counter()
+    played, failed = (0, {}) if a.table_only else run_missing(specs, settings, seeds, a.cache, a.jobs)
+    if failed:
+        print("failed: " + "; ".join(f"{k}: {why}" for k, why in failed.items()), file=sys.stderr)
+    rows = [
+        r for scenario, n in settings for r in setting_rows(scenario, n, seeds, a.training_seeds, a.cache)
+    ]
+    command = "python -m experiments.distilled_ablations " + " ".join(
+        shlex.quote(x) for x in (argv or sys.argv[1:])
+    )
+    variants = "\n".join(
+        f"- **{v.name}**: {v.change}." + (f" Trained by `{v.trained_by}`." if v.trained_by else "")
+        for v in VARIANTS
+    )
+    footer = (
+        f"\n\nTest seeds {a.seeds}, training seeds {a.training_seeds}; played {played} episodes in "
+        f"{time.perf_counter() - started:.0f} s.\nCommand: `{command}`\n\nVariants:\n{variants}\n"
+    )
+    text = markdown(rows) + footer
+    print(text)
+    if a.out is not None:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(text)
+        a.out.with_suffix(".json").write_text(json.dumps({"command": command, "rows": rows}, indent=2) + "\n")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
