@@ -323,3 +323,15 @@ def test_defer_leaves_a_task_to_the_busy_vehicle_that_reaches_it_sooner_in_time(
     assert served_by[60.0] == {"near_b": "b"}  # near_c is left to c
     # c would arrive after close − 2950 s: no deferral, a free vehicle takes it now.
     assert set(served_by[2950.0]) == {"near_c", "near_b"}
+
+
+def test_defer_comes_from_the_checkpoint_unless_given() -> None:
+    from policies.registry import load as load_policy
+
+    shipped = load_policy("distilled")
+    assert isinstance(shipped, DistilledPolicy)
+    assert shipped.defer_s == 600.0  # tuned on the validation seeds, in the manifest
+    assert getattr(load_policy("distilled:defer=off"), "defer_s") is None
+    assert getattr(load_policy("distilled:defer=90"), "defer_s") == 90.0
+    with pytest.raises(ValueError, match="defer"):
+        load_policy("distilled:defer=-1")

@@ -210,9 +210,9 @@ PATHS = ("lean", "instance")
 
 
 def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
-    """`distilled[:checkpoint=DIR,stop_margin=X,speed=…,micro=CKPT,path=lean|instance,defer=S]`: the
-    shipped checkpoint by default, and the stop margin its manifest gives (tuned on the
-    validation seeds) unless one is given; `micro=CKPT` flies the legs with an AH-SMDP
+    """`distilled[:checkpoint=DIR,stop_margin=X,speed=…,micro=CKPT,path=lean|instance,defer=S|off]`:
+    the shipped checkpoint by default, and the stop margin and deferral its manifest gives
+    (tuned on the validation seeds) unless one is given; `micro=CKPT` flies the legs with an AH-SMDP
     checkpoint's micro level (`pretrained`: the shipped one); `path=instance` reads each
     epoch off the solver's whole instance instead of the lean arrays (same numbers)."""
     check_known(options, OPTIONS, "distilled")
@@ -223,11 +223,21 @@ def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
     margin = get_float(options, "stop_margin", float(manifest.get("stop_margin", 0.0)))
     speed = get_choice(options, "speed", str(manifest.get("speed", "learned")), SPEED_RULES)
     lean = get_choice(options, "path", "lean", PATHS) == "lean"
-    defer = get_float(options, "defer", 0.0, min_value=0.0) if "defer" in options else None
+    defer = _defer_s(options, manifest)
     policy = DistilledPolicy(net, stop_margin=margin, speed=speed, lean=lean, defer_s=defer)
     if "micro" in options:
         policy.micro, policy._speed_source = _micro_level(options["micro"])
     return policy
+
+
+def _defer_s(options: Mapping[str, str], manifest: Mapping[str, object]) -> float | None:
+    """`defer=S` (seconds), `defer=off`, or the checkpoint's tuned value (none: off)."""
+    if options.get("defer") == "off":
+        return None
+    if "defer" in options:
+        return get_float(options, "defer", 0.0, min_value=0.0)
+    tuned = manifest.get("defer_s")
+    return float(tuned) if isinstance(tuned, int | float) else None
 
 
 def _micro_level(ckpt: str) -> tuple[MicroHook, object]:
