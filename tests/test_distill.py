@@ -326,12 +326,13 @@ def test_defer_leaves_a_task_to_the_busy_vehicle_that_reaches_it_sooner_in_time(
 
 
 def test_defer_comes_from_the_checkpoint_unless_given() -> None:
+    from policies.distill.policy import make_policy
     from policies.registry import load as load_policy
 
     shipped = load_policy("distilled")
     assert isinstance(shipped, DistilledPolicy)
     assert shipped.defer_s == 600.0  # tuned on the validation seeds, in the manifest
-    assert getattr(load_policy("distilled:defer=off"), "defer_s") is None
-    assert getattr(load_policy("distilled:defer=90"), "defer_s") == 90.0
+    assert make_policy({"defer": "off"}).defer_s is None
+    assert make_policy({"defer": "90"}).defer_s == 90.0
     with pytest.raises(ValueError, match="defer"):
         load_policy("distilled:defer=-1")
