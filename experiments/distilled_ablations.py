@@ -1,20 +1,21 @@
-"""Ablations of the shipped recipe (the paper's Table 2, for the distilled allocator): each
-variant changes exactly one thing against `distilled:micro=pretrained` trained by DAgger,
-and each is played with three training seeds on the test seeds.
+"""Ablations of the shipped configuration (the paper's Table 2, for the distilled allocator):
+each variant changes exactly one thing against `distilled:micro=pretrained` (DAgger, the
+tuned stop margin, the micro level, defer 600 s), and each is played with three training
+seeds on the test seeds.
 
     python -m experiments.distilled_ablations --jobs 2 \
         --out experiments/results/distilled/ablations/table.md
 
 Episodes are cached with `experiments/baselines_table.py`'s cache (one JSON per policy,
-scenario, N and seed), so the shipped recipe's and the solver's episodes are shared with
+scenario, N and seed), so the shipped configuration's and the solver's episodes are shared with
 the tables of docs/experiments.md and a rerun plays only what is missing. The variants'
 checkpoints are trained by the commands in `VARIANTS` (docs/experiments.md has their wall
 times). Nothing here is tuned: the test seeds only report.
 
 Per setting and variant: completion and energy averaged over the test seeds for each
 training seed, then mean ± std over the training seeds; Δ completion against the shipped
-recipe paired per test seed (each side first averaged over its training seeds) with its
-95 % Student-t interval over the test seeds; the energy ratio to the shipped recipe; and
+configuration paired per test seed (each side first averaged over its training seeds) with its
+95 % Student-t interval over the test seeds; the energy ratio to the shipped configuration; and
 the paper's degradation ratio (shipped − variant) / shipped of completion.
 """
 
@@ -42,31 +43,31 @@ TRAIN = "python -m experiments.train_distilled --seeds 0 1 2 --iterations 5 --ep
 @dataclass(frozen=True)
 class Variant:
     name: str
-    change: str  # the one thing it changes against the shipped recipe
+    change: str  # the one thing it changes against the shipped configuration
     spec: str  # a policy spec with {seed} for the training seed
     trained_by: str  # the command that trains its checkpoints ("" when it reuses the shipped ones)
 
 
 VARIANTS = (
     Variant(
-        "shipped recipe",
-        "DAgger (β = 0.5^i), stop margin tuned on validation seeds, all 25 features, "
-        "the AH-SMDP micro level flying the legs",
-        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained",
+        "shipped",
+        "DAgger (β = 0.5^i), the stop margin tuned on validation seeds, all 25 features, "
+        "the AH-SMDP micro level flying the legs, defer 600 s (`distilled:micro=pretrained`)",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,defer=600",
         f"{TRAIN} --out {CHECKPOINTS}",
     ),
     Variant(
         "behaviour cloning",
-        "the teacher flies every epoch of every iteration (β = 1): same data volume, no DAgger",
-        f"distilled:checkpoint={ABLATIONS}/bc/seed-{{seed}},micro=pretrained",
+        "the teacher flies every epoch of every iteration (β = 1): the same data volume, no DAgger",
+        f"distilled:checkpoint={ABLATIONS}/bc/seed-{{seed}},micro=pretrained,defer=600",
         f"{TRAIN} --beta-decay 1 --out {ABLATIONS}/bc",
     ),
     Variant(
         "no busy-vehicle features",
         "the five features that compare with every vehicle, busy ones at their expected "
-        "free time and place, masked (lead/shorter than others, earlier others, only me, "
-        "best lead); the free-vehicle comparisons stay",
-        f"distilled:checkpoint={ABLATIONS}/no-busy-features/seed-{{seed}},micro=pretrained",
+        "free time and place, masked (lead over others, shorter than others, earlier others, "
+        "only me, best lead); the free-vehicle comparisons stay",
+        f"distilled:checkpoint={ABLATIONS}/no-busy-features/seed-{{seed}},micro=pretrained,defer=600",
         f"{TRAIN} --mask-features lead_over_others shorter_than_others earlier_others only_me "
         f"best_lead --out {ABLATIONS}/no-busy-features",
     ),
@@ -74,20 +75,19 @@ VARIANTS = (
         "stop margin 0",
         "the shipped checkpoints flown with the untuned margin 0 (their DAgger rollouts "
         "used the tuned one: not retrained)",
-        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,stop_margin=0",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,stop_margin=0,defer=600",
         "",
     ),
     Variant(
         "no micro level",
         "the allocator's own speed head picks each leg's speed; nothing adapts a leg in flight",
-        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}}",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},defer=600",
         "",
     ),
     Variant(
-        "+ defer 600 s",
-        "one rule added: a task is left to a busy vehicle that reaches it over a shorter leg "
-        "600 s before its window closes (`defer=600`)",
-        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,defer=600",
+        "defer off",
+        "no task is left to a busy vehicle (the configuration shipped before 2026-12-24)",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained",
         "",
     ),
 )
