@@ -65,21 +65,25 @@ def snapshot(vehicles: list[VehicleView], tasks: list[TaskView]) -> FleetSnapsho
     return FleetSnapshot(100.0, FleetArrays.from_views(vehicles), tuple(tasks), (depot,), SPEC)
 
 
-def two_tasks() -> FleetSnapshot:
-    """a and b free, a at the depot, b 2 km east; c busy serving at 4 km east; tasks near
-    a (east 500 m) and beyond b (east 2.5 km), and one 30 km out that nobody can reach."""
-    fleet = [
+def three_vehicles() -> list[VehicleView]:
+    """a at the depot and b 2 km east, free (b airborne); c busy serving at 4 km east."""
+    return [
         vehicle("a", 0.0),
         vehicle("b", 2000.0, alt_m=30.0, status=VehicleStatus.HOLDING),
         vehicle("c", 4000.0, alt_m=30.0, status=VehicleStatus.SERVING, free=False, task_id="busy"),
     ]
+
+
+def two_tasks() -> FleetSnapshot:
+    """a and b free, a at the depot, b 2 km east; c busy serving at 4 km east; tasks near
+    a (east 500 m) and beyond b (east 2.5 km), and one 30 km out that nobody can reach."""
     tasks = [
         TaskView("near_a", 500.0, 0.0, 0.0, 3000.0, 60.0, 1),
         TaskView("near_b", 2500.0, 0.0, 0.0, 3000.0, 60.0, 2),
         TaskView("far", 30000.0, 0.0, 0.0, 3000.0, 60.0, 1),
         TaskView("busy", 4000.0, 0.0, 0.0, 3000.0, 60.0, 1, assigned_to="c"),
     ]
-    return snapshot(fleet, tasks)
+    return snapshot(three_vehicles(), tasks)
 
 
 def test_features_read_the_solvers_instance() -> None:
@@ -299,17 +303,12 @@ def test_a_negative_stop_margin_serves_where_the_stop_mass_was_ahead() -> None:
 def busy_neighbour() -> FleetSnapshot:
     """a at the depot and b 2 km east, free; c busy serving 4 km east; one task 300 m past
     c (c reaches it over a much shorter leg once done) and one just past b."""
-    fleet = [
-        vehicle("a", 0.0),
-        vehicle("b", 2000.0, alt_m=30.0, status=VehicleStatus.HOLDING),
-        vehicle("c", 4000.0, alt_m=30.0, status=VehicleStatus.SERVING, free=False, task_id="busy"),
-    ]
     tasks = [
         TaskView("near_c", 4300.0, 0.0, 0.0, 3000.0, 60.0, 1),
         TaskView("near_b", 2500.0, 0.0, 0.0, 3000.0, 60.0, 1),
         TaskView("busy", 4000.0, 0.0, 0.0, 3000.0, 60.0, 1, assigned_to="c"),
     ]
-    return snapshot(fleet, tasks)
+    return snapshot(three_vehicles(), tasks)
 
 
 def test_defer_leaves_a_task_to_the_busy_vehicle_that_reaches_it_sooner_in_time() -> None:
