@@ -324,14 +324,23 @@ def test_defer_leaves_a_task_to_the_busy_vehicle_that_reaches_it_sooner_in_time(
     assert set(served_by[2950.0]) == {"near_c", "near_b"}
 
 
-def test_defer_comes_from_the_checkpoint_unless_given() -> None:
-    from policies.distill.policy import make_policy
+def test_defer_comes_from_the_checkpoint_unless_given(tmp_path: Path) -> None:
+    import shutil
+
+    from policies.distill.policy import DEFAULT_CHECKPOINT, make_policy
     from policies.registry import load as load_policy
 
+    # The shipped checkpoint does not defer: in the daemon a deferred task waits for an event
+    # that may not come (docs/distilled.md), so deferral is an option, not the default.
     shipped = load_policy("distilled")
     assert isinstance(shipped, DistilledPolicy)
-    assert shipped.defer_s == 600.0  # tuned on the validation seeds, in the manifest
-    assert make_policy({"defer": "off"}).defer_s is None
+    assert shipped.defer_s is None
+    ck = tmp_path / "ck"
+    shutil.copytree(DEFAULT_CHECKPOINT, ck)
+    manifest = json.loads((ck / "manifest.json").read_text())
+    (ck / "manifest.json").write_text(json.dumps({**manifest, "defer_s": 600.0}))
+    assert make_policy({"checkpoint": str(ck)}).defer_s == 600.0  # a tuned value in a manifest
+    assert make_policy({"checkpoint": str(ck), "defer": "off"}).defer_s is None
     assert make_policy({"defer": "90"}).defer_s == 90.0
     with pytest.raises(ValueError, match="defer"):
         load_policy("distilled:defer=-1")
