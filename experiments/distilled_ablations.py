@@ -1,22 +1,22 @@
-"""Ablations of the shipped configuration (the paper's Table 2, for the distilled allocator):
-each variant changes exactly one thing against `distilled:micro=pretrained` (DAgger, the
-tuned stop margin, the micro level, defer 600 s), and each is played with three training
-seeds on the test seeds.
+"""Ablations of the learned configuration (the paper's Table 2, for the distilled allocator):
+each variant changes exactly one thing against `distilled:micro=pretrained,defer=600`
+(DAgger, the tuned stop margin, the micro level, defer 600 s; "defer off" is the daemon's
+default), and each is played with three training seeds on the test seeds.
 
     python -m experiments.distilled_ablations --jobs 2 \
         --out experiments/results/distilled/ablations/table.md
 
 Episodes are cached with `experiments/baselines_table.py`'s cache (one JSON per policy,
-scenario, N and seed), so the shipped configuration's and the solver's episodes are shared with
+scenario, N and seed), so the base configuration's and the solver's episodes are shared with
 the tables of docs/experiments.md and a rerun plays only what is missing. The variants'
 checkpoints are trained by the commands in `VARIANTS` (docs/experiments.md has their wall
 times). Nothing here is tuned: the test seeds only report.
 
 Per setting and variant: completion and energy averaged over the test seeds for each
-training seed, then mean ± std over the training seeds; Δ completion against the shipped
+training seed, then mean ± std over the training seeds; Δ completion against the base
 configuration paired per test seed (each side first averaged over its training seeds) with its
-95 % Student-t interval over the test seeds; the energy ratio to the shipped configuration; and
-the paper's degradation ratio (shipped − variant) / shipped of completion.
+95 % Student-t interval over the test seeds; the energy ratio to the base configuration; and
+the paper's degradation ratio (base − variant) / base of completion.
 """
 
 from __future__ import annotations
@@ -43,16 +43,16 @@ TRAIN = "python -m experiments.train_distilled --seeds 0 1 2 --iterations 5 --ep
 @dataclass(frozen=True)
 class Variant:
     name: str
-    change: str  # the one thing it changes against the shipped configuration
+    change: str  # the one thing it changes against the base configuration
     spec: str  # a policy spec with {seed} for the training seed
     trained_by: str  # the command that trains its checkpoints ("" when it reuses the shipped ones)
 
 
 VARIANTS = (
     Variant(
-        "shipped",
+        "base",
         "DAgger (β = 0.5^i), the stop margin tuned on validation seeds, all 25 features, "
-        "the AH-SMDP micro level flying the legs, defer 600 s (`distilled:micro=pretrained`)",
+        "the AH-SMDP micro level flying the legs, defer 600 s (`distilled:micro=pretrained,defer=600`)",
         f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,defer=600",
         f"{TRAIN} --out {CHECKPOINTS}",
     ),
@@ -86,7 +86,7 @@ VARIANTS = (
     ),
     Variant(
         "defer off",
-        "no task is left to a busy vehicle (the configuration shipped before 2026-12-24)",
+        "no task is left to a busy vehicle: the daemon's default, `distilled:micro=pretrained`",
         f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained",
         "",
     ),
@@ -161,7 +161,7 @@ def setting_rows(
 def markdown(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| setting | variant | completion (± std over training seeds) | energy Wh | lost "
-        "| Δ completion vs shipped [95 % CI] | degradation | energy ratio |",
+        "| Δ completion vs base [95 % CI] | degradation | energy ratio |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
