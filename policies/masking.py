@@ -39,14 +39,20 @@ class Tier:
     FREE = 3
 
 
+def _shield_omega_e(e_ratio: float, reward_cfg: RewardConfig) -> float:
+    """ω_e as the shield reads it: the adaptive curve even when the reward's weights are static
+    (the H-SMDP ablation), so an ablation of the reward does not also switch off a safety
+    clause."""
+    if not reward_cfg.adaptive:
+        reward_cfg = reward_cfg.model_copy(update={"adaptive": True})
+    return omega_energy(e_ratio, reward_cfg)
+
+
 def micro_tier(e_ratio: float, rho_time: float, mask_cfg: MaskingConfig, reward_cfg: RewardConfig) -> int:
     """Which tier of Algorithm 1 applies."""
     if e_ratio <= mask_cfg.e_critical:
         return Tier.SAFETY
-    # The shield reads the adaptive ω_e curve even when the reward's weights are static (the
-    # H-SMDP ablation): an ablation of the reward must not also switch off a safety clause.
-    shield_cfg = reward_cfg if reward_cfg.adaptive else reward_cfg.model_copy(update={"adaptive": True})
-    if e_ratio <= mask_cfg.e_low and omega_energy(e_ratio, shield_cfg) > mask_cfg.omega_e_threshold:
+    if e_ratio <= mask_cfg.e_low and _shield_omega_e(e_ratio, reward_cfg) > mask_cfg.omega_e_threshold:
         return Tier.SAFETY
     if rho_time > mask_cfg.rho_urgent:
         return Tier.DEADLINE

@@ -82,8 +82,8 @@ class DistilledPolicy:
         self.lean = lean
         # `defer=S`: leave a task to a busy vehicle that reaches it over a shorter leg than
         # the free one, S seconds before its window closes, on its charge (what the
-        # teacher's "no task" often means). Off by default: on the validation seeds it
-        # saves energy where windows are lax and costs completion under wind (docs).
+        # teacher's "no task" often means). Off by default: the daemon re-decides only on
+        # events, and a task left to a busy vehicle that is late can expire (docs).
         self.defer_s = defer_s
         warm_up()  # compiled now, not at the first decision
         self.reset(0)
