@@ -38,7 +38,7 @@ import logging
 import math
 import time
 from collections import Counter
-from collections.abc import Coroutine, Mapping
+from collections.abc import Callable, Coroutine, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -875,6 +875,10 @@ class Daemon:
 
     def snapshot(self, now: float) -> FleetSnapshot:
         spec = self.config.vehicle_spec
+        open_tasks = self._open_tasks()
+        # Over its task (`in_progress`) a vehicle serves: the policies' estimates of when it
+        # frees up, and AH-SMDP's status channel, read SERVING as the simulator reports it.
+        serving = {t.vehicle_id for t in open_tasks if t.state == TaskState.IN_PROGRESS}
         views = []
         for tv in self.vehicles.values():
             s = tv.state
@@ -886,7 +890,7 @@ class Daemon:
             elif tv.job is not None and tv.job.kind == "charge":
                 status = VehicleStatus.CHARGING if self._charging(tv) else VehicleStatus.CRUISING
             elif tv.job is not None:
-                status = VehicleStatus.CRUISING
+                status = VehicleStatus.SERVING if tv.id in serving else VehicleStatus.CRUISING
             elif self._charging(tv):
                 status = VehicleStatus.CHARGING
             else:
@@ -912,7 +916,7 @@ class Daemon:
             TaskView(
                 t.id, t.east_m, t.north_m, t.release_s, t.deadline_s, t.service_s, t.priority, t.vehicle_id
             )
-            for t in self._open_tasks()
+            for t in open_tasks
         )
         facts = {f.id: f for f in self._station_facts()}
         stations = tuple(
@@ -1107,11 +1111,11 @@ class Daemon:
             if not v.state.armed:
                 await v.arm()
             await v.start_mission()
-            await v.wait_until(
-                lambda s: (s.mission_state == 5 and not s.in_air and not s.armed) or not s.link_up, 3600.0
-            )
+            await v.wait_until(_flight_over(), 3600.0)
             if not v.state.link_up:
                 raise JobAborted("link lost")
+            if self._at_station(tv) != st.id:
+                raise JobAborted(f"landed away from {st.id} (the vehicle's own failsafe?)")
         target_pct = job.target_soc * 100.0 - 1.0
         # Charging happens on the pad by itself; wait until it is enough, or the pad gives up.
         await v.wait_until(
@@ -1186,6 +1190,23 @@ class MissionWatch:
         elif self.under_way and s.mission_state in (MISSION_STATE_NO_MISSION, MISSION_STATE_NOT_STARTED):
             return "the vehicle's mission was reset (the vehicle rebooted?)"
         return None
+
+
+def _flight_over() -> Callable[[mb.VehicleState], bool]:
+    """A `wait_until` predicate for a flight to a pad: true once the vehicle, having been in
+    the air, is down and disarmed, or its link is lost. It need not have completed our mission:
+    PX4's battery failsafe (COM_LOW_BAT_ACT) pauses it and returns the vehicle home, and a
+    charge job that waited for the mission's end would hold it there for good."""
+    flown = False
+
+    def over(s: mb.VehicleState) -> bool:
+        nonlocal flown
+        flown = flown or s.in_air
+        return not s.link_up or (
+            not s.in_air and not s.armed and (flown or s.mission_state == MISSION_STATE_COMPLETE)
+        )
+
+    return over
 
 
 def _mission_serves(items: list[mb.MissionItem], task: StoredTask) -> bool:

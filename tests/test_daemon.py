@@ -199,6 +199,111 @@ async def test_a_critical_battery_sends_the_vehicle_to_charge_whatever_the_polic
     assert station is not None, f"landed at ({mock.east_m:.0f}, {mock.north_m:.0f}), at no station"
 
 
+class ScriptedPolicy:
+    """Gives its actions, one per decision, to the first free vehicle (a Serve once its task
+    is open); holds otherwise."""
+
+    name = "scripted"
+
+    def __init__(self, actions: list[Any]) -> None:
+        self.actions = list(actions)
+
+    def reset(self, seed: int) -> None:
+        return None
+
+    def decide(self, snapshot: Any) -> dict[str, Any]:
+        from policies.interface import Hold, Serve
+
+        free = [v.id for v in snapshot.free_vehicles]
+        nxt = self.actions[0] if self.actions else None
+        if (
+            nxt is None
+            or not free
+            or (isinstance(nxt, Serve) and not any(t.id == nxt.task_id for t in snapshot.tasks))
+        ):
+            return {vid: Hold() for vid in free}
+        return {free[0]: self.actions.pop(0)}
+
+
+def _farthest_station(fleet: FleetHandle) -> str:
+    depot = fleet.depot
+    far = max(
+        fleet.scenario.stations,
+        key=lambda st: math.hypot(st.east_m - depot.east_m, st.north_m - depot.north_m),
+    )
+    assert far.id != depot.id
+    return far.id
+
+
+@pytest.mark.parametrize("to_home", [False, True], ids=["far-station", "home-station"])
+@pytest.mark.mock_fleet(1, seed=4, speedup=SPEEDUP)
+async def test_a_failsafe_return_on_the_way_to_charge_does_not_hold_the_vehicle_for_good(
+    to_home: bool, mock_fleet: FleetHandle, uavsched_daemon_factory: DaemonFactory, status_log: StatusLog
+) -> None:
+    """PX4's battery failsafe returns a vehicle home mid-mission (the mission pauses). Its
+    charge job ends once it is down: given up where home is not its station (the supervisor
+    then sends it to charge where it is), charged on where home is that station."""
+    from policies.interface import Charge, Serve
+
+    mock = mock_fleet.vehicles[0]
+    home = mock_fleet.depot  # where it armed: PX4's home
+    # Home as the station: out to a task first, then sent back to charge there.
+    actions = (
+        [Serve("out"), Charge(home.id, 0.3)] if to_home else [Charge(_farthest_station(mock_fleet), 0.3)]
+    )
+    mock.set_soc(0.5)
+    daemon = await uavsched_daemon_factory(mock_fleet, policy=ScriptedPolicy(actions))
+    tracked = daemon.vehicles[mock_fleet.vehicle_ids[0]]
+    if to_home:
+        out = mock_fleet.task("out", home.east_m + 900.0, home.north_m, deadline_in_s=3000.0)
+        assert (await submit(daemon, out)).state == "accepted"
+        await status_log.wait_state("out", "completed", 60.0)
+    await wait_until(
+        lambda: mock.airborne and tracked.job is not None and tracked.job.kind == "charge",
+        30.0,
+        what="in the air for the station",
+    )
+    await asyncio.sleep(0.5)
+    mock.set_soc(mock.params["BAT_CRIT_THR"] - 0.002)  # critical, above the emergency level
+    await wait_until(lambda: not mock.airborne and not mock.armed, 60.0, what="home and disarmed")
+    assert math.hypot(mock.east_m - home.east_m, mock.north_m - home.north_m) < 6.0
+    if to_home:
+        await wait_until(lambda: tracked.job is None, 60.0, what="the charge job's end")
+        assert mock.soc >= 0.29
+    else:
+        await wait_until(
+            lambda: tracked.job is None or tracked.job.station_id == home.id,
+            20.0,
+            what="the far station's job given up",
+        )
+
+
+@pytest.mark.mock_fleet(1, seed=4, speedup=SPEEDUP)
+@pytest.mark.uavsched_daemon(policy=StubbornPolicy())
+async def test_the_snapshot_shows_a_vehicle_over_its_task_as_serving(
+    mock_fleet: FleetHandle, uavsched_daemon: Daemon, status_log: StatusLog
+) -> None:
+    """As the simulator does: the policies' estimate of when a busy vehicle frees up reads
+    SERVING (the rest of the service), where CRUISING would count the whole service again at
+    every decision."""
+    from policies.interface import VehicleStatus
+
+    depot = mock_fleet.depot
+    hover = mock_fleet.task(
+        "hover", depot.east_m + 300.0, depot.north_m, deadline_in_s=3000.0, service_s=600.0
+    )
+    assert (await submit(uavsched_daemon, hover)).state == "accepted"
+    vid = mock_fleet.vehicle_ids[0]
+
+    def status() -> VehicleStatus:
+        return uavsched_daemon.snapshot(uavsched_daemon.mission_now()).vehicle(vid).status
+
+    await status_log.wait_state("hover", "assigned", 30.0)
+    assert status() is VehicleStatus.CRUISING
+    await status_log.wait_state("hover", "in_progress", 60.0)
+    assert status() is VehicleStatus.SERVING
+
+
 def start_daemon_process(config_path: Path) -> Any:
     import subprocess
     import sys
