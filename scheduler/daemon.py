@@ -189,6 +189,7 @@ class Daemon:
         self._intake: dict[str, NewTask] = {}
         self._intake_ready = asyncio.Event()
         self._wake_timer: asyncio.TimerHandle | None = None
+        self._hold_timer: tuple[float, asyncio.TimerHandle] | None = None  # (mission s, handle)
         self._last_pass_s = -math.inf  # monotonic start of the last dispatch pass
         self.intake_batch_max = INTAKE_BATCH_MAX  # 1: a transaction per submission (benchmark baseline)
         self._open_count = len(self.store.open_tasks())
@@ -243,6 +244,8 @@ class Daemon:
     async def __aexit__(self, *exc: object) -> None:
         self._stopped.set()
         self._wake.set()
+        if self._hold_timer is not None:
+            self._hold_timer[1].cancel()
         # Vehicles keep flying their missions and the store keeps the tasks: a restart
         # picks them up. Stop our own loops, let the publisher send what is queued.
         log.info("stopping: vehicles keep their missions, the store keeps the tasks")
@@ -524,6 +527,24 @@ class Daemon:
         else:
             self._wake_timer = asyncio.get_running_loop().call_later(wait_s, self._timed_wake)
 
+    def _wake_at(self, until_s: float, now_s: float) -> None:
+        """Wake the dispatcher at mission time `until_s` (a Hold's end), as the simulator asks
+        a holding vehicle again then: the watchdog alone would ask it up to `watchdog_s` wall
+        seconds late, many mission minutes at a demo's speedup. The earliest asked for wins."""
+        if not math.isfinite(until_s) or until_s <= now_s:
+            return
+        if self._hold_timer is not None:
+            if self._hold_timer[0] <= until_s and not self._hold_timer[1].cancelled():
+                return
+            self._hold_timer[1].cancel()
+
+        def wake() -> None:
+            self._hold_timer = None
+            self._wake.set()
+
+        handle = asyncio.get_running_loop().call_later(self.wall_seconds(until_s - now_s), wake)
+        self._hold_timer = (until_s, handle)
+
     def _timed_wake(self) -> None:
         self._wake_timer = None
         self._wake.set()
@@ -728,6 +749,8 @@ class Daemon:
             action = actions.get(tv.id, Hold())
             if isinstance(action, Hold):
                 tv.last_event_s = None  # idle by choice: not a reaction to time
+                if action.until_s is not None:
+                    self._wake_at(action.until_s, now)
             if isinstance(action, Serve):
                 if action.task_id in taken:
                     continue

@@ -304,6 +304,48 @@ async def test_the_snapshot_shows_a_vehicle_over_its_task_as_serving(
     assert status() is VehicleStatus.SERVING
 
 
+class HoldOncePolicy:
+    """Holds the free vehicle until `hold_s` mission seconds after its first decision, then
+    holds without an end; records the mission time of every decision."""
+
+    name = "hold-once"
+
+    def __init__(self, hold_s: float) -> None:
+        self.hold_s = hold_s
+        self.asked_s: list[float] = []
+
+    def reset(self, seed: int) -> None:
+        return None
+
+    def decide(self, snapshot: Any) -> dict[str, Any]:
+        from policies.interface import Hold
+
+        self.asked_s.append(snapshot.time_s)
+        until = self.asked_s[0] + self.hold_s if len(self.asked_s) == 1 else None
+        return {v.id: Hold(until_s=until) for v in snapshot.free_vehicles}
+
+
+@pytest.mark.mock_fleet(1, seed=4, speedup=SPEEDUP)
+async def test_a_hold_until_a_time_is_asked_again_at_that_time(
+    mock_fleet: FleetHandle, uavsched_daemon_factory: DaemonFactory
+) -> None:
+    """A Hold's `until_s` wakes the dispatcher then (the simulator's semantics), not at the
+    next watchdog tick, here set far beyond the test."""
+    policy = HoldOncePolicy(hold_s=100.0)  # 2 wall seconds at 50×
+    daemon = await uavsched_daemon_factory(mock_fleet, policy=policy, watchdog_s=600.0)
+    depot = mock_fleet.depot
+    # A submission wakes the dispatcher (the policy holds whatever is open).
+    task = mock_fleet.task("wake", depot.east_m + 100.0, depot.north_m, deadline_in_s=3000.0)
+    assert (await submit(daemon, task)).state == "accepted"
+    await wait_until(lambda: len(policy.asked_s) >= 1, 20.0, what="the first decision")
+    first = policy.asked_s[0]
+    await wait_until(
+        lambda: any(t >= first + 100.0 for t in policy.asked_s), 10.0, what="a decision at the hold's end"
+    )
+    again = min(t for t in policy.asked_s if t >= first + 100.0)
+    assert again <= first + 100.0 + 25.0, policy.asked_s  # half a wall second at 50×
+
+
 def start_daemon_process(config_path: Path) -> Any:
     import subprocess
     import sys

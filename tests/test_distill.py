@@ -324,23 +324,49 @@ def test_defer_leaves_a_task_to_the_busy_vehicle_that_reaches_it_sooner_in_time(
     assert set(served_by[2950.0]) == {"near_c", "near_b"}
 
 
+def test_defer_task_leaves_one_tight_task_per_vehicle_on_a_task() -> None:
+    """Two tasks just past c, closing too soon for `defer` (600 s) but not for `defer_task`:
+    c, serving, keeps one of them, and a free vehicle takes the other now."""
+    tasks = [
+        TaskView("past_c", 4300.0, 0.0, 0.0, 400.0, 60.0, 1),
+        TaskView("beyond_c", 4400.0, 0.0, 0.0, 400.0, 60.0, 1),
+        TaskView("busy", 4000.0, 0.0, 0.0, 3000.0, 60.0, 1, assigned_to="c"),
+    ]
+    snap = snapshot(three_vehicles(), tasks)
+    served = {}
+    for defer_task_s in (None, 60.0):
+        net = linear_net({"travel": -1.0, "no_task": -50.0})  # serve whatever is offered
+        policy = DistilledPolicy(net, defer_s=600.0, defer_task_s=defer_task_s)
+        served[defer_task_s] = sorted(a.task_id for a in policy.decide(snap).values() if isinstance(a, Serve))
+    assert served[None] == ["beyond_c", "past_c"]  # 600 s: nothing is left to c
+    assert served[60.0] == ["beyond_c"]  # c keeps the nearer one, and only one
+
+
 def test_defer_comes_from_the_checkpoint_unless_given(tmp_path: Path) -> None:
     import shutil
 
     from policies.distill.policy import DEFAULT_CHECKPOINT, make_policy
     from policies.registry import load as load_policy
 
-    # The shipped checkpoint does not defer: in the daemon a deferred task waits for an event
-    # that may not come (docs/distilled.md), so deferral is an option, not the default.
+    # The shipped checkpoint defers 600 s, tuned on the validation seeds
+    # (experiments/results/validation/defer.md); `defer_task` is an option (docs/distilled.md).
     shipped = load_policy("distilled")
     assert isinstance(shipped, DistilledPolicy)
-    assert shipped.defer_s is None
+    assert (shipped.defer_s, shipped.defer_task_s) == (600.0, None)
     ck = tmp_path / "ck"
     shutil.copytree(DEFAULT_CHECKPOINT, ck)
     manifest = json.loads((ck / "manifest.json").read_text())
-    (ck / "manifest.json").write_text(json.dumps({**manifest, "defer_s": 600.0}))
-    assert make_policy({"checkpoint": str(ck)}).defer_s == 600.0  # a tuned value in a manifest
-    assert make_policy({"checkpoint": str(ck), "defer": "off"}).defer_s is None
-    assert make_policy({"defer": "90"}).defer_s == 90.0
+    del manifest["defer_s"]
+    (ck / "manifest.json").write_text(json.dumps(manifest))
+    assert make_policy({"checkpoint": str(ck)}).defer_s is None  # none in the manifest: off
+    (ck / "manifest.json").write_text(json.dumps({**manifest, "defer_s": 300.0, "defer_task_s": 45.0}))
+    from_manifest = make_policy({"checkpoint": str(ck)})
+    assert (from_manifest.defer_s, from_manifest.defer_task_s) == (300.0, 45.0)
+    off = make_policy({"defer": "off"})
+    assert (off.defer_s, off.defer_task_s) == (None, None)  # off switches both off
+    given = make_policy({"defer": "90", "defer_task": "30"})
+    assert (given.defer_s, given.defer_task_s) == (90.0, 30.0)
     with pytest.raises(ValueError, match="defer"):
         load_policy("distilled:defer=-1")
+    with pytest.raises(ValueError, match="needs defer on"):
+        load_policy("distilled:defer=off,defer_task=60")

@@ -57,6 +57,7 @@ class DistilledPolicy:
         speed_source: object | None = None,
         lean: bool = True,
         defer_s: float | None = None,
+        defer_task_s: float | None = None,
     ) -> None:
         if speed not in SPEED_RULES:
             raise ValueError(f"speed must be one of {', '.join(SPEED_RULES)}, not {speed!r}")
@@ -82,9 +83,14 @@ class DistilledPolicy:
         self.lean = lean
         # `defer=S`: leave a task to a busy vehicle that reaches it over a shorter leg than
         # the free one, S seconds before its window closes, on its charge (what the
-        # teacher's "no task" often means). Off by default: the daemon re-decides only on
-        # events, and a task left to a busy vehicle that is late can expire (docs).
+        # teacher's "no task" often means). The shipped manifest gives 600 s, tuned on the
+        # validation seeds (docs/distilled.md).
         self.defer_s = defer_s
+        # `defer_task=S`: besides, a vehicle bound for or over a task (its free time a leg
+        # and a service away) keeps one task at most that closes sooner, down to S before
+        # the close. An option: it saves 6-13 % of temporal's energy at about half a point of
+        # its completion (docs/distilled.md); None: off.
+        self.defer_task_s = defer_task_s
         warm_up()  # compiled now, not at the first decision
         self.reset(0)
 
@@ -112,6 +118,13 @@ class DistilledPolicy:
         epoch = self.epoch(snapshot)
         return self.act(snapshot, epoch, candidates(epoch))
 
+    def _on_task(self, snapshot: FleetSnapshot | None, epoch: Epoch, busy: np.ndarray) -> np.ndarray:
+        """Which busy vehicles are bound for or over a task (the rest: for or on a pad)."""
+        if snapshot is None:
+            return np.zeros(busy.size, dtype=bool)
+        task_of = dict(zip(snapshot.fleet.ids, snapshot.fleet.task_id, strict=True))
+        return np.array([task_of.get(epoch.vehicle_ids[k]) is not None for k in busy], dtype=bool)
+
     def choose(self, flat: FlatCandidates) -> list[tuple[int, int, bool]]:
         """(vehicle row, task column, fast) picks in order. At each step the softmax over what
         is left splits into "pick some (vehicle, task)" (the mass of every pair entry) and
@@ -122,22 +135,30 @@ class DistilledPolicy:
         count = pick_order(score.astype(np.float64), flat.rows, flat.cols, self.stop_margin, order)
         return [(int(flat.rows[e]), int(flat.cols[e]), bool(fast[e] > 0.0)) for e in order[:count]]
 
-    def deferred(self, epoch: Epoch, cands: Candidates) -> Candidates:
-        """The candidates without the pairs `defer_s` leaves to a busy vehicle."""
+    def deferred(self, epoch: Epoch, cands: Candidates, snapshot: FleetSnapshot | None = None) -> Candidates:
+        """The candidates without the pairs left to a busy vehicle: `defer_s` before the
+        window's close for any busy vehicle and any number of tasks; with `defer_task_s`,
+        also one task per vehicle on a task, down to `defer_task_s` before the close."""
         busy = np.flatnonzero(~epoch.free)
         if self.defer_s is None or busy.size == 0 or not epoch.tasks:
             return cands
         arrive = np.maximum(epoch.start_time_s[busy, None] + epoch.leg_s[busy], epoch.window_open_s)
-        in_time = arrive <= epoch.window_close_s - self.defer_s
+        slack_s = epoch.window_close_s - arrive  # (busy, tasks)
         on_charge = epoch.leg_j[busy] + epoch.home_j <= epoch.energy_budget_j[busy, None]
-        busy_leg_s = np.where(in_time & on_charge, epoch.leg_s[busy], np.inf).min(axis=0)
+        busy_leg_s = np.where((slack_s >= self.defer_s) & on_charge, epoch.leg_s[busy], np.inf).min(axis=0)
+        if self.defer_task_s is not None:
+            on_task = self._on_task(snapshot, epoch, busy)
+            tight = (slack_s[on_task] >= self.defer_task_s) & on_charge[on_task]
+            busy_leg_s = np.minimum(
+                busy_leg_s, _one_each(np.where(tight, epoch.leg_s[busy][on_task], np.inf))
+            )
         free_leg_s = epoch.leg_s[np.asarray(cands.starts, dtype=np.int64)]  # (free, tasks)
         mask = cands.mask.copy()
         mask[:, :-1] &= ~(busy_leg_s < free_leg_s)
         return replace(cands, mask=mask)
 
     def act(self, snapshot: FleetSnapshot, epoch: Epoch, cands: Candidates) -> dict[str, MacroAction]:
-        offered = self.deferred(epoch, cands)
+        offered = self.deferred(epoch, cands, snapshot)
         picks = {row: (col, fast) for row, col, fast in self.choose(flatten(offered, self.per_vehicle))}
         actions: dict[str, MacroAction] = {}
         claims: dict[str, int] = {}
@@ -191,6 +212,21 @@ class DistilledPolicy:
 SPEED_RULES = ("learned", "slack", "both")
 
 
+def _one_each(legs_s: np.ndarray) -> np.ndarray:
+    """Per task, the leg of the busy vehicle it is left to when each busy vehicle keeps at
+    most one task (inf: none): pairs taken shortest leg first, greedily."""
+    kept = np.full(legs_s.shape[1], np.inf)
+    flat = np.flatnonzero(np.isfinite(legs_s))
+    if flat.size == 0:
+        return kept
+    used = np.zeros(legs_s.shape[0], dtype=bool)
+    for e in flat[np.argsort(legs_s.flat[flat], kind="stable")]:
+        b, j = divmod(int(e), legs_s.shape[1])
+        if not used[b] and not np.isfinite(kept[j]):
+            used[b], kept[j] = True, legs_s[b, j]
+    return kept
+
+
 def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> tuple[int, int] | None:
     """The candidate index of a teacher's action for start `k` (the last index: "no task")
     and whether it flies fast (1) or not (0); None for an action outside the candidates."""
@@ -205,13 +241,14 @@ def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> t
     return None
 
 
-OPTIONS = ("checkpoint", "stop_margin", "speed", "micro", "path", "defer")
+OPTIONS = ("checkpoint", "stop_margin", "speed", "micro", "path", "defer", "defer_task")
 PATHS = ("lean", "instance")
 
 
 def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
-    """`distilled[:checkpoint=DIR,stop_margin=X,speed=…,micro=CKPT,path=lean|instance,defer=S|off]`:
-    the shipped checkpoint by default, and the stop margin and deferral its manifest gives
+    """`distilled[:checkpoint=DIR,stop_margin=X,speed=…,micro=CKPT,path=lean|instance,defer=S|off,
+    defer_task=S]`: the shipped checkpoint by default, and the stop margin and deferral
+    margins its manifest gives
     (tuned on the validation seeds) unless one is given; `micro=CKPT` flies the legs with an AH-SMDP
     checkpoint's micro level (`pretrained`: the shipped one); `path=instance` reads each
     epoch off the solver's whole instance instead of the lean arrays (same numbers)."""
@@ -224,7 +261,12 @@ def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
     speed = get_choice(options, "speed", str(manifest.get("speed", "learned")), SPEED_RULES)
     lean = get_choice(options, "path", "lean", PATHS) == "lean"
     defer = _defer_s(options, manifest)
-    policy = DistilledPolicy(net, stop_margin=margin, speed=speed, lean=lean, defer_s=defer)
+    if defer is None and "defer_task" in options:
+        raise ValueError("distilled: defer_task=S adds to the deferral; it needs defer on (not off)")
+    defer_task = _defer_task_s(options, manifest) if defer is not None else None
+    policy = DistilledPolicy(
+        net, stop_margin=margin, speed=speed, lean=lean, defer_s=defer, defer_task_s=defer_task
+    )
     if "micro" in options:
         policy.micro, policy._speed_source = _micro_level(options["micro"])
     return policy
@@ -237,6 +279,14 @@ def _defer_s(options: Mapping[str, str], manifest: Mapping[str, object]) -> floa
     if "defer" in options:
         return get_float(options, "defer", 0.0, min_value=0.0)
     tuned = manifest.get("defer_s")
+    return float(tuned) if isinstance(tuned, int | float) else None
+
+
+def _defer_task_s(options: Mapping[str, str], manifest: Mapping[str, object]) -> float | None:
+    """`defer_task=S` (seconds), or the checkpoint's tuned value (none: `defer`'s)."""
+    if "defer_task" in options:
+        return get_float(options, "defer_task", 0.0, min_value=0.0)
+    tuned = manifest.get("defer_task_s")
     return float(tuned) if isinstance(tuned, int | float) else None
 
 
