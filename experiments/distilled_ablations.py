@@ -1,7 +1,7 @@
 """Ablations of the learned configuration (the paper's Table 2, for the distilled allocator):
 each variant changes exactly one thing against `distilled:micro=pretrained,defer=600`
-(DAgger, the tuned stop margin, the micro level, defer 600 s; "defer off" is the daemon's
-default), and each is played with three training seeds on the test seeds.
+(DAgger, the tuned stop margin, the micro level, defer 600 s: the shipped configuration,
+the daemon's default), and each is played with three training seeds on the test seeds.
 
     python -m experiments.distilled_ablations --jobs 2 \
         --out experiments/results/distilled/ablations/table.md
@@ -52,7 +52,8 @@ VARIANTS = (
     Variant(
         "base",
         "DAgger (β = 0.5^i), the stop margin tuned on validation seeds, all 25 features, "
-        "the AH-SMDP micro level flying the legs, defer 600 s (`distilled:micro=pretrained,defer=600`)",
+        "the AH-SMDP micro level flying the legs, defer 600 s (`distilled:micro=pretrained,defer=600`, "
+        "the daemon's default)",
         f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,defer=600",
         f"{TRAIN} --out {CHECKPOINTS}",
     ),
@@ -86,7 +87,7 @@ VARIANTS = (
     ),
     Variant(
         "defer off",
-        "no task is left to a busy vehicle: the daemon's default, `distilled:micro=pretrained`",
+        "no task is left to a busy vehicle (`distilled:micro=pretrained,defer=off`)",
         f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained",
         "",
     ),
