@@ -283,7 +283,7 @@ def _defer_s(options: Mapping[str, str], manifest: Mapping[str, object]) -> floa
 
 
 def _defer_task_s(options: Mapping[str, str], manifest: Mapping[str, object]) -> float | None:
-    """`defer_task=S` (seconds), or the checkpoint's tuned value (none: `defer`'s)."""
+    """`defer_task=S` (seconds), or the checkpoint's tuned value (none: off)."""
     if "defer_task" in options:
         return get_float(options, "defer_task", 0.0, min_value=0.0)
     tuned = manifest.get("defer_task_s")
