@@ -339,6 +339,7 @@ class Daemon:
         finally:
             tv.recovering = False
         self._wake.set()
+        self._spawn(self._wake_when_ready(tv.vehicle), f"ready-{tv.id}")
         async for event in tv.vehicle.events():
             if event.kind is mb.EventKind.LINK_REGAINED and tv.reason == "link lost":
                 tv.reason = None
@@ -413,6 +414,16 @@ class Daemon:
         if task.state is TaskState.ASSIGNED:  # the store's path to completed goes through in_progress
             task = self._set_state(task, TaskState.IN_PROGRESS, tv.id, "reached while the daemon was down")
         self._set_state(task, TaskState.COMPLETED if on_time else TaskState.FAILED, tv.id, why)
+
+    async def _wake_when_ready(self, vehicle: mb.Vehicle) -> None:
+        """Wake the dispatcher once the vehicle's position and battery are known (`_is_free`
+        needs both; the battery comes at 1 Hz): the wake-up at attach may come before, and
+        telemetry alone wakes nothing, so the vehicle would wait for the watchdog."""
+        with contextlib.suppress(TimeoutError):
+            await vehicle.wait_until(
+                lambda s: not math.isnan(s.lat_deg) and not math.isnan(s.battery_remaining_pct), 30.0
+            )
+            self._wake.set()
 
     async def _wait_fresh_state(self, vehicle: mb.Vehicle) -> None:
         with contextlib.suppress(TimeoutError):

@@ -346,6 +346,17 @@ async def test_a_hold_until_a_time_is_asked_again_at_that_time(
     assert again <= first + 100.0 + 25.0, policy.asked_s  # half a wall second at 50×
 
 
+@pytest.mark.mock_fleet(1, seed=4, speedup=SPEEDUP)
+async def test_a_fresh_vehicle_is_asked_about_without_waiting_for_the_watchdog(
+    mock_fleet: FleetHandle, uavsched_daemon_factory: DaemonFactory
+) -> None:
+    """The first decision comes once the vehicle's position and battery are known, with no
+    submission and the watchdog set far beyond the test."""
+    policy = HoldOncePolicy(hold_s=1000.0)
+    await uavsched_daemon_factory(mock_fleet, policy=policy, watchdog_s=600.0)
+    await wait_until(lambda: len(policy.asked_s) >= 1, 15.0, what="the first decision")
+
+
 def start_daemon_process(config_path: Path) -> Any:
     import subprocess
     import sys
