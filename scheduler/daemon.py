@@ -545,7 +545,7 @@ class Daemon:
         if not math.isfinite(until_s) or until_s <= now_s:
             return
         if self._hold_timer is not None:
-            if self._hold_timer[0] <= until_s and not self._hold_timer[1].cancelled():
+            if self._hold_timer[0] <= until_s:
                 return
             self._hold_timer[1].cancel()
 

@@ -142,16 +142,15 @@ class DistilledPolicy:
         busy = np.flatnonzero(~epoch.free)
         if self.defer_s is None or busy.size == 0 or not epoch.tasks:
             return cands
-        arrive = np.maximum(epoch.start_time_s[busy, None] + epoch.leg_s[busy], epoch.window_open_s)
-        slack_s = epoch.window_close_s - arrive  # (busy, tasks)
+        legs_s = epoch.leg_s[busy]  # (busy, tasks)
+        arrive = np.maximum(epoch.start_time_s[busy, None] + legs_s, epoch.window_open_s)
+        slack_s = epoch.window_close_s - arrive
         on_charge = epoch.leg_j[busy] + epoch.home_j <= epoch.energy_budget_j[busy, None]
-        busy_leg_s = np.where((slack_s >= self.defer_s) & on_charge, epoch.leg_s[busy], np.inf).min(axis=0)
+        busy_leg_s = np.where((slack_s >= self.defer_s) & on_charge, legs_s, np.inf).min(axis=0)
         if self.defer_task_s is not None:
             on_task = self._on_task(snapshot, epoch, busy)
             tight = (slack_s[on_task] >= self.defer_task_s) & on_charge[on_task]
-            busy_leg_s = np.minimum(
-                busy_leg_s, _one_each(np.where(tight, epoch.leg_s[busy][on_task], np.inf))
-            )
+            busy_leg_s = np.minimum(busy_leg_s, _one_each(np.where(tight, legs_s[on_task], np.inf)))
         free_leg_s = epoch.leg_s[np.asarray(cands.starts, dtype=np.int64)]  # (free, tasks)
         mask = cands.mask.copy()
         mask[:, :-1] &= ~(busy_leg_s < free_leg_s)
