@@ -4,6 +4,7 @@ checkpoint format."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -342,21 +343,77 @@ def test_defer_task_leaves_one_tight_task_per_vehicle_on_a_task() -> None:
     assert served[60.0] == ["beyond_c"]  # c keeps the nearer one, and only one
 
 
+def lone_task(slack_for_a_s: float, east_m: float = 1000.0) -> FleetSnapshot:
+    """three_vehicles() and one open task `east_m` east whose window leaves a, the idle free
+    vehicle that arrives there first, `slack_for_a_s` s to spare."""
+
+    def snap(deadline_s: float) -> FleetSnapshot:
+        task = TaskView("t", east_m, 0.0, 0.0, deadline_s, 60.0, 1)
+        busy = TaskView("busy", 4000.0, 0.0, 0.0, 3000.0, 60.0, 1, assigned_to="c")
+        return snapshot(three_vehicles(), [task, busy])
+
+    probe = snap(3000.0)
+    epoch = DistilledPolicy(linear_net({})).epoch(probe)
+    slack_s = epoch.window_close_s[0] - (epoch.start_time_s[:2] + epoch.leg_s[:2, 0])
+    return snap(3000.0 - float(slack_s.max()) + slack_for_a_s)
+
+
+def test_last_call_sends_an_idle_vehicle_before_a_task_nobody_took_is_out_of_reach() -> None:
+    """The network says "no task" throughout; `last_call=30` sends the idle vehicle that
+    arrives first once less than 30 s would be left, and until then holds the idle ones
+    until that moment, so that the epoch comes."""
+    never = linear_net({"no_task": 50.0})  # "no task" far above any pair
+    tight, loose = lone_task(20.0), lone_task(200.0)
+    assert not any(isinstance(a, Serve) for a in DistilledPolicy(never).decide(tight).values())
+    sent = DistilledPolicy(never, last_call_s=30.0).decide(tight)
+    served = {v: a.task_id for v, a in sent.items() if isinstance(a, Serve)}
+    epoch = DistilledPolicy(never).epoch(tight)
+    first = "ab"[int(np.argmin(epoch.start_time_s[:2] + epoch.leg_s[:2, 0]))]
+    assert served == {first: "t"}
+    waiting = DistilledPolicy(never, last_call_s=30.0).decide(loose)
+    assert not any(isinstance(a, Serve) for a in waiting.values())
+    hold = waiting["a"]  # a, landed, holds (b, airborne, makes for the station by greedy's rule)
+    assert isinstance(hold, Hold)
+    assert hold.until_s is not None
+    assert hold.until_s == pytest.approx(loose.time_s + 200.0 - 30.0)
+    wake_s = [hold.until_s]
+    # The epoch that wake-up brings finds the call due, even a rounding error early (a hold
+    # until that same moment again would bring no new epoch).
+    later = replace(loose, time_s=float(wake_s[0]) - 1e-6)
+    at_wake = DistilledPolicy(never, last_call_s=30.0).decide(later)
+    assert {v: a.task_id for v, a in at_wake.items() if isinstance(a, Serve)} == {first: "t"}
+
+
+def test_last_call_leaves_a_task_to_a_busy_vehicle_that_makes_it_in_time() -> None:
+    """A task just past c, the busy vehicle: c reaches it with time to spare once done, so
+    the last call leaves it to c; past c's reach, an idle vehicle is sent."""
+    never = linear_net({"no_task": 50.0})
+    near_c = lone_task(20.0, east_m=4300.0)
+    epoch = DistilledPolicy(never).epoch(near_c)
+    c_slack_s = float(epoch.window_close_s[0] - (epoch.start_time_s[2] + epoch.leg_s[2, 0]))
+    assert c_slack_s > 30.0  # the premise: c makes it with more than 30 s to spare
+    kept = DistilledPolicy(never, last_call_s=30.0).decide(near_c)
+    assert not any(isinstance(a, Serve) for a in kept.values())
+    beyond = DistilledPolicy(never, last_call_s=c_slack_s + 1.0).decide(near_c)
+    assert [a.task_id for a in beyond.values() if isinstance(a, Serve)] == ["t"]
+
+
 def test_defer_comes_from_the_checkpoint_unless_given(tmp_path: Path) -> None:
     import shutil
 
     from policies.distill.policy import DEFAULT_CHECKPOINT, make_policy
     from policies.registry import load as load_policy
 
-    # The shipped checkpoint defers 600 s, tuned on the validation seeds
-    # (experiments/results/validation/defer.md); `defer_task` is an option (docs/distilled.md).
+    # The shipped checkpoint defers 600 s, 30 s for a vehicle on a task, with a last call 30 s
+    # before a task is out of reach, tuned on the validation seeds
+    # (experiments/results/validation/defer.md, last-call.md; docs/distilled.md).
     shipped = load_policy("distilled")
     assert isinstance(shipped, DistilledPolicy)
-    assert (shipped.defer_s, shipped.defer_task_s) == (600.0, None)
+    assert (shipped.defer_s, shipped.defer_task_s, shipped.last_call_s) == (600.0, 30.0, 30.0)
     ck = tmp_path / "ck"
     shutil.copytree(DEFAULT_CHECKPOINT, ck)
     manifest = json.loads((ck / "manifest.json").read_text())
-    del manifest["defer_s"]
+    del manifest["defer_s"], manifest["defer_task_s"], manifest["last_call_s"]
     (ck / "manifest.json").write_text(json.dumps(manifest))
     assert make_policy({"checkpoint": str(ck)}).defer_s is None  # none in the manifest: off
     (ck / "manifest.json").write_text(json.dumps({**manifest, "defer_s": 300.0, "defer_task_s": 45.0}))
@@ -366,6 +423,13 @@ def test_defer_comes_from_the_checkpoint_unless_given(tmp_path: Path) -> None:
     assert (off.defer_s, off.defer_task_s) == (None, None)  # off switches both off
     given = make_policy({"defer": "90", "defer_task": "30"})
     assert (given.defer_s, given.defer_task_s) == (90.0, 30.0)
+    assert make_policy({"checkpoint": str(ck)}).last_call_s is None  # none in the manifest: off
+    (ck / "manifest.json").write_text(json.dumps({**manifest, "last_call_s": 25.0}))
+    assert make_policy({"checkpoint": str(ck)}).last_call_s == 25.0
+    assert make_policy({"checkpoint": str(ck), "last_call": "off"}).last_call_s is None
+    assert make_policy({"last_call": "15"}).last_call_s == 15.0
+    with pytest.raises(ValueError, match="last_call"):
+        load_policy("distilled:last_call=-5")
     with pytest.raises(ValueError, match="defer"):
         load_policy("distilled:defer=-1")
     with pytest.raises(ValueError, match="needs defer on"):

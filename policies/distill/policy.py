@@ -33,10 +33,14 @@ from policies.distill.kernels import pick_order, warm_up
 from policies.distill.model import AllocatorNet, load
 from policies.estimates import spec_costs
 from policies.greedy import GreedyPolicy
-from policies.interface import Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel
+from policies.interface import BoolArray, Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel
 from policies.micro import MicroHook
 
 PER_VEHICLE = 8  # tasks offered to each free vehicle: its soonest-arriving offered ones
+# A last call is due within this much of its moment: the epoch a hold's wake-up brings comes
+# at that moment, give or take rounding, and must find the call due (or it would hold again
+# until the same moment, for ever).
+LAST_CALL_TOLERANCE_S = 1.0
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "pretrained" / "distilled"
 
 
@@ -58,6 +62,7 @@ class DistilledPolicy:
         lean: bool = True,
         defer_s: float | None = None,
         defer_task_s: float | None = None,
+        last_call_s: float | None = None,
     ) -> None:
         if speed not in SPEED_RULES:
             raise ValueError(f"speed must be one of {', '.join(SPEED_RULES)}, not {speed!r}")
@@ -91,6 +96,12 @@ class DistilledPolicy:
         # the close. An option: it saves 6-13 % of temporal's energy at about half a point of
         # its completion (docs/distilled.md); None: off.
         self.defer_task_s = defer_task_s
+        # `last_call=S`: an open task nobody was sent to, which the best placed idle free
+        # vehicle still reaches with less than S s to spare, is sent to it now; idle vehicles
+        # hold until the next such moment. The deferrals and the network's own "no task"
+        # bet on a busy vehicle taking the task when it frees up; nothing else makes it so
+        # (docs/distilled.md). None: off.
+        self.last_call_s = last_call_s
         warm_up()  # compiled now, not at the first decision
         self.reset(0)
 
@@ -156,9 +167,61 @@ class DistilledPolicy:
         mask[:, :-1] &= ~(busy_leg_s < free_leg_s)
         return replace(cands, mask=mask)
 
+    def last_calls(
+        self, epoch: Epoch, cands: Candidates, picks: Mapping[int, tuple[int, bool]]
+    ) -> tuple[dict[int, int], float | None]:
+        """With `last_call_s`: the idle rows (free vehicles not picked) sent now to open tasks
+        not picked, not covered by a busy vehicle (`_covered`), that the best placed of them
+        still reaches with under `last_call_s` to spare (tightest task first, each to the idle
+        vehicle that arrives first); and when the next such task comes to that point, for the
+        idle vehicles' hold (None: none does)."""
+        if self.last_call_s is None or not epoch.tasks:
+            return {}, None
+        idle = np.array([r for r in range(len(cands.starts)) if r not in picks], dtype=np.int64)
+        if idle.size == 0:
+            return {}, None
+        starts = np.asarray(cands.starts, dtype=np.int64)[idle]
+        arrive = np.maximum(epoch.start_time_s[starts, None] + epoch.leg_s[starts], epoch.window_open_s)
+        offered = cands.mask[idle, :-1].copy()
+        offered[:, [col for col, _ in picks.values()]] = False
+        slack_s = np.where(offered, epoch.window_close_s - arrive, -np.inf)  # (idle, tasks)
+        # A covered task is not called now, but still sets the wake-up: the busy vehicle's
+        # estimate may slide past it without any event to say so.
+        covered = self._covered(epoch, np.asarray(offered.any(axis=0), dtype=bool))
+        due_by_s = self.last_call_s + LAST_CALL_TOLERANCE_S
+        calls: dict[int, int] = {}
+        used = np.zeros(idle.size, dtype=bool)
+        for j in np.argsort(slack_s.max(axis=0), kind="stable"):
+            if covered[j] or not -np.inf < slack_s[:, j].max() <= due_by_s:
+                continue
+            left = np.where(used, -np.inf, slack_s[:, j])
+            if np.isfinite(left.max()):
+                i = int(np.argmax(left))
+                used[i] = True
+                calls[int(idle[i])] = int(j)
+        best = np.where(used[:, None], -np.inf, slack_s).max(axis=0)
+        later = best[np.isfinite(best) & (best > due_by_s)]
+        wake_s = epoch.time_s + float(later.min()) - self.last_call_s if later.size else None
+        return calls, wake_s
+
+    def _covered(self, epoch: Epoch, wanted: BoolArray) -> BoolArray:
+        """Which `wanted` tasks a busy vehicle reaches, from its expected free place and time,
+        `last_call_s` before the close on its charge, each busy vehicle counted for one task."""
+        busy = np.flatnonzero(~epoch.free)
+        if busy.size == 0 or self.last_call_s is None:
+            return np.zeros(len(epoch.tasks), dtype=bool)
+        legs_s = epoch.leg_s[busy]
+        arrive = np.maximum(epoch.start_time_s[busy, None] + legs_s, epoch.window_open_s)
+        ok = (epoch.window_close_s - arrive >= self.last_call_s) & wanted
+        ok &= epoch.leg_j[busy] + epoch.home_j <= epoch.energy_budget_j[busy, None]
+        covered: BoolArray = np.isfinite(_one_each(np.where(ok, legs_s, np.inf)))
+        return covered
+
     def act(self, snapshot: FleetSnapshot, epoch: Epoch, cands: Candidates) -> dict[str, MacroAction]:
         offered = self.deferred(epoch, cands, snapshot)
         picks = {row: (col, fast) for row, col, fast in self.choose(flatten(offered, self.per_vehicle))}
+        calls, wake_s = self.last_calls(epoch, cands, picks)
+        picks.update({row: (col, True) for row, col in calls.items()})
         actions: dict[str, MacroAction] = {}
         claims: dict[str, int] = {}
         for row, k in enumerate(cands.starts):
@@ -173,6 +236,8 @@ class DistilledPolicy:
             else:
                 view = snapshot.vehicle(vid)
                 action = self.greedy.idle_action(snapshot, view, epoch.energy_limited(k), claims)
+                if isinstance(action, Hold) and wake_s is not None:
+                    action = Hold(until_s=wake_s)
                 if isinstance(action, Charge):
                     claims[action.station_id] = claims.get(action.station_id, 0) + 1
                     self.commitments[vid] = Commitment(action, epoch.time_s, epoch.time_s)
@@ -240,7 +305,7 @@ def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> t
     return None
 
 
-OPTIONS = ("checkpoint", "stop_margin", "speed", "micro", "path", "defer", "defer_task")
+OPTIONS = ("checkpoint", "stop_margin", "speed", "micro", "path", "defer", "defer_task", "last_call")
 PATHS = ("lean", "instance")
 
 
@@ -264,7 +329,13 @@ def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
         raise ValueError("distilled: defer_task=S adds to the deferral; it needs defer on (not off)")
     defer_task = _defer_task_s(options, manifest) if defer is not None else None
     policy = DistilledPolicy(
-        net, stop_margin=margin, speed=speed, lean=lean, defer_s=defer, defer_task_s=defer_task
+        net,
+        stop_margin=margin,
+        speed=speed,
+        lean=lean,
+        defer_s=defer,
+        defer_task_s=defer_task,
+        last_call_s=_last_call_s(options, manifest),
     )
     if "micro" in options:
         policy.micro, policy._speed_source = _micro_level(options["micro"])
@@ -286,6 +357,16 @@ def _defer_task_s(options: Mapping[str, str], manifest: Mapping[str, object]) ->
     if "defer_task" in options:
         return get_float(options, "defer_task", 0.0, min_value=0.0)
     tuned = manifest.get("defer_task_s")
+    return float(tuned) if isinstance(tuned, int | float) else None
+
+
+def _last_call_s(options: Mapping[str, str], manifest: Mapping[str, object]) -> float | None:
+    """`last_call=S` (seconds), `last_call=off`, or the checkpoint's tuned value (none: off)."""
+    if options.get("last_call") == "off":
+        return None
+    if "last_call" in options:
+        return get_float(options, "last_call", 0.0, min_value=0.0)
+    tuned = manifest.get("last_call_s")
     return float(tuned) if isinstance(tuned, int | float) else None
 
 
