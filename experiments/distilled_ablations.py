@@ -1,7 +1,8 @@
 """Ablations of the learned configuration (the paper's Table 2, for the distilled allocator):
-each variant changes exactly one thing against `distilled:micro=pretrained,defer=600`
-(DAgger, the tuned stop margin, the micro level, defer 600 s: the shipped configuration,
-the daemon's default), and each is played with three training seeds on the test seeds.
+each variant changes exactly one thing against the shipped configuration (DAgger, the
+re-tuned stop margin, the micro level, the deferrals and the last call: `VARIANTS[0]`, whose
+training seed 2 is `distilled:micro=pretrained`, the daemon's default), and each is played
+with three training seeds on the test seeds.
 
     python -m experiments.distilled_ablations --jobs 2 \
         --out experiments/results/distilled/ablations/table.md
@@ -48,27 +49,39 @@ class Variant:
     trained_by: str  # the command that trains its checkpoints ("" when it reuses the shipped ones)
 
 
+# The rules the shipped configuration adds to the network (docs/distilled.md): defer 600 s to
+# busy vehicles, 30 s for one task per vehicle on a task, and a last call 30 s before a task
+# nobody took is out of reach.
+RULES = "defer=600,defer_task=30,last_call=30"
+# The stop margin each training seed's checkpoint flies in the shipped configuration: its
+# DAgger-chosen one re-tuned with the rules on, on the validation seeds
+# (experiments/results/validation/last-call.md). Other training seeds fly their manifest's.
+RETUNED_MARGINS = {0: -3.0, 1: -3.0, 2: -2.0}
+
 VARIANTS = (
     Variant(
         "base",
-        "DAgger (β = 0.5^i), the stop margin tuned on validation seeds, all 25 features, "
-        "the AH-SMDP micro level flying the legs, defer 600 s (`distilled:micro=pretrained,defer=600`, "
-        "the daemon's default)",
-        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,defer=600",
+        "DAgger (β = 0.5^i), all 25 features, the AH-SMDP micro level flying the legs, the stop "
+        "margin re-tuned with the rules on (−3, −3, −2 for training seeds 0, 1, 2), defer 600 s, "
+        "defer_task 30 s, last call 30 s: the shipped configuration (`distilled:micro=pretrained`, "
+        "the daemon's default, is training seed 2)",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,{{margin}}{RULES}",
         f"{TRAIN} --out {CHECKPOINTS}",
     ),
     Variant(
         "behaviour cloning",
-        "the teacher flies every epoch of every iteration (β = 1): the same data volume, no DAgger",
-        f"distilled:checkpoint={ABLATIONS}/bc/seed-{{seed}},micro=pretrained,defer=600",
+        "the teacher flies every epoch of every iteration (β = 1): the same data volume, no DAgger "
+        "(its stop margin as its training chose it: not re-tuned)",
+        f"distilled:checkpoint={ABLATIONS}/bc/seed-{{seed}},micro=pretrained,{RULES}",
         f"{TRAIN} --beta-decay 1 --out {ABLATIONS}/bc",
     ),
     Variant(
         "no busy-vehicle features",
         "the five features that compare with every vehicle, busy ones at their expected "
         "free time and place, masked (lead over others, shorter than others, earlier others, "
-        "only me, best lead); the free-vehicle comparisons stay",
-        f"distilled:checkpoint={ABLATIONS}/no-busy-features/seed-{{seed}},micro=pretrained,defer=600",
+        "only me, best lead); the free-vehicle comparisons stay (its stop margin as its "
+        "training chose it: not re-tuned)",
+        f"distilled:checkpoint={ABLATIONS}/no-busy-features/seed-{{seed}},micro=pretrained,{RULES}",
         f"{TRAIN} --mask-features lead_over_others shorter_than_others earlier_others only_me "
         f"best_lead --out {ABLATIONS}/no-busy-features",
     ),
@@ -76,19 +89,32 @@ VARIANTS = (
         "stop margin 0",
         "the shipped checkpoints flown with the untuned margin 0 (their DAgger rollouts "
         "used the tuned one: not retrained)",
-        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,stop_margin=0,defer=600",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,stop_margin=0,{RULES}",
+        "",
+    ),
+    Variant(
+        "DAgger's margin",
+        "the stop margin DAgger chose (−5, −5, −3), not re-tuned with the rules on",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,{RULES}",
         "",
     ),
     Variant(
         "no micro level",
         "the allocator's own speed head picks each leg's speed; nothing adapts a leg in flight",
-        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},defer=600",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},{{margin}}{RULES}",
         "",
     ),
     Variant(
         "defer off",
-        "no task is left to a busy vehicle (`distilled:micro=pretrained,defer=off`)",
-        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained",
+        "no task is left to a busy vehicle, neither deferral (`defer=off`); the last call stays",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,{{margin}}defer=off,last_call=30",
+        "",
+    ),
+    Variant(
+        "no last call",
+        "no idle vehicle is sent at the last moment to a task nobody took (`last_call=off`)",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,{{margin}}defer=600,"
+        "defer_task=30,last_call=off",
         "",
     ),
 )
@@ -96,7 +122,12 @@ DEFAULT_SETTINGS = ("multi_constraint:10", "temporal:10", "baseline:10", "multi_
 
 
 def specs_of(variant: Variant, training_seeds: list[int]) -> list[str]:
-    return [variant.spec.format(seed=s) for s in training_seeds]
+    return [variant.spec.format(seed=s, margin=_margin_option(s)) for s in training_seeds]
+
+
+def _margin_option(training_seed: int) -> str:
+    margin = RETUNED_MARGINS.get(training_seed)
+    return "" if margin is None else f"stop_margin={margin:g},"
 
 
 def checkpoint_of(spec: str) -> Path:
