@@ -428,6 +428,10 @@ def test_defer_comes_from_the_checkpoint_unless_given(tmp_path: Path) -> None:
     assert make_policy({"checkpoint": str(ck)}).last_call_s == 25.0
     assert make_policy({"checkpoint": str(ck), "last_call": "off"}).last_call_s is None
     assert make_policy({"last_call": "15"}).last_call_s == 15.0
+    # Each rule the shipped manifest switches on can be switched off alone.
+    alone = make_policy({"defer_task": "off"})
+    assert (alone.defer_s, alone.defer_task_s, alone.last_call_s) == (600.0, None, 30.0)
+    assert make_policy({"defer": "off", "defer_task": "off"}).defer_task_s is None
     with pytest.raises(ValueError, match="last_call"):
         load_policy("distilled:last_call=-5")
     with pytest.raises(ValueError, match="defer"):

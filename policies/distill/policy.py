@@ -311,11 +311,11 @@ PATHS = ("lean", "instance")
 
 def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
     """`distilled[:checkpoint=DIR,stop_margin=X,speed=…,micro=CKPT,path=lean|instance,defer=S|off,
-    defer_task=S]`: the shipped checkpoint by default, and the stop margin and deferral
-    margins its manifest gives
-    (tuned on the validation seeds) unless one is given; `micro=CKPT` flies the legs with an AH-SMDP
-    checkpoint's micro level (`pretrained`: the shipped one); `path=instance` reads each
-    epoch off the solver's whole instance instead of the lean arrays (same numbers)."""
+    defer_task=S|off,last_call=S|off]`: the shipped checkpoint by default, and the stop margin,
+    deferrals and last call its manifest gives (tuned on the validation seeds) unless one is
+    given; `micro=CKPT` flies the legs with an AH-SMDP checkpoint's micro level (`pretrained`:
+    the shipped one); `path=instance` reads each epoch off the solver's whole instance instead
+    of the lean arrays (same numbers)."""
     check_known(options, OPTIONS, "distilled")
     path = Path(options.get("checkpoint", str(DEFAULT_CHECKPOINT)))
     if path.name == "manifest.json":
@@ -324,10 +324,10 @@ def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
     margin = get_float(options, "stop_margin", float(manifest.get("stop_margin", 0.0)))
     speed = get_choice(options, "speed", str(manifest.get("speed", "learned")), SPEED_RULES)
     lean = get_choice(options, "path", "lean", PATHS) == "lean"
-    defer = _defer_s(options, manifest)
-    if defer is None and "defer_task" in options:
+    defer = _seconds(options, manifest, "defer")
+    if defer is None and options.get("defer_task", "off") != "off":
         raise ValueError("distilled: defer_task=S adds to the deferral; it needs defer on (not off)")
-    defer_task = _defer_task_s(options, manifest) if defer is not None else None
+    defer_task = _seconds(options, manifest, "defer_task") if defer is not None else None
     policy = DistilledPolicy(
         net,
         stop_margin=margin,
@@ -335,38 +335,21 @@ def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
         lean=lean,
         defer_s=defer,
         defer_task_s=defer_task,
-        last_call_s=_last_call_s(options, manifest),
+        last_call_s=_seconds(options, manifest, "last_call"),
     )
     if "micro" in options:
         policy.micro, policy._speed_source = _micro_level(options["micro"])
     return policy
 
 
-def _defer_s(options: Mapping[str, str], manifest: Mapping[str, object]) -> float | None:
-    """`defer=S` (seconds), `defer=off`, or the checkpoint's tuned value (none: off)."""
-    if options.get("defer") == "off":
+def _seconds(options: Mapping[str, str], manifest: Mapping[str, object], key: str) -> float | None:
+    """`KEY=S` (seconds), `KEY=off`, or the checkpoint's tuned value, its manifest's `KEY_s`
+    (none there: off). `defer`, `defer_task` and `last_call` read this way."""
+    if options.get(key) == "off":
         return None
-    if "defer" in options:
-        return get_float(options, "defer", 0.0, min_value=0.0)
-    tuned = manifest.get("defer_s")
-    return float(tuned) if isinstance(tuned, int | float) else None
-
-
-def _defer_task_s(options: Mapping[str, str], manifest: Mapping[str, object]) -> float | None:
-    """`defer_task=S` (seconds), or the checkpoint's tuned value (none: off)."""
-    if "defer_task" in options:
-        return get_float(options, "defer_task", 0.0, min_value=0.0)
-    tuned = manifest.get("defer_task_s")
-    return float(tuned) if isinstance(tuned, int | float) else None
-
-
-def _last_call_s(options: Mapping[str, str], manifest: Mapping[str, object]) -> float | None:
-    """`last_call=S` (seconds), `last_call=off`, or the checkpoint's tuned value (none: off)."""
-    if options.get("last_call") == "off":
-        return None
-    if "last_call" in options:
-        return get_float(options, "last_call", 0.0, min_value=0.0)
-    tuned = manifest.get("last_call_s")
+    if key in options:
+        return get_float(options, key, 0.0, min_value=0.0)
+    tuned = manifest.get(f"{key}_s")
     return float(tuned) if isinstance(tuned, int | float) else None
 
 
