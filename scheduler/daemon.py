@@ -1082,6 +1082,7 @@ class Daemon:
         # In progress once it is over the place, done when the mission completes.
         deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
         east, north = task.east_m, task.north_m
+        came_down = _came_down()
 
         def there(s: mb.VehicleState) -> bool:
             if math.isnan(s.lat_deg):
@@ -1094,12 +1095,13 @@ class Daemon:
                 lambda s: watch.off_mission(s) is not None
                 or there(s)
                 or s.mission_state == MISSION_STATE_COMPLETE
-                or not s.link_up,
+                or not s.link_up
+                or came_down(s),
                 max(deadline_wall, 0.1),
             )
         except TimeoutError:
             raise JobAborted("deadline passed on the way", fail_task=True) from None
-        self._check_flying(v, watch)
+        self._check_flying(v, watch, came_down)
         current = self._held_by(task.id, tv)
         if current is not None and current.state == TaskState.ASSIGNED:
             self._set_state(current, TaskState.IN_PROGRESS, tv.id, None)
@@ -1108,12 +1110,13 @@ class Daemon:
             await v.wait_until(
                 lambda s: watch.off_mission(s) is not None
                 or s.mission_state == MISSION_STATE_COMPLETE
-                or not s.link_up,
+                or not s.link_up
+                or came_down(s),
                 max(deadline_wall, 0.1),
             )
         except TimeoutError:
             raise JobAborted("deadline passed during the service", fail_task=True) from None
-        self._check_flying(v, watch)
+        self._check_flying(v, watch, came_down)
         current = self._held_by(task.id, tv)
         if current is not None and current.state == TaskState.IN_PROGRESS:
             if self.mission_now() <= task.deadline_s + 1e-6:
@@ -1122,14 +1125,18 @@ class Daemon:
                 self._set_state(current, TaskState.FAILED, tv.id, "service ended after the deadline")
 
     @staticmethod
-    def _check_flying(v: mb.Vehicle, watch: MissionWatch) -> None:
+    def _check_flying(
+        v: mb.Vehicle, watch: MissionWatch, came_down: Callable[[mb.VehicleState], bool] | None = None
+    ) -> None:
         """Raise `JobAborted` (the task goes back to the pool) unless the vehicle is still on
-        our mission with its link up."""
+        our mission with its link up, and (`came_down`) has not come down short of it."""
         if not v.state.link_up:
             raise JobAborted("link lost")
         why = watch.off_mission(v.state)
         if why is not None:
             raise JobAborted(why)
+        if came_down is not None and came_down(v.state) and v.state.mission_state != MISSION_STATE_COMPLETE:
+            raise JobAborted("the vehicle came down short of the task (a failsafe, or an operator's return)")
 
     async def _charge(self, tv: TrackedVehicle, v: mb.Vehicle, job: Job) -> None:
         st, east, north = self.stations[job.station_id or ""]
@@ -1241,6 +1248,21 @@ def _flight_over() -> Callable[[mb.VehicleState], bool]:
         )
 
     return over
+
+
+def _came_down() -> Callable[[mb.VehicleState], bool]:
+    """A `wait_until` predicate for a serve job: true once the vehicle, having been in the air,
+    is down and disarmed. PX4's battery failsafe or an operator's RTL or LAND pauses our
+    mission and brings it down short of the task; a job that waited for the mission's end or
+    the deadline would hold the vehicle, landed, and its task until then."""
+    flown = False
+
+    def down(s: mb.VehicleState) -> bool:
+        nonlocal flown
+        flown = flown or s.in_air
+        return flown and not s.in_air and not s.armed
+
+    return down
 
 
 def _mission_serves(items: list[mb.MissionItem], task: StoredTask) -> bool:

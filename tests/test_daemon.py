@@ -278,6 +278,43 @@ async def test_a_failsafe_return_on_the_way_to_charge_does_not_hold_the_vehicle_
         )
 
 
+@pytest.mark.parametrize("mode", ["RTL", "LAND"])
+@pytest.mark.mock_fleet(1, seed=4, speedup=SPEEDUP)
+async def test_a_return_or_land_from_elsewhere_frees_the_task_once_the_vehicle_is_down(
+    mode: str, mock_fleet: FleetHandle, uavsched_daemon_factory: DaemonFactory, status_log: StatusLog
+) -> None:
+    """Another ground station (or PX4's own failsafe) switches a vehicle on its way to a task
+    to RTL or LAND: our mission pauses. Once the vehicle is down and disarmed its serve job
+    ends and the task goes back to the pool, not at the task's deadline, as it used to."""
+    from mavlink_bridge.px4_modes import Px4Mode
+    from policies.interface import Serve
+
+    mock = mock_fleet.vehicles[0]
+    home = mock_fleet.depot
+    daemon = await uavsched_daemon_factory(mock_fleet, policy=ScriptedPolicy([Serve("far")]))
+    tracked = daemon.vehicles[mock_fleet.vehicle_ids[0]]
+    far = mock_fleet.task("far", home.east_m + 1800.0, home.north_m, deadline_in_s=6000.0)
+    assert (await submit(daemon, far)).state == "accepted"
+    await wait_until(
+        lambda: mock.airborne and tracked.job is not None and tracked.job.task_id == "far",
+        30.0,
+        what="in the air for the task",
+    )
+    await asyncio.sleep(0.5)
+    mock.set_mode(Px4Mode[mode])
+    await wait_until(lambda: not mock.airborne and not mock.armed, 60.0, what="down and disarmed")
+    if mode == "RTL":
+        assert math.hypot(mock.east_m - home.east_m, mock.north_m - home.north_m) < 6.0
+    # The deadline is 6000 mission s away (120 wall s): the job ends on the landing, not then.
+    await wait_until(lambda: tracked.job is None or tracked.job.task_id != "far", 10.0, what="the job's end")
+
+    def back_in_the_pool() -> bool:
+        states = status_log.states("far")
+        return "assigned" in states and "accepted" in states[states.index("assigned") :]
+
+    await status_log.wait_for(back_in_the_pool, 10.0, what="the task back in the pool")
+
+
 @pytest.mark.mock_fleet(1, seed=4, speedup=SPEEDUP)
 @pytest.mark.uavsched_daemon(policy=StubbornPolicy())
 async def test_the_snapshot_shows_a_vehicle_over_its_task_as_serving(
