@@ -1238,14 +1238,11 @@ def _flight_over() -> Callable[[mb.VehicleState], bool]:
     the air, is down and disarmed, or its link is lost. It need not have completed our mission:
     PX4's battery failsafe (COM_LOW_BAT_ACT) pauses it and returns the vehicle home, and a
     charge job that waited for the mission's end would hold it there for good."""
-    flown = False
+    came_down = _came_down()
 
     def over(s: mb.VehicleState) -> bool:
-        nonlocal flown
-        flown = flown or s.in_air
-        return not s.link_up or (
-            not s.in_air and not s.armed and (flown or s.mission_state == MISSION_STATE_COMPLETE)
-        )
+        landed = not s.in_air and not s.armed
+        return not s.link_up or came_down(s) or (landed and s.mission_state == MISSION_STATE_COMPLETE)
 
     return over
 

@@ -93,8 +93,8 @@ class DistilledPolicy:
         self.defer_s = defer_s
         # `defer_task=S`: besides, a vehicle bound for or over a task (its free time a leg
         # and a service away) keeps one task at most that closes sooner, down to S before
-        # the close. An option: it saves 6-13 % of temporal's energy at about half a point of
-        # its completion (docs/distilled.md); None: off.
+        # the close. The shipped manifest gives 30 s, with the last call behind it (alone it
+        # cost temporal completion; docs/distilled.md); None: off.
         self.defer_task_s = defer_task_s
         # `last_call=S`: an open task nobody was sent to, which the best placed idle free
         # vehicle still reaches with less than S s to spare, is sent to it now; idle vehicles
@@ -153,10 +153,7 @@ class DistilledPolicy:
         busy = np.flatnonzero(~epoch.free)
         if self.defer_s is None or busy.size == 0 or not epoch.tasks:
             return cands
-        legs_s = epoch.leg_s[busy]  # (busy, tasks)
-        arrive = np.maximum(epoch.start_time_s[busy, None] + legs_s, epoch.window_open_s)
-        slack_s = epoch.window_close_s - arrive
-        on_charge = epoch.leg_j[busy] + epoch.home_j <= epoch.energy_budget_j[busy, None]
+        legs_s, slack_s, on_charge = _busy_reach(epoch, busy)
         busy_leg_s = np.where((slack_s >= self.defer_s) & on_charge, legs_s, np.inf).min(axis=0)
         if self.defer_task_s is not None:
             on_task = self._on_task(snapshot, epoch, busy)
@@ -210,10 +207,8 @@ class DistilledPolicy:
         busy = np.flatnonzero(~epoch.free)
         if busy.size == 0 or self.last_call_s is None:
             return np.zeros(len(epoch.tasks), dtype=bool)
-        legs_s = epoch.leg_s[busy]
-        arrive = np.maximum(epoch.start_time_s[busy, None] + legs_s, epoch.window_open_s)
-        ok = (epoch.window_close_s - arrive >= self.last_call_s) & wanted
-        ok &= epoch.leg_j[busy] + epoch.home_j <= epoch.energy_budget_j[busy, None]
+        legs_s, slack_s, on_charge = _busy_reach(epoch, busy)
+        ok = (slack_s >= self.last_call_s) & on_charge & wanted
         covered: BoolArray = np.isfinite(_one_each(np.where(ok, legs_s, np.inf)))
         return covered
 
@@ -274,6 +269,16 @@ class DistilledPolicy:
 
 
 SPEED_RULES = ("learned", "slack", "both")
+
+
+def _busy_reach(epoch: Epoch, busy: np.ndarray) -> tuple[np.ndarray, np.ndarray, BoolArray]:
+    """For the busy vehicles `busy` and every task (busy, tasks): the leg from the expected
+    free place, the time to spare at the close when flown from the expected free time, and
+    whether the leg, the service and the way home fit the charge."""
+    legs_s = epoch.leg_s[busy]
+    arrive = np.maximum(epoch.start_time_s[busy, None] + legs_s, epoch.window_open_s)
+    on_charge: BoolArray = epoch.leg_j[busy] + epoch.home_j <= epoch.energy_budget_j[busy, None]
+    return legs_s, epoch.window_close_s - arrive, on_charge
 
 
 def _one_each(legs_s: np.ndarray) -> np.ndarray:
