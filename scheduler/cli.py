@@ -489,7 +489,8 @@ def status(
     if not Path(cfg.store_path).exists():
         raise _fail(f"{cfg.store_path}: no store yet (has the daemon run?)")
     try:
-        with TaskStore.open(cfg.store_path) as store:
+        # Read-only: no writer's lock, so it works beside the running daemon (WAL readers never block).
+        with TaskStore.open(cfg.store_path, read_only=True, fleet_id=cfg.fleet_id) as store:
             tasks = store.tasks()
             counts = store.counts()
     except StoreError as e:

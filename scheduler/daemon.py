@@ -155,7 +155,7 @@ class Daemon:
         self.policy = policy if policy is not None else load_policy(config.policy)
         self.topics = Topics(config.fleet_id)
         self.geo = config.geo()
-        self.store = TaskStore.open(config.store_path)
+        self.store = TaskStore.open(config.store_path, fleet_id=config.fleet_id)
         self.epoch_unix = self.store.epoch_unix()
         # The wall clock once; then the monotonic clock (a clock step must not move deadlines).
         self._clock_anchor = (time.time() - self.epoch_unix, time.monotonic())

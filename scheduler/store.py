@@ -16,6 +16,18 @@ bursts of submissions there with `submit_many`: one transaction, one fsync,
 for the whole burst). Other processes may read the file meanwhile (WAL readers
 never block the writer); only this store should write it.
 
+One writer: `open` takes an exclusive lock (`flock`) on `<store>.lock` beside the
+file before it touches the database, and holds it until `close()` or the end of the
+process (the kernel drops it then, however the process ends). A second writer, in
+another process or this one, gets `StoreLockedError` naming the holder's pid. The lock
+is on a file of its own, not the database: SQLite locks the database file with POSIX
+locks, which a process loses when it closes *any* descriptor of that file, and which
+some network file systems map onto `flock`. The lock file stays after `close()` (removing
+it would let two processes lock two different files of one name). A store opened with
+`fleet_id` remembers the first fleet id (a meta row) and refuses another with
+`StoreFleetMismatchError`. `open(..., read_only=True)` takes no lock and writes
+nothing: a reader (`uavsched status`) beside the running daemon.
+
 Failures: a write that cannot be made (disk full, a size cap reached with
 `limit_size`, an I/O error) raises `StoreWriteError` and leaves the store as it
 was, still readable; the next write is tried afresh, so the store recovers by
@@ -30,7 +42,10 @@ a restarted daemon keeps its clock); `created_unix`, `updated_unix` and
 
 from __future__ import annotations
 
+import fcntl
+import io
 import math
+import os
 import sqlite3
 import threading
 import time
@@ -43,6 +58,7 @@ from types import TracebackType
 from typing import Any, Self
 
 SCHEMA_VERSION = 1
+LOCK_SUFFIX = ".lock"  # the writer's lock file: `<store>.lock`, beside the store
 
 
 class TaskState(StrEnum):
@@ -101,6 +117,34 @@ class StoreWriteError(StoreError):
     def __init__(self, message: str, reason: str) -> None:
         super().__init__(message)
         self.reason = reason
+
+
+class StoreLockedError(StoreError):
+    """Another open store holds the writer's lock (another daemon on this file, in this process or
+    another); `holder_pid` is the pid the holder wrote into the lock file (None if unreadable)."""
+
+    def __init__(self, path: Path, lock_path: Path, holder_pid: int | None) -> None:
+        holder = f"process {holder_pid}" if holder_pid is not None else "another process"
+        super().__init__(
+            f"{path}: the task store is in use by {holder} (lock {lock_path}): one daemon per store; "
+            "stop that one, or give this one a store_path of its own"
+        )
+        self.path = path
+        self.lock_path = lock_path
+        self.holder_pid = holder_pid
+
+
+class StoreFleetMismatchError(StoreError):
+    """The store belongs to another fleet: it was first opened with `stored_fleet_id`."""
+
+    def __init__(self, path: Path, stored_fleet_id: str, fleet_id: str) -> None:
+        super().__init__(
+            f"{path}: the task store belongs to fleet {stored_fleet_id!r}, not {fleet_id!r}; "
+            "give this fleet a store_path of its own"
+        )
+        self.path = path
+        self.stored_fleet_id = stored_fleet_id
+        self.fleet_id = fleet_id
 
 
 class UnknownTaskError(StoreError, LookupError):
@@ -284,43 +328,130 @@ def _event_from_row(row: sqlite3.Row) -> TaskEvent:
     )
 
 
+def lock_path_for(path: Path | str) -> Path:
+    """The writer's lock file of the store at `path`: `<path>.lock`, in the same directory."""
+    p = Path(path)
+    return p.with_name(p.name + LOCK_SUFFIX)
+
+
+def _holder_pid(fd: int) -> int | None:
+    try:
+        text = os.pread(fd, 32, 0).decode("ascii", errors="replace").strip()
+    except OSError:
+        return None
+    return int(text) if text.isdigit() else None
+
+
+def _take_lock(path: Path) -> io.FileIO:
+    """The writer's lock on `path`, held by the returned file (closing it releases it, and so
+    does its garbage collection: a store dropped unclosed does not keep the lock).
+
+    `flock` belongs to the open file description, so a second `open` in this very process
+    conflicts too, and the kernel drops it when the process dies; the descriptor is not
+    inherited by child processes (Python's default), so none of them keeps it alive."""
+    lock_path = lock_path_for(path)
+    try:
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise StoreError(
+            f"{path}: cannot open task store: cannot open its lock file {lock_path}: {err.strerror or err}"
+        ) from err
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = _holder_pid(fd)
+        os.close(fd)
+        raise StoreLockedError(path, lock_path, holder) from None
+    except OSError as err:  # ENOLCK: a file system without locks (some network mounts)
+        os.close(fd)
+        raise StoreError(f"{path}: cannot lock {lock_path}: {err.strerror or err}") from err
+    try:  # who holds it, for the next one's message; the lock does not depend on it
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+    except OSError:
+        pass
+    return io.FileIO(fd, "r+", closefd=True)
+
+
+def _connect(path: Path, read_only: bool) -> sqlite3.Connection:
+    # autocommit: transactions are explicit; any thread, serialised by the store's lock
+    if not read_only:
+        return sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    if not path.is_file():
+        raise StoreError(f"{path}: no task store there")
+    uri = f"{path.absolute().as_uri()}?mode=ro"
+    return sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False)
+
+
 class TaskStore:
     """Tasks and their history in one SQLite file. Open with `TaskStore.open(path)`."""
 
-    def __init__(self, conn: sqlite3.Connection, path: Path, clock: Callable[[], float]) -> None:
+    def __init__(
+        self,
+        conn: sqlite3.Connection,
+        path: Path,
+        clock: Callable[[], float],
+        *,
+        lock_file: io.FileIO | None = None,
+        read_only: bool = False,
+    ) -> None:
         self._conn: sqlite3.Connection | None = conn
         self.path = path
+        self.read_only = read_only
+        self.fleet_id: str | None = None  # the fleet the store belongs to (None: not recorded yet)
         self._clock = clock
         self._epoch: float | None = None
         self._lock = threading.RLock()
+        self._lock_file = lock_file
 
     @classmethod
-    def open(cls, path: Path | str, *, clock: Callable[[], float] = time.time) -> TaskStore:
-        """Open (creating if needed) the store at `path`; `clock` gives wall-clock Unix seconds."""
+    def open(
+        cls,
+        path: Path | str,
+        *,
+        fleet_id: str | None = None,
+        read_only: bool = False,
+        clock: Callable[[], float] = time.time,
+    ) -> TaskStore:
+        """Open (creating if needed) the store at `path`; `clock` gives wall-clock Unix seconds.
+
+        Takes the writer's lock first (`StoreLockedError` while another open store holds it),
+        before the database is touched. With `fleet_id`: a new store (or one that has none yet)
+        records it, a store of another fleet raises `StoreFleetMismatchError`. `read_only`: an
+        existing store, no lock, nothing written (writes raise `StoreError`); `fleet_id` is then
+        only checked against the recorded one."""
         p = Path(path)
+        lock_file = None if read_only else _take_lock(p)
         try:
-            # autocommit: transactions are explicit; any thread, serialised by the store's lock
-            conn = sqlite3.connect(p, isolation_level=None, check_same_thread=False)
-        except sqlite3.Error as err:
-            raise StoreError(f"{p}: cannot open task store: {err}") from err
-        conn.row_factory = sqlite3.Row
-        store = cls(conn, p, clock)
-        try:
-            store._setup()
-        except sqlite3.Error as err:
-            conn.close()
-            raise StoreError(f"{p}: cannot open task store: {err}") from err
-        except StoreError:
-            conn.close()
+            try:
+                conn = _connect(p, read_only)
+            except sqlite3.Error as err:
+                raise StoreError(f"{p}: cannot open task store: {err}") from err
+            conn.row_factory = sqlite3.Row
+            store = cls(conn, p, clock, lock_file=lock_file, read_only=read_only)
+            try:
+                store._setup(fleet_id)
+            except sqlite3.Error as err:
+                conn.close()
+                raise StoreError(f"{p}: cannot open task store: {err}") from err
+            except StoreError:
+                conn.close()
+                raise
+        except BaseException:
+            if lock_file is not None:
+                lock_file.close()
             raise
         return store
 
-    def _setup(self) -> None:
+    def _setup(self, fleet_id: str | None) -> None:
         conn = self._db
         conn.execute("PRAGMA busy_timeout = 5000")
         check = str(conn.execute("PRAGMA quick_check(1)").fetchone()[0])
         if check != "ok":
             raise StoreError(f"{self.path}: the task store is corrupt ({check}); restore it from a backup")
+        if self.read_only:
+            self._check_read_only(conn, fleet_id)
+            return
         mode = str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]).lower()
         if mode != "wal":
             raise StoreError(f"{self.path}: the task store needs WAL mode, SQLite gave {mode!r}")
@@ -332,19 +463,53 @@ class TaskStore:
             row = db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
             if row is None:
                 db.execute("INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (SCHEMA_VERSION,))
-            elif row["value"] != SCHEMA_VERSION:
-                raise StoreError(
-                    f"{self.path}: task store schema version {row['value']!r}, "
-                    f"this uavsched knows version {SCHEMA_VERSION}"
-                )
+            else:
+                self._check_version(row["value"])
+            row = db.execute("SELECT value FROM meta WHERE key = 'fleet_id'").fetchone()
+            if row is None and fleet_id is not None:
+                db.execute("INSERT INTO meta (key, value) VALUES ('fleet_id', ?)", (fleet_id,))
+            self.fleet_id = self._check_fleet(row, fleet_id)
+
+    def _check_read_only(self, conn: sqlite3.Connection, fleet_id: str | None) -> None:
+        tables = {str(r[0]) for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if not {"meta", "tasks", "task_events"} <= tables:
+            raise StoreError(f"{self.path}: not a task store (no meta, tasks and task_events tables)")
+        rows = {
+            str(r["key"]): r["value"]
+            for r in conn.execute("SELECT key, value FROM meta WHERE key IN ('schema_version', 'fleet_id')")
+        }
+        self._check_version(rows.get("schema_version"))
+        self.fleet_id = self._check_fleet(
+            {"value": rows["fleet_id"]} if "fleet_id" in rows else None, fleet_id
+        )
+
+    def _check_version(self, version: object) -> None:
+        if version != SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.path}: task store schema version {version!r}, "
+                f"this uavsched knows version {SCHEMA_VERSION}"
+            )
+
+    def _check_fleet(self, row: Mapping[str, Any] | sqlite3.Row | None, fleet_id: str | None) -> str | None:
+        """The store's fleet id (the given one when it was just recorded); refuses another fleet's."""
+        if row is None:
+            return None if self.read_only else fleet_id
+        stored = str(row["value"])
+        if fleet_id is not None and stored != fleet_id:
+            raise StoreFleetMismatchError(self.path, stored, fleet_id)
+        return stored
 
     # ---- lifecycle ----
 
     def close(self) -> None:
-        """Close the connection (checkpointing the WAL); closing twice is harmless."""
+        """Close the connection (checkpointing the WAL), then release the writer's lock;
+        closing twice is harmless."""
         if self._conn is not None:
             self._conn.close()
             self._conn = None
+        if self._lock_file is not None:
+            self._lock_file.close()  # releases the flock
+            self._lock_file = None
 
     def __enter__(self) -> Self:
         return self
@@ -368,6 +533,8 @@ class TaskStore:
         """One write transaction: the write lock up front (IMMEDIATE), committed on exit."""
         with self._lock:
             db = self._db
+            if self.read_only:
+                raise StoreError(f"{self.path}: the task store was opened read-only")
             try:
                 db.execute("BEGIN IMMEDIATE")
             except sqlite3.Error as err:

@@ -21,6 +21,8 @@ from scheduler.store import (
     NewTask,
     StoredTask,
     StoreError,
+    StoreFleetMismatchError,
+    StoreLockedError,
     StoreWriteError,
     TaskState,
     TaskStore,
@@ -480,8 +482,8 @@ def test_a_second_connection_reads_committed_tasks(tmp_path: Path) -> None:
     with TaskStore.open(path) as writer:
         writer.submit(new_task("t1"))
         writer.transition("t1", S.ASSIGNED, vehicle_id="v1", mission_s=1.0)
-        # Another store on the same file (as `uavsched tasks` does beside the daemon).
-        with TaskStore.open(path) as reader:
+        # Another store on the same file, read-only (as `uavsched status` does beside the daemon).
+        with TaskStore.open(path, read_only=True) as reader:
             task = reader.get("t1")
             assert task is not None
             assert (task.state, task.vehicle_id) == (S.ASSIGNED, "v1")
@@ -501,3 +503,119 @@ def test_a_second_connection_reads_committed_tasks(tmp_path: Path) -> None:
         finally:
             raw.close()
         assert writer.counts()[S.CANCELLED] == 1
+
+
+# ---- one writer per store, one fleet per store ----
+
+_HOLDER = textwrap.dedent(
+    """
+    import sys, time
+    from scheduler.store import TaskStore
+
+    store = TaskStore.open(sys.argv[1], fleet_id="a")
+    print("holding", flush=True)
+    time.sleep(60)
+    """
+)
+
+
+def test_a_second_writer_in_this_process_is_refused_until_the_first_closes(tmp_path: Path) -> None:
+    path = tmp_path / "tasks.db"
+    first = TaskStore.open(path, fleet_id="a")
+    first.submit(new_task("t1"))
+    with pytest.raises(StoreLockedError) as refused:
+        TaskStore.open(path, fleet_id="a")  # flock is per open file description: this conflicts
+    assert refused.value.holder_pid == os.getpid()
+    assert refused.value.lock_path == tmp_path / "tasks.db.lock"
+    assert str(path) in str(refused.value)
+    assert f"process {os.getpid()}" in str(refused.value)
+    assert isinstance(refused.value, StoreError)
+    first.close()  # releases the lock
+    with TaskStore.open(path, fleet_id="a") as second:
+        assert [t.id for t in second.tasks()] == ["t1"]
+    assert (tmp_path / "tasks.db.lock").exists()  # left in place: harmless, and race-free
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs POSIX signals")
+def test_the_lock_is_held_by_another_process_and_released_when_it_dies(tmp_path: Path) -> None:
+    path = tmp_path / "tasks.db"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLDER, str(path)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    try:
+        assert holder.stdout is not None
+        assert holder.stdout.readline().strip() == "holding"
+        with pytest.raises(StoreLockedError) as refused:
+            TaskStore.open(path, fleet_id="a")
+        assert refused.value.holder_pid == holder.pid
+        holder.send_signal(signal.SIGKILL)  # no close(): the kernel drops the lock
+        holder.wait(timeout=10)
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+            holder.wait()
+    with TaskStore.open(path, fleet_id="a") as store:
+        assert store.fleet_id == "a"
+
+
+def test_the_store_remembers_its_fleet_and_refuses_another(tmp_path: Path) -> None:
+    path = tmp_path / "tasks.db"
+    with TaskStore.open(path, fleet_id="north") as store:
+        assert store.fleet_id == "north"
+        store.submit(new_task("t1"))
+    with pytest.raises(StoreFleetMismatchError) as refused:
+        TaskStore.open(path, fleet_id="south")
+    assert (refused.value.stored_fleet_id, refused.value.fleet_id) == ("north", "south")
+    assert "'north'" in str(refused.value)
+    assert "'south'" in str(refused.value)
+    assert isinstance(refused.value, StoreError)
+    # The refused open let go of the lock, and the fleet's own daemon opens it as before.
+    with TaskStore.open(path, fleet_id="north") as store:
+        assert [t.id for t in store.tasks()] == ["t1"]
+    with TaskStore.open(path) as store:  # a tool that names no fleet reads which one it is
+        assert store.fleet_id == "north"
+
+
+def test_a_store_from_before_fleet_ids_takes_the_first_one_given(tmp_path: Path) -> None:
+    path = tmp_path / "tasks.db"
+    with TaskStore.open(path) as store:
+        store.submit(new_task("t1"))
+        assert store.fleet_id is None
+    with TaskStore.open(path, fleet_id="north") as store:
+        assert store.fleet_id == "north"
+    with pytest.raises(StoreFleetMismatchError):
+        TaskStore.open(path, fleet_id="south")
+
+
+def test_a_read_only_store_takes_no_lock_writes_nothing_and_checks_the_fleet(tmp_path: Path) -> None:
+    path = tmp_path / "tasks.db"
+    with TaskStore.open(path, fleet_id="north") as writer:
+        writer.submit(new_task("t1"))
+        with TaskStore.open(path, read_only=True, fleet_id="north") as reader:
+            assert reader.fleet_id == "north"
+            assert [t.id for t in reader.tasks()] == ["t1"]
+            with pytest.raises(StoreError, match="read-only"):
+                reader.submit(new_task("t2"))
+            writer.submit(new_task("t3"))  # the writer is not blocked by the reader
+            assert [t.id for t in reader.tasks()] == ["t1", "t3"]
+        with pytest.raises(StoreFleetMismatchError):
+            TaskStore.open(path, read_only=True, fleet_id="south")
+    with TaskStore.open(path, read_only=True) as reader:  # the writer gone: the file alone
+        assert [t.id for t in reader.tasks()] == ["t1", "t3"]
+    missing = tmp_path / "none.db"
+    with pytest.raises(StoreError, match="no task store"):
+        TaskStore.open(missing, read_only=True)
+    assert not missing.exists()
+
+
+def test_a_read_only_open_of_a_file_that_is_no_store_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "other.db"
+    raw = sqlite3.connect(path)
+    with raw:
+        raw.execute("CREATE TABLE t (x)")
+    raw.close()
+    with pytest.raises(StoreError, match="not a task store"):
+        TaskStore.open(path, read_only=True)
