@@ -4,7 +4,8 @@ Each step of a plan is solved in closed form when it begins: a cruise leg's
 duration comes from the ground speed in the mean wind plus the gust averaged
 over the leg, drawn from its exact Gaussian law (physics.wind); the battery
 drains linearly at constant power, so the moment it would empty is known and
-scheduled as an event. Between events nothing is computed; positions and
+scheduled as an event, and so is the moment it reaches the next level of PX4's
+battery failsafe. Between events nothing is computed; positions and
 charge in the middle of a step are interpolated when a snapshot needs them.
 """
 
@@ -20,10 +21,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mock_vehicle.physics.charging import soc_after_charge
+from mock_vehicle.physics.failsafe import BatteryFailsafe
 from mock_vehicle.physics.leg import J_PER_WH, sample_leg_duration_s
 from mock_vehicle.scenarios.model import Scenario
 from policies.interface import Policy, VehicleStatus
-from policies.sim.world import TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
+from policies.sim.world import PX4_FAILSAFE, TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
 
 FloatArray = NDArray[np.float64]
 
@@ -35,11 +37,19 @@ class _Ev(IntEnum):
     CRASH = 3
     WAKE = 4
     EPOCH = 5
+    FAILSAFE = 6
 
 
 class EventSimulator(FleetWorld):
-    def __init__(self, scenario: Scenario, policy: Policy, seed: int) -> None:
-        super().__init__(scenario, policy, seed)
+    def __init__(
+        self,
+        scenario: Scenario,
+        policy: Policy,
+        seed: int,
+        *,
+        failsafe: BatteryFailsafe | None = PX4_FAILSAFE,
+    ) -> None:
+        super().__init__(scenario, policy, seed, failsafe=failsafe)
         self._heap: list[tuple[float, int, _Ev, int, int]] = []
         self._seq = itertools.count()
         # Each vehicle's motion within its step, one row per vehicle, refreshed only
@@ -106,6 +116,10 @@ class EventSimulator(FleetWorld):
         self._settle(v, t)
         if kind is _Ev.CRASH:
             self.vehicle_lost(v, t)
+        elif kind is _Ev.FAILSAFE:
+            trigger = self.failsafe_trigger(v)
+            if trigger is not None:
+                self.battery_failsafe(v, t, trigger[1])
         else:
             self.finish_step(v, t)
 
@@ -139,7 +153,12 @@ class EventSimulator(FleetWorld):
         v.step_end = end
         rate = self.soc_rate_per_s(v, step.power_w)
         t_empty = t + v.soc / rate if rate > 0.0 else math.inf
-        if t_empty < end:
+        trigger = self.failsafe_trigger(v) if rate > 0.0 else None
+        # The soc is linear in time within the step: the threshold is met in closed form.
+        t_failsafe = t + max(v.soc - trigger[0], 0.0) / rate if trigger is not None else math.inf
+        if t_failsafe < end and t_failsafe <= t_empty:
+            self._push(t_failsafe, _Ev.FAILSAFE, v.idx, v.epoch)
+        elif t_empty < end:
             self._push(t_empty, _Ev.CRASH, v.idx, v.epoch)
         elif math.isfinite(end):
             self._push(end, _Ev.WAKE if kind is StepKind.HOVER else _Ev.STEP_END, v.idx, v.epoch)

@@ -20,6 +20,12 @@ class EpisodeMetrics:
       benchmark's distance counts). Results written before it existed read it as 0.0.
     - `failure_rate`: tasks aborted by a constraint violation (battery
       depletion, a deadline breached while assigned) / all tasks.
+    - `vehicles_lost`: vehicles lost to the fleet, crashed or stranded: those whose battery
+      emptied in the air plus `vehicles_stranded`.
+    - `vehicles_stranded`: vehicles down away from every station (PX4's battery failsafe
+      landed them in the field, or a landed service left them there) with a charge below
+      the arming floor (BAT_LOW_THR): they can neither charge nor take off again. Counted
+      in `vehicles_lost` too. Results written before it existed read it as 0.
     - `tasks_expired`: tasks nobody took before their deadline passed.
     - `wall_s`: the episode's wall time; `decide_cpu_s`: CPU time of the simulating thread
       inside the policy's `decide()` over the episode (`time.thread_time`, so another
@@ -45,6 +51,7 @@ class EpisodeMetrics:
     wall_s: float
     decide_cpu_s: float = 0.0
     distance_m: float = 0.0
+    vehicles_stranded: int = 0
 
     def as_dict(self) -> dict[str, float | int]:
         return asdict(self)

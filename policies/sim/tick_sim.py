@@ -3,7 +3,8 @@
 Every tick (1 s by default) each vehicle's gust state takes an exact OU step,
 a cruising vehicle advances by its instantaneous ground speed, and the battery
 drains by power × time, with steps that end inside a tick handing the rest of
-the tick to the next step. Decisions are taken at tick boundaries. It is the
+the tick to the next step; a level of PX4's battery failsafe reached inside a
+tick cuts the step there, as a step's end does. Decisions are taken at tick boundaries. It is the
 baseline the event-driven simulator is measured against (benchmarks/), and
 the shape of the integration the MAVLink mock vehicle runs.
 """
@@ -16,20 +17,29 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mock_vehicle.physics.charging import charge_time_s, soc_after_charge
+from mock_vehicle.physics.failsafe import BatteryFailsafe, FailsafeResponse
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.physics.wind import ou_stationary_sample, ou_step
 from mock_vehicle.scenarios.model import Scenario
 from policies.interface import Policy, VehicleStatus
-from policies.sim.world import TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
+from policies.sim.world import PX4_FAILSAFE, TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
 
 FloatArray = NDArray[np.float64]
 
 
 class TickSimulator(FleetWorld):
-    def __init__(self, scenario: Scenario, policy: Policy, seed: int, tick_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        policy: Policy,
+        seed: int,
+        tick_s: float = 1.0,
+        *,
+        failsafe: BatteryFailsafe | None = PX4_FAILSAFE,
+    ) -> None:
         if tick_s <= 0.0:
             raise ValueError("tick_s must be positive")
-        super().__init__(scenario, policy, seed)
+        super().__init__(scenario, policy, seed, failsafe=failsafe)
         self.tick_s = tick_s
 
     def _run(self) -> float:
@@ -106,6 +116,12 @@ class TickSimulator(FleetWorld):
             use = min(max(left, 0.0), remaining)
             drain_w = self.drain_w(step.power_w)
             rate = drain_w / (v.cap_wh * J_PER_WH)
+            response: FailsafeResponse | None = None
+            trigger = self.failsafe_trigger(v) if rate > 0.0 else None
+            if trigger is not None:
+                to_threshold = max(v.soc - trigger[0], 0.0) / rate
+                if to_threshold < left and to_threshold <= use:
+                    use, response = to_threshold, trigger[1]
             if rate > 0.0 and v.soc < rate * use:
                 t_empty = v.soc / rate
                 v.energy_wh += drain_w * t_empty / J_PER_WH
@@ -115,7 +131,7 @@ class TickSimulator(FleetWorld):
             v.energy_wh += drain_w * use / J_PER_WH
             now += use
             remaining -= use
-            done = left <= use
+            done = response is None and left <= use
             if kind is StepKind.CRUISE:
                 v.vel_e, v.vel_n = de / dist * vg, dn / dist * vg
                 if done:
@@ -127,6 +143,9 @@ class TickSimulator(FleetWorld):
                     v.north += v.vel_n * use
             elif kind is StepKind.VERTICAL:
                 v.alt = step.alt_to_m if done else v.alt + step.vertical_speed_m_s * use
+            if response is not None:
+                self.battery_failsafe(v, now, response)  # the rest of the tick goes to its plan
+                continue
             if not done:
                 return
             self.finish_step(v, now)

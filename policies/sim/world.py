@@ -17,6 +17,11 @@ Rules (documented in docs/simulator.md):
   it is counted and the vehicle holds. One task never goes to two vehicles.
 - A vehicle on a task aborts it (task failed) when its deadline passes or
   when it arrives too late to finish the service by the deadline.
+- PX4's battery failsafe (`BatteryFailsafe`, the mock's parameters): a flying
+  vehicle at the critical charge gives its task back to the pool and returns
+  to its home (its start position) and lands; at the emergency charge it lands
+  where it is. On the ground below the low charge it cannot take off; down
+  away from every station so, it is stranded (lost).
 - Battery at 0 in the air: the vehicle is lost, its task failed.
 - Vehicles wait for a pad landed (no energy); pads serve first come, first served.
 """
@@ -37,6 +42,7 @@ from numpy.typing import NDArray
 
 from mock_vehicle.physics.battery import battery_drain_rate_w, usable_capacity_wh
 from mock_vehicle.physics.charging import charge_time_s
+from mock_vehicle.physics.failsafe import BatteryFailsafe, FailsafeResponse
 from mock_vehicle.physics.leg import J_PER_WH, track_ground_speed_m_s
 from mock_vehicle.physics.power import forward_power_w, vertical_power_w
 from mock_vehicle.scenarios.model import Scenario, Station, Task
@@ -73,6 +79,10 @@ log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
 TIME_EPS_S = 1e-6
+# PX4's battery failsafe as the mock vehicle flies it (the engines' default).
+PX4_FAILSAFE = BatteryFailsafe.px4_default()
+# Within this of home a return lands at once (the mock's acceptance).
+RETURN_ACCEPT_M = 1.0
 # A vehicle asked more often than this at one instant holds until the next epoch.
 MAX_DECISIONS_PER_INSTANT = 4
 
@@ -158,7 +168,10 @@ class VehicleRT:
         "east",
         "energy_wh",
         "epoch",
+        "failsafe",
         "free",
+        "home_east",
+        "home_north",
         "id",
         "idx",
         "last_done_s",
@@ -178,6 +191,7 @@ class VehicleRT:
         "step_north0",
         "step_soc0",
         "step_t0",
+        "stranded",
         "task",
         "vel_e",
         "vel_n",
@@ -218,6 +232,9 @@ class VehicleRT:
         self.decisions_now_t = -1.0
         self.micro_on = False  # on a leg whose checkpoints the micro hook decides
         self.micro_hovers = 0  # hovers in a row on the current leg
+        self.home_east, self.home_north = east, north  # where PX4's return flies to
+        self.failsafe: FailsafeResponse | None = None  # what the failsafe did this flight
+        self.stranded = False  # down in the field below the arming floor: lost
 
     @property
     def airborne(self) -> bool:
@@ -231,7 +248,14 @@ class InvalidActionError(Exception):
 class FleetWorld(abc.ABC):
     """Shared state and rules; subclasses run the clock (see `run`)."""
 
-    def __init__(self, scenario: Scenario, policy: Policy, seed: int) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        policy: Policy,
+        seed: int,
+        *,
+        failsafe: BatteryFailsafe | None = PX4_FAILSAFE,
+    ) -> None:
         self.scenario = scenario
         self.policy = policy
         self.seed = seed
@@ -282,6 +306,10 @@ class FleetWorld(abc.ABC):
         # A policy with a micro level flies its legs checkpoint by checkpoint.
         self.micro: MicroHook | None = getattr(policy, "micro", None)
         self.clock_s = 0.0  # the time of the event being handled (for subclasses' bookkeeping)
+        # None: no failsafe, no arming floor, no stranding (the simulator before it had them).
+        self.failsafe = failsafe
+        self.failsafe_returns = 0  # returns to home the failsafe started
+        self.failsafe_landings = 0  # landings in place it started
 
     # ---- physics helpers (cached: a handful of distinct values per episode) ----
 
@@ -353,6 +381,7 @@ class FleetWorld(abc.ABC):
             landed = task.spec.service_mode == "landed"
             cruise = self._cruise_step(v, task.spec.east_m, task.spec.north_m, action.speed)
             if cruise is not None or v.airborne or not landed:
+                self._check_can_take_off(v)
                 steps.append(self._climb_step(v.alt))
                 steps.append(cruise)
                 self._mark_micro(steps[-1])
@@ -371,6 +400,7 @@ class FleetWorld(abc.ABC):
                 raise InvalidActionError(f"target_soc {action.target_soc} outside (0, 1]")
             station = self.stations[si]
             if not (v.station == si and not v.airborne):
+                self._check_can_take_off(v)
                 steps.append(self._climb_step(v.alt))
                 steps.append(self._cruise_step(v, station.spec.east_m, station.spec.north_m, action.speed))
                 self._mark_micro(steps[-1])
@@ -386,6 +416,13 @@ class FleetWorld(abc.ABC):
             steps.append(Step(kind, power_w=power, until_s=until))
         return [s for s in steps if s is not None]
 
+    def _check_can_take_off(self, v: VehicleRT) -> None:
+        """PX4 refuses to arm below BAT_LOW_THR: a landed vehicle that low cannot take off."""
+        if not v.airborne and self.failsafe is not None and not self.failsafe.can_arm(v.soc):
+            raise InvalidActionError(
+                f"charge {v.soc:.3f} below the arming floor {self.failsafe.low_soc}: cannot take off"
+            )
+
     def _mark_micro(self, step: Step | None) -> None:
         if step is not None and self.micro is not None:
             step.micro_leg = True
@@ -393,6 +430,27 @@ class FleetWorld(abc.ABC):
     def _land_step(self, alt_from: float) -> Step:
         rate = self.spec.descent_rate_m_s
         return Step(StepKind.VERTICAL, alt_from / rate, self.descent_power_w, 0.0, -rate)
+
+    def _return_plan(self, v: VehicleRT, fs: BatteryFailsafe) -> list[Step]:
+        """PX4's return to launch from where the vehicle is: up to the return altitude (a
+        higher one is kept), across to home at cruise speed (the maximum if cruise makes no
+        headway), down. No way home in this wind: land where it is."""
+        if math.hypot(v.home_east - v.east, v.home_north - v.north) <= RETURN_ACCEPT_M:
+            return [self._land_step(v.alt)]
+        steps: list[Step] = []
+        alt = max(v.alt, fs.return_alt_m)
+        if alt > v.alt + TIME_EPS_S:
+            rate = self.spec.climb_rate_m_s
+            steps.append(Step(StepKind.VERTICAL, (alt - v.alt) / rate, self.climb_power_w, alt, rate))
+        for level in (SpeedLevel.CRUISE, SpeedLevel.FAST):
+            try:
+                cruise = self._cruise_step(v, v.home_east, v.home_north, level)
+            except InvalidActionError:
+                continue
+            if cruise is not None:
+                steps.append(cruise)
+            return [*steps, self._land_step(alt)]
+        return [self._land_step(v.alt)]
 
     # ---- decisions ----
 
@@ -487,6 +545,9 @@ class FleetWorld(abc.ABC):
             return
         v.epoch += 1
         v.step = None
+        if self._stranded_here(v):
+            self.vehicle_stranded(v, t)
+            return
         v.status = VehicleStatus.HOLDING if v.airborne else VehicleStatus.LANDED
         # Idle until the policy says otherwise; hovering costs energy.
         v.step = Step(StepKind.HOVER, power_w=self.hover_power_w) if v.airborne else Step(StepKind.WAIT)
@@ -524,6 +585,9 @@ class FleetWorld(abc.ABC):
         elif step.kind is StepKind.VERTICAL and step.vertical_speed_m_s < 0:
             v.alt = 0.0
             v.station = self._station_at(v.east, v.north)
+            # A new flight starts with the failsafe's levels re-armed: it can only take off
+            # above the low level, where PX4 clears them.
+            v.failsafe = None
         v.step = None
         self._next_step(v, t)
 
@@ -613,6 +677,14 @@ class FleetWorld(abc.ABC):
         if self.micro is not None:
             v.micro_on = False
             self.micro.leg_ended(v.idx, t, LegOutcome.DIVERTED)
+        self._release_task(v)
+        nearest = min(
+            self.stations, key=lambda s: math.hypot(s.spec.east_m - v.east, s.spec.north_m - v.north)
+        )
+        v.plan = deque(self.build_plan(v, Charge(nearest.spec.id, DIVERT_CHARGE_TARGET_SOC, SpeedLevel.ECO)))
+
+    def _release_task(self, v: VehicleRT) -> None:
+        """The vehicle gives its task back to the pool (open again for anyone)."""
         if v.task >= 0:
             task = self.tasks[v.task]
             if task.state is TaskState.ASSIGNED:
@@ -621,10 +693,54 @@ class FleetWorld(abc.ABC):
                 task.view = replace(task.view, assigned_to=None)
                 self.epoch_needed = True
             v.task = -1
-        nearest = min(
-            self.stations, key=lambda s: math.hypot(s.spec.east_m - v.east, s.spec.north_m - v.north)
-        )
-        v.plan = deque(self.build_plan(v, Charge(nearest.spec.id, DIVERT_CHARGE_TARGET_SOC, SpeedLevel.ECO)))
+
+    # ---- PX4's battery failsafe ----
+
+    def failsafe_trigger(self, v: VehicleRT) -> tuple[float, FailsafeResponse] | None:
+        """For a flying vehicle: the charge at which the failsafe acts next, and how."""
+        if self.failsafe is None:
+            return None
+        return self.failsafe.next_response(v.failsafe)
+
+    def battery_failsafe(self, v: VehicleRT, t: float, response: FailsafeResponse) -> None:
+        """A flying vehicle's charge reached a failsafe threshold at t (its state settled to
+        t by the clock). Its task goes back to the pool, as the daemon releases a task whose
+        vehicle PX4 took over, and it returns home or lands where it is; not free meanwhile."""
+        fs = self.failsafe
+        if fs is None:  # pragma: no cover - the clocks only ask with a failsafe
+            return
+        self._interrupt(v, t)
+        self._release_task(v)
+        v.failsafe = response
+        if response is FailsafeResponse.RETURN:
+            self.failsafe_returns += 1
+            plan = self._return_plan(v, fs)
+        else:
+            self.failsafe_landings += 1
+            plan = [self._land_step(v.alt)]
+        log.debug("t=%.1f vehicle %s battery failsafe at soc %.3f: %s", t, v.id, v.soc, response.value)
+        v.plan = deque(plan)
+        self._next_step(v, t)
+
+    def _stranded_here(self, v: VehicleRT) -> bool:
+        """Down away from every station below the arming floor: it can neither charge nor fly."""
+        fs = self.failsafe
+        return fs is not None and not v.airborne and v.station < 0 and not fs.can_arm(v.soc)
+
+    def vehicle_stranded(self, v: VehicleRT, t: float) -> None:
+        """The vehicle is down in the field with too little charge to arm: lost for the episode."""
+        v.stranded = True
+        v.status = VehicleStatus.LOST
+        v.free = False
+        v.vel_e = v.vel_n = v.vel_up = v.soc_rate = 0.0
+        v.step = None
+        v.plan.clear()
+        v.epoch += 1
+        v.step_t0, v.step_soc0 = t, v.soc
+        v.step_east0, v.step_north0, v.step_alt0 = v.east, v.north, v.alt
+        self._motion_changed(v)
+        self._release_task(v)
+        log.debug("t=%.1f vehicle %s stranded at soc %.3f away from every station", t, v.id, v.soc)
 
     # ---- tasks ----
 
@@ -766,6 +882,7 @@ class FleetWorld(abc.ABC):
             distance_m=sum(v.distance_m for v in self.vehicles),
             failure_rate=failed / n if n else 0.0,
             vehicles_lost=sum(1 for v in self.vehicles if v.status is VehicleStatus.LOST),
+            vehicles_stranded=sum(1 for v in self.vehicles if v.stranded),
             tasks_total=n,
             tasks_completed=completed,
             tasks_failed=failed,
