@@ -20,7 +20,11 @@ mqtt:
   # cert_file: uavsched-demo.crt
   # key_file: uavsched-demo.key                # mode 0600
   # client_id: ...                             # default: derived from the password or key
-policy: greedy
+# The shipped policy (the default when this line is left out): the distilled allocator flying its
+# legs with the shipped AH-SMDP checkpoint's micro level. Or another registry name (`greedy`,
+# `pretrained`, ...: `uavsched simulate --help` lists them), NAME:key=value options, or a
+# checkpoint directory (docs/daemon.md, "The policy").
+policy: distilled:micro=pretrained
 store_path: uavsched.db
 time_scale: 1.0          # mission seconds per wall second: 1 for real vehicles, the mock's --speedup otherwise
 thresholds:

@@ -34,7 +34,7 @@ from mock_vehicle.scenarios import (
     scenario_to_text,
 )
 from policies.errors import PolicyLoadError
-from policies.registry import POLICY_HELP, UnknownPolicyError, load
+from policies.registry import DEFAULT_POLICY, POLICY_HELP, UnknownPolicyError, load
 from policies.sim import EpisodeMetrics, EventSimulator, TickSimulator
 from scheduler import demo as uavsched_demo
 
@@ -319,7 +319,12 @@ def mock(
 @app.command()
 def run(
     config_path: Annotated[
-        Path, typer.Option("--config", help="The daemon's YAML config (env UAVSCHED_… overrides).")
+        Path,
+        typer.Option(
+            "--config",
+            help=f"The daemon's YAML config (env UAVSCHED_… overrides); its `policy` is {DEFAULT_POLICY} "
+            "unless it names another (docs/daemon.md).",
+        ),
     ],
 ) -> None:
     """Run the daemon beside a fleet: MQTT intake, durable store, dispatch over MAVLink."""
@@ -331,7 +336,7 @@ def run(
 
     try:
         config = load_config(config_path)
-        load(config.policy)  # fail now, with the name, rather than after connecting
+        policy = load(config.policy)  # fail now, with the name, rather than after connecting
     except (ConfigError, UnknownPolicyError, PolicyLoadError) as e:
         raise _fail(str(e)) from e
     from scheduler.logs import setup_logging
@@ -343,7 +348,7 @@ def run(
     faulthandler.register(signal.SIGUSR1, all_threads=True)
 
     async def main() -> None:
-        async with Daemon(config) as daemon:
+        async with Daemon(config, policy) as daemon:  # loaded once, above
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, daemon.stop)

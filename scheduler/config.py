@@ -33,12 +33,13 @@ import os
 import re
 import ssl
 import stat
+import sys
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal, Self
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Self
 from urllib.parse import urlsplit
 
 import yaml
@@ -66,6 +67,10 @@ from pydantic_settings import (
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.scenarios.io import format_validation_error
 from mock_vehicle.scenarios.model import Station, VehicleSpec
+from policies.registry import DEFAULT_POLICY, MANIFEST, PRETRAINED_POLICY, REGISTRY, parse_spec
+
+if TYPE_CHECKING:
+    from policies.interface import Policy
 
 ENV_PREFIX = "UAVSCHED_"
 ENV_NESTED_DELIMITER = "__"
@@ -479,7 +484,8 @@ class DaemonConfig(BaseSettings):
     vehicles: Annotated[list[VehicleEntry], Field(min_length=1)]
     stations: Annotated[list[StationEntry], Field(min_length=1)]
     mqtt: Annotated[MqttConfig, Field(validate_default=True)] = MqttConfig()
-    policy: Annotated[str, Field(min_length=1)] = "greedy"  # a heuristic name or a checkpoint path
+    # A registry name (with options), or a checkpoint path; the default is the shipped one.
+    policy: Annotated[str, Field(min_length=1)] = DEFAULT_POLICY
     store_path: Annotated[ConfigPath, Field(validate_default=True)] = Path("uavsched.db")
     time_scale: PositiveFloat = 1.0  # mission seconds per wall second
     vehicle_spec: VehicleSpec = VehicleSpec()
@@ -552,6 +558,10 @@ class DaemonConfig(BaseSettings):
         return stations
 
     # ---- helpers ----
+
+    def describe_policy(self, loaded: Policy | None = None) -> str:
+        """`policy`, the loaded policy's name and its checkpoints, for the start-up log."""
+        return describe_policy(self.policy, loaded)
 
     def geo(self) -> GeoOrigin:
         return _geo(self.origin)
@@ -695,3 +705,44 @@ def load_config(path: Path | str | None, env: Mapping[str, str] | None = None) -
     if problems:
         raise ConfigError(f"{label}: {'; '.join(problems)}")
     return config
+
+
+# ---- the policy, as the daemon reports it ----
+
+
+def _checkpoint_dir(path: Path) -> Path | None:
+    if path.name == MANIFEST and path.is_file():
+        return path.parent
+    return path if (path / MANIFEST).is_file() else None
+
+
+def policy_checkpoints(spec: str) -> list[Path]:
+    """The checkpoint directories `spec` loads its weights from (none for a heuristic), for the
+    daemon's start-up log: a checkpoint path; a learned entry's own (`pretrained`); any option
+    naming one (`micro=pretrained`, `greedy+micro:runs/x`); and, for an entry whose module has a
+    `DEFAULT_CHECKPOINT` (`distilled`), that one unless a `checkpoint=` option replaces it (read
+    off the module only once loading the policy imported it: nothing is imported for this)."""
+    parsed = parse_spec(spec)
+    if parsed.path is not None:
+        return [d for d in (_checkpoint_dir(parsed.path),) if d is not None]
+    if parsed.name is None:  # unreachable: a spec is a path or a name
+        return []
+    entry = REGISTRY[parsed.name]
+    found: list[Path] = [] if entry.checkpoint is None else [entry.checkpoint]
+    module = sys.modules.get(entry.module) if entry.module is not None else None
+    if module is not None and "checkpoint" not in parsed.options:
+        default = getattr(module, "DEFAULT_CHECKPOINT", None)
+        if isinstance(default, Path):
+            found.append(default)
+    for value in parsed.options.values():
+        directory = PRETRAINED_POLICY if value == "pretrained" else _checkpoint_dir(Path(value))
+        if directory is not None and directory not in found:
+            found.append(directory)
+    return found
+
+
+def describe_policy(spec: str, loaded: Policy | None = None) -> str:
+    """What the daemon logs at start: `spec`, the loaded policy's name, the checkpoints."""
+    paths = policy_checkpoints(spec)
+    where = f"checkpoints: {', '.join(map(str, paths))}" if paths else "no checkpoint"
+    return f"{spec!r} ({loaded.name}; {where})" if loaded is not None else f"{spec!r} ({where})"

@@ -152,10 +152,11 @@ class TrackedVehicle:
 class Daemon:
     def __init__(self, config: DaemonConfig, policy: Policy | None = None) -> None:
         self.config = config
+        self.store = TaskStore.open(config.store_path, fleet_id=config.fleet_id)  # before anything else
         self.policy = policy if policy is not None else load_policy(config.policy)
+        log.info("policy %s", config.describe_policy(self.policy))
         self.topics = Topics(config.fleet_id)
         self.geo = config.geo()
-        self.store = TaskStore.open(config.store_path, fleet_id=config.fleet_id)
         self.epoch_unix = self.store.epoch_unix()
         # The wall clock once; then the monotonic clock (a clock step must not move deadlines).
         self._clock_anchor = (time.time() - self.epoch_unix, time.monotonic())

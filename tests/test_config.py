@@ -14,6 +14,7 @@ from pydantic import SecretStr
 
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.scenarios.model import Station, VehicleSpec
+from policies.registry import DEFAULT_POLICY
 from scheduler.config import (
     ConfigError,
     DaemonConfig,
@@ -82,7 +83,7 @@ def test_valid_yaml_loads_with_defaults(tmp_path: Path) -> None:
     assert config.stations[0].pads == 2
     assert config.stations[1].charge_power_w == 400.0
     assert config.time_scale == 2.0
-    assert config.policy == "greedy"
+    assert config.policy == DEFAULT_POLICY  # the shipped policy, not a copy of its name
     assert config.watchdog_s == 5.0
     assert config.log_level == "INFO"
     assert config.vehicle_spec == VehicleSpec()
@@ -485,3 +486,4 @@ def test_the_shipped_example_config_loads() -> None:
     assert cfg.fleet_id == "demo"
     assert [v.id for v in cfg.vehicles] == ["uav1", "uav2"]
     assert all(cfg.contains(s.lat_deg, s.lon_deg) for s in cfg.stations)
+    assert cfg.policy == DEFAULT_POLICY  # the example flies what ships

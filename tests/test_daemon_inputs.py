@@ -102,6 +102,7 @@ def _daemon_yaml(tmp_path: Path, store: Path, vehicle: dict[str, object]) -> Pat
         "vehicles": [vehicle],
         "stations": [{"id": "s1", "lat_deg": 47.40, "lon_deg": 8.55}],
         "mqtt": {"url": "mqtt://127.0.0.1:9"},
+        "policy": "greedy",  # about the store, not the policy: the light one
         "store_path": str(store),
     }
     path = tmp_path / "fleet.yaml"
