@@ -33,6 +33,8 @@ from typing import Literal
 
 from rich.console import Console
 
+from experiments.daemon_parity import SETTINGS as DAEMON_SETTINGS
+from experiments.daemon_parity import VALIDATION_SEEDS, DaemonParityTable, seed_text
 from experiments.evrptw_bench import EvrptwTable, small_instances
 from experiments.jobs import Job, grid
 from experiments.sweep import AnyJob, SweepReport, is_done, run_sweep
@@ -99,7 +101,7 @@ class TrainedTable:
         return jobs
 
 
-AnyTable = Table | TrainedTable | EvrptwTable
+AnyTable = Table | TrainedTable | EvrptwTable | DaemonParityTable
 
 
 @dataclass(frozen=True)
@@ -107,6 +109,8 @@ class Profile:
     name: str
     description: str
     tables: tuple[AnyTable, ...]
+    cli: tuple[str, ...] = ()
+    """The command that makes it, up to its --out, when not `uavsched experiments --profile NAME`."""
 
     def jobs(self, out: Path, only: Sequence[str] | None = None, train: bool = True) -> list[AnyJob]:
         """Every job of the profile (of the tables named in `only`, when given; without the
@@ -299,7 +303,48 @@ def _evrptw() -> Profile:
     )
 
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (_quick(), _paper(), _evrptw())}
+def daemon_profile(
+    policy: str,
+    settings: tuple[tuple[str, int], ...],
+    seeds: tuple[int, ...],
+    speedup: float,
+    *,
+    name: str = "daemon",
+    cli: tuple[str, ...] = (),
+) -> Profile:
+    """The daemon-in-the-loop parity table (`experiments.daemon_parity`) on this grid."""
+    grid = ", ".join(f"{s} N = {n}" for s, n in settings)
+    table = DaemonParityTable(
+        "daemon",
+        f"The daemon in the loop against the event engine: {grid}, at {speedup:g}×",
+        policy,
+        settings,
+        seeds,
+        speedup,
+    )
+    description = (
+        f"the daemon-in-the-loop engine (the daemon flying mock PX4 vehicles over MAVLink, tasks over "
+        f"MQTT) against the event engine: {policy}, seeds {seed_text(seeds)}, {grid}, at {speedup:g}×"
+    )
+    return Profile(name, description, (table,), cli)
+
+
+def _daemon() -> Profile:
+    from policies.registry import DEFAULT_POLICY
+
+    return daemon_profile(DEFAULT_POLICY, DAEMON_SETTINGS, VALIDATION_SEEDS, 100.0)
+
+
+def _daemon_smoke() -> Profile:
+    from policies.registry import DEFAULT_POLICY
+
+    # One pair, a small fleet: the whole path in about 15 s (most of it loading the policy).
+    return daemon_profile(DEFAULT_POLICY, (("temporal", 3),), (1000,), 100.0, name="daemon-smoke")
+
+
+PROFILES: dict[str, Profile] = {
+    p.name: p for p in (_quick(), _paper(), _evrptw(), _daemon(), _daemon_smoke())
+}
 
 
 def reuse_episodes(jobs: list[AnyJob], out: Path, cache: Path) -> int:
@@ -334,7 +379,8 @@ def profile_command(
     train: bool = True,
 ) -> str:
     """The command line that runs (and resumes) this sweep, for the report's header."""
-    args = ["uavsched", "experiments", "--profile", profile.name, "--out", str(out)]
+    args = list(profile.cli or ("uavsched", "experiments", "--profile", profile.name))
+    args += ["--out", str(out)]
     if workers is not None:
         args += ["--jobs", str(workers)]
     if ray_address is not None:

@@ -26,6 +26,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from experiments.baselines_table import read_cached
+from experiments.daemon_parity import DaemonParityTable, daemon_parity_section
 from experiments.evrptw_bench import EvrptwTable
 from experiments.evrptw_report import evrptw_section
 from experiments.jobs import Job
@@ -82,8 +83,8 @@ def _read(paths: Sequence[tuple[int, Path]]) -> tuple[tuple[EpisodeMetrics, ...]
 
 def table_rows(table: AnyTable, out: Path) -> list[Row]:
     rows: list[Row] = []
-    if isinstance(table, EvrptwTable):
-        return rows  # per instance, not per seed: `experiments.evrptw_report` reads it
+    if isinstance(table, EvrptwTable | DaemonParityTable):
+        return rows  # per instance or per pair: `experiments.evrptw_report`, `.daemon_parity` read them
     if isinstance(table, Table):
         for scenario, n in table.settings:
             for policy in table.policies:
@@ -445,6 +446,8 @@ def _sensitivity(table: TrainedTable, rows: list[Row], path: Path) -> bool:
 def _section(table: AnyTable, rows: list[Row], out: Path) -> str:
     if isinstance(table, EvrptwTable):
         return evrptw_section(table, out)
+    if isinstance(table, DaemonParityTable):
+        return daemon_parity_section(table, out)
     parts = [f"## {table.title}", ""]
     if isinstance(table, Table):
         parts.append(

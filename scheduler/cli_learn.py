@@ -10,6 +10,8 @@ import json
 import shlex
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -52,6 +54,68 @@ def _check_scenario(name: str, n: int, fail: Fail) -> None:
 
 
 TRAIN_ALGOS = ("ahsmdp", "mappo", "ippo", "smdp")
+
+
+class EvalEngine(StrEnum):
+    """What plays the episodes of `uavsched evaluate`."""
+
+    event = "event"
+    daemon = "daemon"
+
+
+@dataclass(frozen=True)
+class _EngineRun:
+    """`evaluate`'s episodes by one engine, serially, on a process pool or on Ray."""
+
+    engine: EvalEngine
+    speedup: float
+    jobs: int
+    ray_address: str | None
+
+    @property
+    def label(self) -> dict[str, Any]:
+        """The engine as the output names it."""
+        if self.engine is EvalEngine.event:
+            return {"engine": "event"}
+        return {"engine": "daemon", "speedup": self.speedup}
+
+    @property
+    def _plain(self) -> bool:
+        # The event engine without Ray: the simulator's own pool (policies.sim.paired).
+        return self.engine is EvalEngine.event and self.ray_address is None
+
+    def evaluate(self, spec: str, scenario: str, n: int, seeds: list[int]) -> list[EpisodeMetrics]:
+        if self._plain:
+            return evaluate_spec(spec, scenario, n, seeds, self.jobs)
+        from scheduler.daemon_engine import evaluate_engine
+
+        return evaluate_engine(
+            self.engine.value, spec, scenario, n, seeds, speedup=self.speedup, workers=self.jobs,
+            ray_address=self.ray_address,
+        )  # fmt: skip
+
+    def compare(self, a: str, b: str, scenario: str, n: int, seeds: list[int]) -> PairedComparison:
+        if self._plain:
+            return compare(a, b, scenario, n, seeds, self.jobs)
+        from scheduler.daemon_engine import compare_engine
+
+        return compare_engine(
+            self.engine.value, a, b, scenario, n, seeds, speedup=self.speedup, workers=self.jobs,
+            ray_address=self.ray_address,
+        )  # fmt: skip
+
+
+def _engine_runner(
+    engine: EvalEngine, speedup: float | None, jobs: int, ray_address: str | None, fail: Fail
+) -> _EngineRun:
+    from scheduler.demo.options import DEFAULT_SPEEDUP, MAX_SPEEDUP, MIN_SPEEDUP
+
+    if speedup is not None and engine is not EvalEngine.daemon:
+        raise fail("--speedup applies to --engine daemon only")
+    chosen = DEFAULT_SPEEDUP if speedup is None else speedup
+    if not MIN_SPEEDUP <= chosen <= MAX_SPEEDUP:
+        raise fail(f"--speedup must be in [{MIN_SPEEDUP:g}, {MAX_SPEEDUP:g}], got {chosen:g}")
+    return _EngineRun(engine, chosen, jobs, ray_address)
 
 
 def _inapplicable_options(
@@ -269,12 +333,32 @@ def register(app: typer.Typer, fail: Fail) -> None:
         jobs: Annotated[
             int, typer.Option("--jobs", help="Episodes in parallel (worker processes); 1 = serial.")
         ] = 1,
+        engine: Annotated[
+            EvalEngine,
+            typer.Option(
+                "--engine",
+                help="event (the fast simulator) or daemon (the daemon flying mock PX4 vehicles over "
+                "MAVLink, tasks over MQTT: docs/experiments.md, 'Daemon in the loop').",
+            ),
+        ] = EvalEngine.event,
+        speedup: Annotated[
+            float | None,
+            typer.Option("--speedup", help="--engine daemon: mission seconds per wall second (100)."),
+        ] = None,
+        ray_address: Annotated[
+            str | None,
+            typer.Option(
+                "--ray-address",
+                help="Run the episodes on Ray: 'local' (a local instance, --jobs CPUs), 'auto' or "
+                "HOST:PORT (needs the uavsched[ray] extra).",
+            ),
+        ] = None,
         as_json: Annotated[
             bool, typer.Option("--json", help="End with one JSON object of the metrics.")
         ] = False,
     ) -> None:
         """Greedy decoding on held-out seeds: mean ± std, or with --against the paired difference
-        (mean, 95 % Student-t interval, wins/ties/losses)."""
+        (mean, 95 % Student-t interval, wins/ties/losses). Both policies by the same --engine."""
         _check_scenario(scenario, n, fail)
         if jobs < 1:
             raise fail("--jobs must be at least 1")
@@ -282,17 +366,21 @@ def register(app: typer.Typer, fail: Fail) -> None:
             seed_list = parse_seeds(seeds)
         except ValueError as e:
             raise fail(str(e)) from e
+        run = _engine_runner(engine, speedup, jobs, ray_address, fail)
         specs = [policy] if against is None else [policy, against]
         try:
             names = [load(spec).name for spec in specs]
         except (UnknownPolicyError, PolicyLoadError) as e:
             raise fail(str(e)) from e
-        if against is not None:
-            comparison = compare(policy, against, scenario, n, seed_list, jobs)
-            _print_paired(comparison, names, seeds, as_json)
-            return
-        runs = evaluate_spec(policy, scenario, n, seed_list, jobs)
-        _print_single(runs, names[0], policy, scenario, n, seed_list, seeds, as_json)
+        try:
+            if against is not None:
+                comparison = run.compare(policy, against, scenario, n, seed_list)
+                _print_paired(comparison, names, seeds, as_json, run.label)
+                return
+            runs = run.evaluate(policy, scenario, n, seed_list)
+        except RuntimeError as e:  # the daemon engine's failures, Ray missing
+            raise fail(str(e)) from e
+        _print_single(runs, names[0], policy, scenario, n, seed_list, seeds, as_json, run.label)
 
 
 _SINGLE_KEYS = (
@@ -314,6 +402,7 @@ def _print_single(
     seed_list: list[int],
     seeds: str,
     as_json: bool,
+    engine: dict[str, Any],
 ) -> None:
     stats = aggregate(runs)
     if as_json:
@@ -323,12 +412,13 @@ def _print_single(
             "scenario": scenario,
             "n": n,
             "seeds": seed_list,
+            **engine,
             **{k: {"mean": stats[k].mean, "std": stats[k].std} for k in stats},
             "per_seed": [r.as_dict() for r in runs],
         }
         typer.echo(json.dumps(payload))
         return
-    table = Table(title=f"{name} on {scenario}, N={n}, seeds {seeds}")
+    table = Table(title=f"{name} on {scenario}, N={n}, seeds {seeds}{_engine_title(engine)}")
     table.add_column("metric")
     table.add_column("mean ± std", justify="right")
     for k in _SINGLE_KEYS:
@@ -336,12 +426,21 @@ def _print_single(
     out.print(table)
 
 
-def _print_paired(c: PairedComparison, names: list[str], seeds: str, as_json: bool) -> None:
+def _engine_title(engine: dict[str, Any]) -> str:
+    return f", daemon in the loop at {engine['speedup']:g}×" if engine["engine"] == "daemon" else ""
+
+
+def _print_paired(
+    c: PairedComparison, names: list[str], seeds: str, as_json: bool, engine: dict[str, Any]
+) -> None:
     if as_json:
-        typer.echo(json.dumps({"names": names, **c.as_dict()}))
+        typer.echo(json.dumps({"names": names, **engine, **c.as_dict()}))
         return
     d = c.as_dict()
-    table = Table(title=f"{c.policy_a} − {c.policy_b} on {c.scenario}, N={c.n}, seeds {seeds} (paired)")
+    table = Table(
+        title=f"{c.policy_a} − {c.policy_b} on {c.scenario}, N={c.n}, seeds {seeds} (paired)"
+        + _engine_title(engine)
+    )
     for col in ("metric", "A", "B", "A − B", "95 % CI (Student t)"):
         table.add_column(col, justify="left" if col == "metric" else "right")
     for key, label, fmt in (

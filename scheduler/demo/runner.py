@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import logging
 import math
 import secrets
@@ -25,7 +26,7 @@ import socket
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final
@@ -51,7 +52,7 @@ from scheduler.demo.fleet import FleetThread
 from scheduler.demo.live_view import DemoInfo, LiveView, PlainLog
 from scheduler.demo.options import DemoError, DemoInputError, DemoOptions, mqtt_host_port
 from scheduler.demo.plots import PlotTitle, draw_map, draw_timeline
-from scheduler.demo.recorder import DemoEvent, Recorder
+from scheduler.demo.recorder import DemoEvent, EventListener, Recorder
 from scheduler.demo.results import (
     DemoMetrics,
     SimRun,
@@ -71,6 +72,7 @@ REFRESH_EVERY_S: Final = 0.25  # wall: the live view
 PROBE_TIMEOUT_S: Final = 3.0
 LATE_WARNING_MISSION_S: Final = 20.0  # loop lateness (p99, in mission seconds) worth a note
 WATCHDOG_S: Final = 0.5  # wall: the daemon's default 5 s would be 500 mission seconds at 100×
+PORT_ATTEMPTS: Final = 5  # free UDP ports tried for the daemon's link (see _open_daemon)
 
 MAP_PNG: Final = "map.png"
 TIMELINE_PNG: Final = "timeline.png"
@@ -134,20 +136,103 @@ async def run_demo(
     out_dir = _prepare_out_dir(options.out_dir)
     console = console if console is not None else Console()
     live = options.live if options.live is not None else console.is_terminal
+    spec = EpisodeSpec(
+        scenario, policy_name, policy, options.seed, options.speedup, options.mqtt_url,
+        options.attach_timeout_s,
+    )  # fmt: skip
+    run = await run_episode(
+        spec,
+        stop=stop,
+        listeners=() if live else (PlainLog(console),),
+        show=(lambda view: _live_display(view, console)) if live else None,
+    )
+    info, metrics, finished_by = run.info, run.metrics, run.finished_by
+    if metrics is None:
+        return DemoResult(info, None, None, interrupted=True, finished_by="interrupted")
+    sim_run = fast_simulator(scenario, policy_name, options.seed)
+    sim = sim_run.metrics
+    files = _write_outputs(
+        out_dir, run.recorder, info, metrics, sim_run, run.end_t, finished_by, run.loop_lag_s
+    )
+    console.print(summary_table(info, metrics, sim, sim_run.micro_decisions))
+    late_mission_s = run.loop_lag_p99_s * options.speedup
+    if late_mission_s > LATE_WARNING_MISSION_S:
+        console.print(
+            f"note: the event loop ran up to {run.loop_lag_p99_s:.2f} s late (p99), {late_mission_s:.0f} "
+            f"mission seconds at {options.speedup:g}×: this machine is busy, so the demo's figures "
+            "drift from the simulator's; a lower --speedup helps",
+            highlight=False,
+        )
+    console.print(
+        f"finished by: {finished_by}; wrote {', '.join(str(p) for p in files.values())}", highlight=False
+    )
+    return DemoResult(info, metrics, sim, files, finished_by == "interrupted", finished_by)
+
+
+# ---- one episode through the whole chain ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """What one episode flies: the scenario, the policy (its spec and the loaded object the
+    daemon gets), the seed of the vehicles' gusts, the speedup, and the broker (None: an
+    embedded one on a free port)."""
+
+    scenario: Scenario
+    policy_name: str
+    policy: Policy
+    seed: int
+    speedup: float
+    mqtt_url: str | None = None
+    attach_timeout_s: float = 20.0
+
+
+@dataclass(frozen=True)
+class EpisodeRun:
+    """What one episode saw (`run_episode`). `metrics` is None when it was stopped before the
+    episode began (while the vehicles were attaching)."""
+
+    info: DemoInfo
+    recorder: Recorder
+    metrics: DemoMetrics | None
+    end_t: float
+    """Episode (mission) seconds at the end."""
+    finished_by: str
+    """One of: all tasks terminal, horizon, interrupted."""
+    loop_lag_s: dict[str, float]
+    """How late the event loop woke: p50, p99, max (wall seconds)."""
+    loop_lag_p99_s: float
+
+
+Show = Callable[[LiveView], contextlib.AbstractContextManager[Live]]
+"""Opens the live view around the episode (the demo on a terminal); None shows nothing."""
+
+
+async def run_episode(
+    spec: EpisodeSpec,
+    *,
+    stop: asyncio.Event | None = None,
+    listeners: Iterable[EventListener] = (),
+    show: Show | None = None,
+) -> EpisodeRun:
+    """One episode through the broker, the daemon, the mock fleet and the feeder, started and
+    stopped in order; no files, no console. `stop` set ends it early; `listeners` get every
+    event as it is recorded. `DemoError` when something failed on the way."""
+    scenario = spec.scenario
     stop = stop if stop is not None else asyncio.Event()
     fleet_id = f"demo-{secrets.token_hex(4)}"  # its own topics, also on a shared broker
     topics = Topics(fleet_id)
     clock = EpisodeClock()
-    recorder = Recorder(scenario, topics, clock, listeners=() if live else (PlainLog(console),))
-    broker_label = options.mqtt_url or "embedded"
+    recorder = Recorder(scenario, topics, clock, listeners=listeners)
     info = DemoInfo(
-        scenario.name, options.n, options.seed, policy_name, options.speedup, broker_label, scenario.horizon_s
-    )
+        scenario.name, scenario.n_vehicles, spec.seed, spec.policy_name, spec.speedup,
+        spec.mqtt_url or "embedded", scenario.horizon_s,
+    )  # fmt: skip
     recorder.emit(DemoEvent(0.0, "demo_started", details=_start_details(info, len(scenario.tasks))))
 
     try:
         async with contextlib.AsyncExitStack() as stack:
-            if options.mqtt_url is None:
+            if spec.mqtt_url is None:
                 try:
                     broker = await stack.enter_async_context(EmbeddedBroker())
                 except EmbeddedBrokerError as err:
@@ -155,13 +240,9 @@ async def run_demo(
                 host, port = broker.host, broker.port
                 info = replace(info, broker=f"embedded {broker.url}")
             else:
-                host, port = mqtt_host_port(options.mqtt_url)
-                await _probe_broker(options.mqtt_url, host, port)
+                host, port = mqtt_host_port(spec.mqtt_url)
+                await _probe_broker(spec.mqtt_url, host, port)
             workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="uavsched-demo-")))
-            udp_port = _free_udp_port()
-            config = _daemon_config(
-                scenario, fleet_id, udp_port, host, port, policy_name, options.speedup, workdir
-            )
 
             watch_bus = _client_bus(host, port, f"uavsched-{fleet_id}-watch")
             recorder.subscribe(watch_bus)
@@ -169,34 +250,43 @@ async def run_demo(
             await watch_bus.wait_connected(timeout_s=10.0)  # subscribed before the daemon says anything
             feed_bus = await stack.enter_async_context(_client_bus(host, port, f"uavsched-{fleet_id}-feeder"))
 
-            fleet = FleetThread(
-                scenario,
-                ("127.0.0.1", udp_port),
-                speedup=options.speedup,
-                seed=options.seed,
-                on_report=recorder.on_report,
-            )
-            stack.push_async_callback(fleet.stop)
-            await fleet.start()
-            daemon = await stack.enter_async_context(Daemon(config, policy=policy))
-            await _wait_attached(daemon, recorder, options.attach_timeout_s, stop)
+            def config_for(udp_port: int) -> DaemonConfig:
+                return _daemon_config(
+                    scenario, fleet_id, udp_port, host, port, spec.policy_name, spec.speedup, workdir
+                )
+
+            # The daemon holds its MAVLink port before any vehicle sends to it (see _open_daemon).
+            daemon, udp_port = await _open_daemon(config_for, spec.policy)
+            try:
+                fleet = FleetThread(
+                    scenario,
+                    ("127.0.0.1", udp_port),
+                    speedup=spec.speedup,
+                    seed=spec.seed,
+                    on_report=recorder.on_report,
+                )
+                stack.push_async_callback(fleet.stop)
+                await fleet.start()
+            except BaseException:
+                await daemon.__aexit__(None, None, None)
+                raise
+            stack.push_async_exit(daemon)  # stopped before the vehicles: they fly on meanwhile
+            await _wait_attached(daemon, recorder, spec.attach_timeout_s, stop)
             if stop.is_set():
-                return DemoResult(info, None, None, interrupted=True, finished_by="interrupted")
+                return EpisodeRun(info, recorder, None, 0.0, "interrupted", {}, 0.0)
 
             clock.start(daemon.mission_now)
             wall_start = time.monotonic()
             # Time zero of the episode: what the vehicles reported before it (while the daemon
             # attached them) is logged at 0.
             recorder.emit(DemoEvent(0.0, "episode_started", details={"broker": info.broker}))
-            feeder = TaskFeeder(feed_bus, topics, scenario, clock, options.speedup, recorder.on_submitted)
+            feeder = TaskFeeder(feed_bus, topics, scenario, clock, spec.speedup, recorder.on_submitted)
             feeder_task = asyncio.create_task(feeder.run(), name="demo-feeder")
             lag = LoopLag()
             lag_task = asyncio.create_task(lag.run(), name="demo-loop-lag")
             view = LiveView(recorder, info, fleet.energy_wh, wall_start)
             try:
-                finished_by = await _watch(
-                    daemon, recorder, clock, scenario, feeder_task, stop, view, live, console
-                )
+                finished_by = await _watch(daemon, recorder, clock, scenario, feeder_task, stop, view, show)
             finally:
                 feeder_task.cancel()
                 lag_task.cancel()
@@ -223,22 +313,7 @@ async def run_demo(
         wall_s=wall_s,
         micro=micro,
     )
-    sim_run = fast_simulator(scenario, policy_name, options.seed)
-    sim = sim_run.metrics
-    files = _write_outputs(out_dir, recorder, info, metrics, sim_run, end_t, finished_by, lag.summary())
-    console.print(summary_table(info, metrics, sim, sim_run.micro_decisions))
-    late_mission_s = lag.quantile(0.99) * options.speedup
-    if late_mission_s > LATE_WARNING_MISSION_S:
-        console.print(
-            f"note: the event loop ran up to {lag.quantile(0.99):.2f} s late (p99), {late_mission_s:.0f} "
-            f"mission seconds at {options.speedup:g}×: this machine is busy, so the demo's figures "
-            "drift from the simulator's; a lower --speedup helps",
-            highlight=False,
-        )
-    console.print(
-        f"finished by: {finished_by}; wrote {', '.join(str(p) for p in files.values())}", highlight=False
-    )
-    return DemoResult(info, metrics, sim, files, finished_by == "interrupted", finished_by)
+    return EpisodeRun(info, recorder, metrics, end_t, finished_by, lag.summary(), lag.quantile(0.99))
 
 
 # ---- setting up -----------------------------------------------------------------------------------
@@ -292,6 +367,41 @@ def _free_udp_port() -> int:
         s.bind(("127.0.0.1", 0))
         port: int = s.getsockname()[1]
         return port
+
+
+async def _open_daemon(config_for: Callable[[int], DaemonConfig], policy: Policy) -> tuple[Daemon, int]:
+    """The daemon, entered, listening on a free UDP port of loopback; and that port.
+
+    The port is picked free, closed, then bound again by the daemon's link: another process
+    (a parallel episode's vehicles, anything on the machine) can take it in between. Nothing
+    sends to it before the daemon holds it (the vehicles start after), and the link's socket
+    does not share ports (no SO_REUSEADDR/SO_REUSEPORT), so a port taken meanwhile fails the
+    bind loudly (EADDRINUSE) and another one is tried; once bound, it is this episode's alone."""
+    for _ in range(PORT_ATTEMPTS - 1):
+        udp_port = _free_udp_port()
+        daemon = Daemon(config_for(udp_port), policy=policy)
+        try:
+            await daemon.__aenter__()
+        except mb.BridgeError as err:
+            await daemon.__aexit__(None, None, None)  # its bus and store, opened before the link
+            if not _address_in_use(err):
+                raise
+            log.info("UDP port %d was taken before the daemon bound it; trying another", udp_port)
+            continue
+        return daemon, udp_port
+    udp_port = _free_udp_port()
+    daemon = Daemon(config_for(udp_port), policy=policy)
+    try:
+        await daemon.__aenter__()
+    except BaseException:
+        await daemon.__aexit__(None, None, None)
+        raise
+    return daemon, udp_port
+
+
+def _address_in_use(err: BaseException) -> bool:
+    cause = err.__cause__
+    return isinstance(cause, OSError) and cause.errno == errno.EADDRINUSE
 
 
 def _daemon_config(
@@ -401,17 +511,11 @@ async def _watch(
     feeder: asyncio.Task[None],
     stop: asyncio.Event,
     view: LiveView,
-    live: bool,
-    console: Console,
+    show: Show | None,
 ) -> str:
     """Sample and show until every task is terminal, the horizon passes, or `stop`; say which."""
     with contextlib.ExitStack() as stack:
-        display: Live | None = None
-        if live:
-            display = stack.enter_context(
-                Live(view, console=console, auto_refresh=False, redirect_stdout=True, redirect_stderr=True)
-            )
-            stack.enter_context(_logging_into_live())
+        display = stack.enter_context(show(view)) if show is not None else None
         last_refresh = 0.0
         while True:
             recorder.sample(_states(daemon))
@@ -434,6 +538,14 @@ async def _watch(
                 return finished_by
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), SAMPLE_EVERY_S)
+
+
+@contextlib.contextmanager
+def _live_display(view: LiveView, console: Console) -> Iterator[Live]:
+    """The demo's live view on a terminal, with log lines printed above it."""
+    live = Live(view, console=console, auto_refresh=False, redirect_stdout=True, redirect_stderr=True)
+    with live, _logging_into_live():
+        yield live
 
 
 @contextlib.contextmanager
