@@ -25,7 +25,7 @@ from collections import defaultdict
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.codec import MavlinkCodec
-from mock_vehicle.px4.streams import StreamMode, default_rates_hz
+from mock_vehicle.px4.streams import StreamMode, allocate_wall_hz, default_rates_hz
 
 DEFAULT_RATES_HZ = default_rates_hz(StreamMode.NORMAL)  # what `uavsched mock` streams on a GCS link
 NAMES = {getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"): name for name in (
@@ -136,14 +136,20 @@ def main() -> None:
         f"{args.count} vehicles {state}, speedup {args.speedup:g}, {wall:.1f} s window; heard: {len(sysids)}"
     )
     print(f"mock process CPU: {cpu / wall:.1%} of one core ({cpu:.2f} s CPU in {wall:.1f} s)")
-    print("stream                 configured  achieved (median)  worst vehicle")
+    total = sum(counts.values())
+    per_vehicle_s = total / wall / max(len(sysids), 1)
+    print(f"frames heard: {total / wall:.0f}/s for the fleet, {per_vehicle_s:.1f}/s a vehicle")
+    # What each link is configured to send at this speedup (mission-time rates, the link budget).
+    wall_hz = allocate_wall_hz(DEFAULT_RATES_HZ, args.speedup)
+    print("stream                 mission Hz  wall Hz  achieved (median)  worst vehicle  mission Hz heard")
     ratios_all: list[float] = []
-    for msg_id, hz in sorted(DEFAULT_RATES_HZ.items()):
+    for msg_id, hz in sorted(wall_hz.items()):
         per_vehicle = [counts.get((s, msg_id), 0) / wall / hz for s in range(1, args.count + 1)]
         ratios_all.extend(per_vehicle)
+        heard_mission_hz = statistics.median(per_vehicle) * hz / args.speedup
         print(
-            f"{NAMES.get(msg_id, str(msg_id)):<22} {hz:>6.1f} Hz  {statistics.median(per_vehicle):>12.1%}"
-            f"  {min(per_vehicle):>13.1%}"
+            f"{NAMES.get(msg_id, str(msg_id)):<22} {DEFAULT_RATES_HZ[msg_id]:>10.1f} {hz:>8.1f}"
+            f"  {statistics.median(per_vehicle):>17.1%}  {min(per_vehicle):>13.1%}  {heard_mission_hz:>16.2f}"
         )
     print(
         f"all streams, all vehicles: median {statistics.median(ratios_all):.1%}, worst {min(ratios_all):.1%}"

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
 import math
+import time
 
 import pytest
 from px4_support import DT, ORIGIN, Gcs, gcs, make_vehicle, run_until, take_off
@@ -11,7 +13,16 @@ from vehicle_thread import VehicleThread
 from mavlink_bridge.codec import MavMessage
 from mock_vehicle.px4 import streams
 from mock_vehicle.px4.modes import Px4Mode
-from mock_vehicle.px4.streams import RATES_HZ, StreamMode, StreamSchedule
+from mock_vehicle.px4.streams import (
+    FLOOR_HZ,
+    LINK_WALL_BUDGET_HZ,
+    MAX_STREAM_HZ,
+    RATES_HZ,
+    StreamMode,
+    StreamSchedule,
+    allocate_wall_hz,
+    default_rates_hz,
+)
 from mock_vehicle.px4.vehicle import MockVehicle, VehicleSetup
 from mock_vehicle.scenarios import VehicleSpec, Wind
 
@@ -228,3 +239,112 @@ def test_statustext_on_arming_takeoff_landing_disarm_and_failsafe() -> None:
     assert v.mode is Px4Mode.RTL
     severities = {m.text: m.severity for m in capture.of_type("STATUSTEXT")}
     assert severities["Failsafe activated: returning to launch"] == M.MAV_SEVERITY_CRITICAL
+
+
+# ---- rates in mission time under --speedup, within the link's wall-clock budget ----
+
+_TIER_1 = (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_BATTERY_STATUS, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+_TIER_2 = (M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_MISSION_CURRENT, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)
+
+
+@pytest.mark.parametrize("mode", list(StreamMode))
+def test_at_speedup_1_every_stream_keeps_its_px4_rate(mode: StreamMode) -> None:
+    rates = default_rates_hz(mode)
+    assert allocate_wall_hz(rates, 1.0) == rates
+    assert StreamSchedule(mode, speedup=1.0).wall_hz == rates
+
+
+def test_below_the_budget_each_stream_goes_speedup_times_faster_in_wall_time() -> None:
+    schedule = StreamSchedule(StreamMode.NORMAL, speedup=3.0)
+    assert sum(schedule.rates_hz.values()) * 3.0 <= LINK_WALL_BUDGET_HZ  # the budget does not bite
+    counts = _count_sent(schedule, 10.0)
+    for msg_id, hz in schedule.rates_hz.items():
+        assert abs(counts[msg_id] - hz * 3.0 * 10.0) <= 1.0, msg_id  # hz per mission second
+
+
+def test_at_100x_battery_and_position_keep_their_mission_rate_and_the_link_its_budget() -> None:
+    schedule = StreamSchedule(StreamMode.NORMAL, speedup=100.0)
+    wall = schedule.wall_hz
+    assert sum(wall.values()) == pytest.approx(LINK_WALL_BUDGET_HZ)
+    rates = schedule.rates_hz
+    # PX4's BATTERY_STATUS (0.5 Hz) still every 2 mission seconds: 50 wall Hz, the per-stream ceiling.
+    assert wall[M.MAVLINK_MSG_ID_BATTERY_STATUS] == pytest.approx(
+        rates[M.MAVLINK_MSG_ID_BATTERY_STATUS] * 100.0
+    )
+    for msg_id in _TIER_1:
+        assert wall[msg_id] == pytest.approx(min(rates[msg_id] * 100.0, MAX_STREAM_HZ))
+    others = [hz for m, hz in wall.items() if m not in _TIER_1 + _TIER_2]
+    for msg_id in _TIER_2:  # what is left goes to the state messages before anything else
+        assert max(others) < wall[msg_id] < MAX_STREAM_HZ
+    assert all(hz >= min(rates[m], FLOOR_HZ) for m, hz in wall.items())  # nothing goes silent
+    counts = _count_sent(schedule, 2.0)
+    assert counts[M.MAVLINK_MSG_ID_BATTERY_STATUS] in (100, 101)
+
+
+def test_a_short_budget_goes_to_the_first_tier_first_shared_max_min() -> None:
+    rates = {
+        M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+        M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+        M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+        M.MAVLINK_MSG_ID_ATTITUDE: 15.0,
+    }
+    # Speedup 1 needs 21.5 frames/s, so the budget is 30; heartbeat and attitude keep their 1 Hz floors.
+    wall = allocate_wall_hz(rates, 100.0, budget_hz=30.0)
+    assert wall[M.MAVLINK_MSG_ID_BATTERY_STATUS] == pytest.approx(14.0)  # (30 - 2) / 2: equal wall Hz
+    assert wall[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(14.0)
+    assert wall[M.MAVLINK_MSG_ID_HEARTBEAT] == pytest.approx(FLOOR_HZ)
+    assert wall[M.MAVLINK_MSG_ID_ATTITUDE] == pytest.approx(FLOOR_HZ)
+    # A larger budget: tier 1 is full (BATTERY_STATUS wants only 50), the rest goes to the heartbeat.
+    wall = allocate_wall_hz(rates, 100.0, budget_hz=120.0)
+    assert wall[M.MAVLINK_MSG_ID_BATTERY_STATUS] == pytest.approx(50.0)
+    assert wall[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(50.0)
+    assert wall[M.MAVLINK_MSG_ID_HEARTBEAT] == pytest.approx(19.0)
+    assert wall[M.MAVLINK_MSG_ID_ATTITUDE] == pytest.approx(FLOOR_HZ)
+
+
+def test_slow_motion_slows_the_streams_but_not_the_heartbeat() -> None:
+    wall = allocate_wall_hz(default_rates_hz(StreamMode.NORMAL), 0.25)
+    assert wall[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(1.25)
+    assert wall[M.MAVLINK_MSG_ID_HEARTBEAT] == 1.0  # clients time the link out on the wall clock
+
+
+def test_set_message_interval_is_in_the_vehicles_time() -> None:
+    schedule = StreamSchedule(StreamMode.NORMAL, speedup=100.0)
+    gpi = M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+    schedule.set_interval(gpi, 5_000_000, 0.0)  # every 5 mission seconds
+    assert schedule.rates_hz[gpi] == 0.2
+    assert schedule.wall_hz[gpi] == pytest.approx(20.0)
+    assert _count_sent(schedule, 2.0)[gpi] in (40, 41)
+    schedule.set_interval(gpi, -1, 0.0)
+    assert gpi not in schedule.wall_hz
+
+
+def _mission_times_of(g: Gcs, kind: str, wall_s: float) -> list[float]:
+    """Mission time of each `kind` heard over wall_s: the time_boot_ms of the next message carrying
+    one (the vehicle sends the streams due together back to back, in one wake-up)."""
+    pending = 0
+    times: list[float] = []
+    deadline = time.monotonic() + wall_s
+    while (left := deadline - time.monotonic()) > 0:
+        m = g.conn.recv_match(blocking=True, timeout=left)
+        if m is None:
+            continue
+        if m.get_type() == kind:
+            pending += 1
+        elif pending and hasattr(m, "time_boot_ms"):
+            times.extend([m.time_boot_ms / 1000.0] * pending)
+            pending = 0
+    return times
+
+
+def test_at_100x_a_client_hears_the_battery_every_2_mission_seconds() -> None:
+    with gcs() as g:
+        setup = VehicleSetup(1, "v1", VehicleSpec(), ORIGIN, speedup=100.0, gcs=("127.0.0.1", g.port))
+        with VehicleThread(setup) as vt:
+            times = _mission_times_of(g, "BATTERY_STATUS", 3.0)
+            vt.assert_healthy()
+    gaps = sorted(b - a for a, b in itertools.pairwise(times))
+    assert len(gaps) > 100, len(gaps)  # 300 mission seconds: PX4's 0.5 Hz gives 150 reports
+    # Scheduling hiccups of the shared test machine stretch a few gaps: the typical one is PX4's 2 s.
+    assert gaps[len(gaps) // 2] == pytest.approx(2.0, abs=0.15)
+    assert gaps[int(len(gaps) * 0.9)] <= 3.0, gaps[-10:]

@@ -2,10 +2,15 @@
 
 Rates are PX4's defaults (`mavlink_main.cpp`, `streams_mode_normal` and
 `streams_mode_onboard`) for the messages the mock can fill: a GCS link runs in
-normal mode; PX4 SITL's 14540 + i API links run in onboard mode. Rates are
-wall-clock (they model the radio link), capped at `MAX_STREAM_HZ`; a client
-changes them with SET_MESSAGE_INTERVAL. Values come from the vehicle's
-physics (`sensors.py`); times in messages are simulated.
+normal mode; PX4 SITL's 14540 + i API links run in onboard mode. Rates are in
+the vehicle's time (mission time), as everything else it reports: at speedup k
+a stream of r Hz goes at r·k wall Hz, so a client hears as many reports per
+mission second as from a PX4 flying in real time. A client changes a rate with
+SET_MESSAGE_INTERVAL (the interval is the vehicle's time too). Two ceilings
+keep a fast mock within what a machine can carry: `MAX_STREAM_HZ` wall Hz per
+stream and `LINK_WALL_BUDGET_HZ` frames per wall second per link, shared out by
+`allocate_wall_hz` (battery and position first). Values come from the
+vehicle's physics (`sensors.py`); times in messages are simulated.
 
 Beyond PX4's tables: HEARTBEAT (1 Hz, its own timer in PX4), MISSION_CURRENT
 (1 Hz, PX4's mission manager), and SYSTEM_TIME at 1 Hz in normal mode as well
@@ -33,7 +38,13 @@ if TYPE_CHECKING:
 
 M = mavlink2
 UINT16_MAX: Final = 65535
-MAX_STREAM_HZ: Final = 50.0  # the fastest a stream may be asked for; PX4 also caps to what the link carries
+# The fastest one stream goes, in wall Hz (and the fastest a client may ask for, in the vehicle's time).
+MAX_STREAM_HZ: Final = 50.0
+# Frames per wall second one link carries at most once the speedup multiplies the rates (never less
+# than it carries at speedup 1). Sized for 50 vehicles at 100x on a 2-core machine (docs/mock-vehicle.md,
+# "How fast"): at 100x it carries battery and position at their full mission-time rates.
+LINK_WALL_BUDGET_HZ: Final = 200.0
+FLOOR_HZ: Final = 1.0  # wall Hz every stream keeps (at most its own rate) however short the budget
 # PX4's "unlimited" streams (sent on every new sample): the mock's GPS gives a sample at 10 Hz.
 UNLIMITED_HZ: Final = 10.0
 BATCH_S: Final = 0.01  # streams due this close together go in one wake-up of the telemetry loop
@@ -95,6 +106,74 @@ RATES_HZ: Final[Mapping[StreamMode, Mapping[int, float]]] = {
 def default_rates_hz(mode: StreamMode) -> dict[int, float]:
     """The stream rates a link in this mode starts with, capped at MAX_STREAM_HZ."""
     return {msg_id: min(hz, MAX_STREAM_HZ) for msg_id, hz in RATES_HZ[mode].items()}
+
+
+# What the scheduler reads, in the order the speedup's extra frames go to when the link's budget
+# is short: first the values that change all the time (charge, position), then the state messages
+# the vehicle also sends at once on every change (armed and mode, mission item, landed state), so
+# their periodic copies only make up for a lost frame. Everything else comes last.
+PRIORITY_TIERS: Final[tuple[frozenset[int], ...]] = (
+    frozenset(
+        {M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_BATTERY_STATUS, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT}
+    ),
+    frozenset(
+        {M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_MISSION_CURRENT, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE}
+    ),
+)
+
+
+def allocate_wall_hz(
+    rates_hz: Mapping[int, float], speedup: float, budget_hz: float = LINK_WALL_BUDGET_HZ
+) -> dict[int, float]:
+    """Each stream's wall rate for mission-time rates `rates_hz` at `speedup`.
+
+    A stream wants r·speedup wall Hz, at most MAX_STREAM_HZ. The link carries at most
+    max(budget_hz, what it carries at speedup 1), so at speedup 1 nothing is cut. When the
+    streams want more, each keeps a floor of r·min(speedup, 1), at most FLOOR_HZ (HEARTBEAT at
+    least min(r, FLOOR_HZ): clients time the link out on the wall clock), and the rest of the
+    budget goes to the tiers of PRIORITY_TIERS in order, then to the other streams; a tier that
+    cannot have all it wants shares what is left max-min fairly (equal wall Hz each, none more
+    than it wants), and the tiers after it stay at their floors.
+    """
+    floor: dict[int, float] = {}
+    want: dict[int, float] = {}
+    speed_1: dict[int, float] = {}
+    for m, r in rates_hz.items():
+        if r <= 0.0:
+            continue
+        scale = 1.0 if m == M.MAVLINK_MSG_ID_HEARTBEAT else min(speedup, 1.0)
+        floor[m] = min(r * scale, FLOOR_HZ)
+        want[m] = max(floor[m], min(r * speedup, MAX_STREAM_HZ))
+        speed_1[m] = min(r, MAX_STREAM_HZ)
+    budget = max(budget_hz, sum(speed_1.values()))
+    if sum(want.values()) <= budget:
+        return want
+    wall = dict(floor)
+    left = budget - sum(floor.values())
+    ranked = frozenset().union(*PRIORITY_TIERS)
+    for tier in (*PRIORITY_TIERS, frozenset(want) - ranked):
+        members = [m for m in want if m in tier]
+        needed = sum(want[m] - floor[m] for m in members)
+        if needed <= left:
+            wall.update((m, want[m]) for m in members)
+            left -= needed
+            continue
+        level = _water_level([(floor[m], want[m]) for m in members], left + sum(floor[m] for m in members))
+        wall.update((m, min(max(level, floor[m]), want[m])) for m in members)
+        break
+    return wall
+
+
+def _water_level(bounds: list[tuple[float, float]], supply: float) -> float:
+    """The level L with sum(clamp(L, low, high)) == supply, for supply within the bounds' sums."""
+    low_l, high_l = 0.0, max(high for _, high in bounds)
+    for _ in range(60):  # bisection: a few dozen streams, called only when a rate changes
+        mid = (low_l + high_l) / 2.0
+        if sum(min(max(mid, lo), hi) for lo, hi in bounds) > supply:
+            high_l = mid
+        else:
+            low_l = mid
+    return low_l
 
 
 SENSORS: Final = (
@@ -181,13 +260,21 @@ def _percent(soc: float) -> int:
 
 def battery_now(v: MockVehicle) -> tuple[float, float]:
     """(terminal voltage V, current A) under the present load."""
-    soc = max(v.soc, 0.0)
+    soc, power_w = max(v.soc, 0.0), v.power_w
+    key = (soc, power_w)
+    cached = v.battery_reading
+    if cached is not None and cached[0] == key:
+        return cached[1]  # SYS_STATUS and BATTERY_STATUS of one wake-up: computed once
     v_oc = float(open_circuit_voltage_v(soc, v.battery))
-    if v.power_w <= 0.0:
-        return v_oc, 0.0
-    return terminal_voltage_v(soc, v.power_w, v.battery), float(
-        discharge_current_a(v.power_w, v_oc, v.battery)
-    )
+    if power_w <= 0.0:
+        reading = (v_oc, 0.0)
+    else:
+        reading = (
+            terminal_voltage_v(soc, power_w, v.battery),
+            float(discharge_current_a(power_w, v_oc, v.battery)),
+        )
+    v.battery_reading = (key, reading)
+    return reading
 
 
 def _battery_status(v: MockVehicle) -> MavMessage:
@@ -442,16 +529,27 @@ _BUILDERS: Final[dict[int, Callable[[MockVehicle], MavMessage | None]]] = {
 
 class StreamSchedule:
     """Which streams are due when: PX4's defaults for the link's mode, changed by
-    SET_MESSAGE_INTERVAL. Times are the event loop's (wall clock)."""
+    SET_MESSAGE_INTERVAL. `rates_hz` are in the vehicle's time; `wall_hz` is what goes on the
+    link at `speedup` (`allocate_wall_hz`). Times given to its methods are the event loop's."""
 
-    def __init__(self, mode: StreamMode) -> None:
+    def __init__(
+        self, mode: StreamMode, speedup: float = 1.0, budget_hz: float = LINK_WALL_BUDGET_HZ
+    ) -> None:
         self.mode = mode
+        self.speedup = speedup
+        self.budget_hz = budget_hz
         self.defaults = default_rates_hz(mode)
         self.rates_hz = dict(self.defaults)
+        self.wall_hz = allocate_wall_hz(self.rates_hz, speedup, budget_hz)
         self._next_due: dict[int, float] = {}
 
     def start(self, now: float) -> None:
         self._next_due = dict.fromkeys(self.rates_hz, now)
+
+    def set_rates(self, rates_hz: Mapping[int, float]) -> None:
+        """Replace every stream's rate (vehicle's time) at once (benchmarks, tests)."""
+        self.rates_hz = dict(rates_hz)
+        self._reallocate()
 
     def set_interval(self, msg_id: int, interval_us: float, now: float) -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL: < 0 stops the stream, 0 (or NaN) restores the default rate."""
@@ -465,6 +563,10 @@ class StreamSchedule:
         else:
             self.rates_hz[msg_id] = min(MAX_STREAM_HZ, 1e6 / interval_us)
             self._next_due[msg_id] = now
+        self._reallocate()
+
+    def _reallocate(self) -> None:
+        self.wall_hz = allocate_wall_hz(self.rates_hz, self.speedup, self.budget_hz)
 
     def due(self, now: float) -> tuple[list[int], float]:
         """The streams due at `now` (their schedule advanced) and when the next one is due.
@@ -474,16 +576,15 @@ class StreamSchedule:
         due: list[int] = []
         wake = now + 0.2
         horizon = now + BATCH_S
-        for msg_id, hz in self.rates_hz.items():
-            if hz <= 0.0:
-                continue
-            at = self._next_due.get(msg_id, now)
+        next_due = self._next_due
+        for msg_id, hz in self.wall_hz.items():
+            at = next_due.get(msg_id, now)
             if at <= horizon:
                 due.append(msg_id)
                 # Keep the schedule (no drift); skip ahead if it fell far behind.
                 at += 1.0 / hz
                 if at < now:
                     at = now + 1.0 / hz
-                self._next_due[msg_id] = at
+                next_due[msg_id] = at
             wake = min(wake, at)
         return due, wake

@@ -4,9 +4,10 @@ It speaks as PX4 does (MAVLINK.md): autopilot 12, quadrotor, component 1,
 PX4 custom modes, COMMAND_ACK results, the mission protocol, parameters,
 telemetry at PX4-like rates. It flies at a fixed physics step in simulated
 time, `speedup` times faster than the wall clock, with the wind and gusts of
-its scenario; telemetry rates are wall-clock (they model the radio link),
-everything the vehicle reports about time (SYSTEM_TIME, time_boot_ms) is
-simulated. Altitude changes are flown before horizontal legs, as in the fleet
+its scenario; telemetry rates are simulated time too (a client hears as many
+reports per mission second as from a real PX4, within a per-link wall-clock
+budget: `streams.py`), as is everything the vehicle reports about time
+(SYSTEM_TIME, time_boot_ms). Altitude changes are flown before horizontal legs, as in the fleet
 simulator, so the two agree on durations and energy.
 
 This module is the flight state machine. What goes on the wire is elsewhere:
@@ -166,8 +167,10 @@ class MockVehicle:
         self._wind_n = setup.wind.mean_north_m_s
         self.hold_yaw_deg: float | None = None
         self.local_origin = (setup.start_east_m, setup.start_north_m)  # PX4's EKF origin: where it booted
-        self.streams = StreamSchedule(setup.stream_mode)
+        self.streams = StreamSchedule(setup.stream_mode, setup.speedup)
         self._power_cache: dict[float, float] = {}
+        # The last (soc, power) → (volts, amps) streams.battery_now computed (numpy is slow per call).
+        self.battery_reading: tuple[tuple[float, float], tuple[float, float]] | None = None
         self._drain_cache: dict[float, float] = {}
         self.boot_unix_s = time.time()
         self._transport: UdpTransport | None = None
