@@ -331,13 +331,13 @@ def run(
     import asyncio
     import signal
 
-    from scheduler.config import ConfigError, load_config
+    from scheduler.config import ConfigError, load_config, load_policy
     from scheduler.daemon import Daemon
 
     try:
-        config = load_config(config_path)
-        policy = load(config.policy)  # fail now, with the name, rather than after connecting
-    except (ConfigError, UnknownPolicyError, PolicyLoadError) as e:
+        config = load_config(config_path)  # the policy's name is checked here (nothing loaded)
+        policy = load_policy(config, config_path)  # and loaded now, before anything connects
+    except ConfigError as e:
         raise _fail(str(e)) from e
     from scheduler.logs import setup_logging
 

@@ -56,6 +56,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 from pydantic_settings import (
     BaseSettings,
     EnvSettingsSource,
@@ -67,7 +68,17 @@ from pydantic_settings import (
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.scenarios.io import format_validation_error
 from mock_vehicle.scenarios.model import Station, VehicleSpec
-from policies.registry import DEFAULT_POLICY, MANIFEST, PRETRAINED_POLICY, REGISTRY, parse_spec
+from policies.errors import PolicyLoadError
+from policies.registry import (
+    DEFAULT_POLICY,
+    MANIFEST,
+    PRETRAINED_POLICY,
+    REGISTRY,
+    UnknownPolicyError,
+    is_available,
+    parse_spec,
+)
+from policies.registry import load as load_policy_spec
 
 if TYPE_CHECKING:
     from policies.interface import Policy
@@ -520,6 +531,14 @@ class DaemonConfig(BaseSettings):
             return mqtt.model_copy(update={"client_id": mqtt.default_client_id(fleet_id)})
         return mqtt
 
+    @field_validator("policy")
+    @classmethod
+    def _known_policy(cls, spec: str) -> str:
+        problem = policy_problem(spec)
+        if problem is not None:  # no "Value error, " prefix: the reason reads as the registry says it
+            raise PydanticCustomError("policy", "{reason}", {"reason": problem})
+        return spec
+
     @field_validator("vehicles")
     @classmethod
     def _unique_vehicles(cls, vehicles: list[VehicleEntry]) -> list[VehicleEntry]:
@@ -746,3 +765,36 @@ def describe_policy(spec: str, loaded: Policy | None = None) -> str:
     paths = policy_checkpoints(spec)
     where = f"checkpoints: {', '.join(map(str, paths))}" if paths else "no checkpoint"
     return f"{spec!r} ({loaded.name}; {where})" if loaded is not None else f"{spec!r} ({where})"
+
+
+def policy_problem(spec: str) -> str | None:
+    """What is wrong with a policy spec that shows without loading it (None: nothing): a name the
+    registry does not know, options that do not parse, an entry whose module or checkpoint is
+    missing. Options a policy refuses, and checkpoints that do not load, show only when it is
+    loaded (`load_policy`); nothing is imported or read here beyond finding the module."""
+    try:
+        parsed = parse_spec(spec)
+    except (UnknownPolicyError, PolicyLoadError) as err:
+        return str(err)
+    if parsed.name is None or is_available(parsed.name):
+        return None
+    entry = REGISTRY[parsed.name]
+    if entry.checkpoint is not None:
+        return f"policy {parsed.name!r} is not available: no checkpoint at {entry.checkpoint}; {entry.hint}"
+    return f"policy {parsed.name!r} is not available: {entry.module} is not installed"
+
+
+def load_policy(
+    config: DaemonConfig, path: Path | str | None, env: Mapping[str, str] | None = None
+) -> Policy:
+    """`config.policy` loaded, as `load_config` loaded `config` from `path` and `env`: a policy that
+    does not load raises `ConfigError` naming the file, the field and the reason (and
+    `UAVSCHED_POLICY` when the environment set it), as every other bad setting does."""
+    try:
+        return load_policy_spec(config.policy)
+    except (UnknownPolicyError, PolicyLoadError, OSError) as err:
+        label = str(path) if path is not None else "<environment>"
+        environ = os.environ if env is None else env
+        from_env = [n for n in environ if n.upper() == f"{ENV_PREFIX}POLICY"]
+        note = f" (set in the environment: {from_env[0]})" if from_env else ""
+        raise ConfigError(f"{label}: policy: {err}{note}") from err

@@ -346,3 +346,35 @@ def test_submit_with_a_config_logs_in_as_itself_and_keeps_the_tls_settings(tmp_p
     # No login given: the config's is used as it stands.
     _, as_configured = _submit_broker(path, None, "mqtt://ignored", {"username": None}, {})
     assert (as_configured.username, as_configured.password_value()) == ("uavsched-demo", "daemon-pw")
+
+
+# --- run: a policy that does not do, named with the file and the field -----------------------------------
+
+
+@pytest.mark.parametrize(
+    ("policy", "reason"),
+    [
+        ("greedyy", "unknown policy 'greedyy': neither a registered name"),  # refused at load
+        ("greedy:bogus=1", "policy 'greedy:bogus=1': greedy: unknown option(s) bogus"),  # when loaded
+    ],
+)
+def test_run_names_the_file_and_the_field_of_a_bad_policy_and_touches_nothing(
+    tmp_path: Path, policy: str, reason: str
+) -> None:
+    store = tmp_path / "uavsched.db"
+    config = {
+        "fleet_id": "demo",
+        "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},
+        "area": {"width_m": 2000.0, "height_m": 1500.0},
+        "vehicles": [{"id": "v1", "url": "udpin://127.0.0.1:14601"}],
+        "stations": [{"id": "s1", "lat_deg": 47.40, "lon_deg": 8.55}],
+        "mqtt": {"url": "mqtt://127.0.0.1:9"},
+        "policy": policy,
+        "store_path": str(store),
+    }
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(config), encoding="utf-8")
+    message = _usage_error(["run", "--config", str(path)])
+    assert message.startswith(f"error: {path}: policy: {reason}")
+    assert len(message.strip().splitlines()) == 1
+    assert not store.exists()  # stopped before the daemon opened anything

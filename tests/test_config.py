@@ -22,6 +22,7 @@ from scheduler.config import (
     StationEntry,
     VehicleEntry,
     load_config,
+    load_policy,
 )
 
 ORIGIN = {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0}
@@ -487,3 +488,58 @@ def test_the_shipped_example_config_loads() -> None:
     assert [v.id for v in cfg.vehicles] == ["uav1", "uav2"]
     assert all(cfg.contains(s.lat_deg, s.lon_deg) for s in cfg.stations)
     assert cfg.policy == DEFAULT_POLICY  # the example flies what ships
+
+
+# ---- the policy: its name checked at load, a load failure in the same form ----
+
+
+def test_an_unknown_policy_names_the_file_and_the_field(tmp_path: Path) -> None:
+    message = _error(tmp_path, {**BASE, "policy": "greedyy"})
+    assert message.startswith(f"{tmp_path / 'fleet.yaml'}: policy: unknown policy 'greedyy': ")
+    assert "greedy" in message.split(": ", 3)[3]  # the registered names, to pick from
+    assert "\n" not in message
+    message = _error(tmp_path, {**BASE, "policy": "greedy"}, {"UAVSCHED_POLICY": "nope"})
+    assert message.startswith(f"{tmp_path / 'fleet.yaml'}: policy: unknown policy 'nope'")
+    assert message.endswith("(set in the environment: UAVSCHED_POLICY)")
+
+
+def test_policy_options_that_do_not_parse_are_refused_at_load(tmp_path: Path) -> None:
+    message = _error(tmp_path, {**BASE, "policy": "greedy:fast"})
+    expected = "policy: policy 'greedy:fast': option 'fast' is not key=value"
+    assert message == f"{tmp_path / 'fleet.yaml'}: {expected}"
+
+
+def test_a_registered_policy_whose_checkpoint_is_missing_is_refused_at_load(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dataclasses import replace
+
+    from policies import registry
+
+    gone = tmp_path / "no-checkpoint"
+    monkeypatch.setitem(registry.REGISTRY, "mappo", replace(registry.REGISTRY["mappo"], checkpoint=gone))
+    message = _error(tmp_path, {**BASE, "policy": "mappo"})
+    assert message.startswith(f"{tmp_path / 'fleet.yaml'}: policy: policy 'mappo' is not available: ")
+    assert f"no checkpoint at {gone}" in message
+
+
+@pytest.mark.parametrize(
+    ("spec", "reason"),
+    [
+        ("greedy:bogus=1", "policy 'greedy:bogus=1': greedy: unknown option(s) bogus"),
+        ("{ckpt}", "{ckpt}/manifest.json: not a uavsched-policy manifest"),
+    ],
+    ids=["option the policy refuses", "checkpoint that does not load"],
+)
+def test_a_policy_that_parses_but_does_not_load_names_the_file_and_the_field(
+    tmp_path: Path, spec: str, reason: str
+) -> None:
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "manifest.json").write_text("{}", encoding="utf-8")  # a checkpoint by its look only
+    path = _write(tmp_path, {**BASE, "policy": spec.format(ckpt=ckpt)})
+    config = load_config(path, env={})  # the name is fine: nothing is loaded to check it
+    with pytest.raises(ConfigError) as info:
+        load_policy(config, path, env={})
+    assert str(info.value).startswith(f"{path}: policy: {reason.format(ckpt=ckpt)}")
+    assert "\n" not in str(info.value)
