@@ -189,7 +189,7 @@ async def daemon_episode(
     if run.metrics is None:
         raise DaemonEngineError("the episode was stopped before it began")
     demo = run.metrics
-    counts = _closing_counts(run.recorder)
+    counts = closing_counts(run.recorder)
     fields: dict[str, Any] = {
         "makespan_s": demo.makespan_s,
         "completion_rate": demo.completion_rate,
@@ -225,7 +225,7 @@ async def daemon_episode(
     )
 
 
-def _closing_counts(recorder: Recorder) -> dict[str, int]:
+def closing_counts(recorder: Recorder) -> dict[str, int]:
     """Failed and expired tasks with the simulator's closing rule applied to the open ones."""
     failed = expired = 0
     for record in recorder.tasks.values():
