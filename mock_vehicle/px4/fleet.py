@@ -11,6 +11,7 @@ from mavlink_bridge.codec import SigningConfig
 from mavlink_bridge.transport import Address
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.px4.faults import FaultConfig
+from mock_vehicle.px4.flight_record import FlightRecord
 from mock_vehicle.px4.stations import StationRegistry
 from mock_vehicle.px4.streams import StreamMode
 from mock_vehicle.px4.vehicle import EventSink, MockVehicle, VehicleSetup
@@ -110,6 +111,16 @@ class MockFleet:
 
     async def __aexit__(self, *exc: object) -> None:
         await self.stop()
+
+    def records(self) -> dict[int, FlightRecord]:
+        """Each vehicle's flight record (what it actually flew), by system id; readable from
+        any thread, and after the fleet has stopped."""
+        return {v.sysid: v.record for v in self.vehicles}
+
+    def stranded(self) -> list[int]:
+        """System ids of the vehicles down away from every station below their arming floor
+        (`FlightRecord.stranded`)."""
+        return [v.sysid for v in self.vehicles if v.record.stranded]
 
     def by_sysid(self, sysid: int) -> MockVehicle:
         for v in self.vehicles:

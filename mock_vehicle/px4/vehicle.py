@@ -42,7 +42,16 @@ from mock_vehicle.physics.power import forward_power_w, vertical_power_w
 from mock_vehicle.physics.wind import ou_stationary_sample, ou_step
 from mock_vehicle.px4 import commands, streams
 from mock_vehicle.px4.faults import FaultConfig, FaultState
-from mock_vehicle.px4.mission import RELATIVE_FRAMES, MissionServer, StoredItem
+from mock_vehicle.px4.flight_record import (
+    Crash,
+    FlightRecord,
+    GroundState,
+    Landing,
+    MissionItemFlown,
+    MissionReceived,
+    TrackPoint,
+)
+from mock_vehicle.px4.mission import POSITION_FRAMES, RELATIVE_FRAMES, MissionServer, StoredItem
 from mock_vehicle.px4.modes import Px4Mode
 from mock_vehicle.px4.param_protocol import ParamServer
 from mock_vehicle.px4.params import ParamTable, default_params
@@ -186,6 +195,9 @@ class MockVehicle:
             self._mission_replaced,
             lambda: self.faults.nack_code if self.faults.take_nack() else None,
         )
+        self.record = FlightRecord(self.sysid, setup.name)  # what it flew (flight_record.py)
+        self._record_ground()
+        self._record_sample()
 
     # ---- lifecycle ----
 
@@ -369,6 +381,7 @@ class MockVehicle:
         self.armed = True
         self._landed_at_s = None
         self._leave_pad()
+        self._record_sample()
         self._event("armed")
         self.statustext(M.MAV_SEVERITY_INFO, "Armed by external command")
         # Say it now: a take-off report may follow before the next 1 Hz heartbeat.
@@ -378,6 +391,7 @@ class MockVehicle:
     def _disarm(self, why: str, text: str) -> None:
         if self.armed:
             self.armed = False
+            self._record_sample()
             self._event(f"disarmed ({why})")
             self.statustext(M.MAV_SEVERITY_INFO, text)
             self._send(streams.heartbeat(self))
@@ -418,6 +432,7 @@ class MockVehicle:
             self.mission_state = M.MISSION_STATE_PAUSED
         if mode is not self.mode:
             self.mode = mode
+            self._record_sample()
             self._event(f"mode {mode.label}")
             if self.airborne and mode is Px4Mode.LAND:
                 self.statustext(M.MAV_SEVERITY_INFO, "Landing at current position")
@@ -429,6 +444,7 @@ class MockVehicle:
     # ---- missions ----
 
     def _mission_replaced(self) -> None:
+        self._record_mission()
         self.mission_seq = 0
         self._item_timer_s = None
         self.mission_state = (
@@ -456,6 +472,7 @@ class MockVehicle:
             self._send(built)
 
     def _item_reached(self) -> None:
+        self._record_sample()  # before it moves on: a hold's end is measured to here
         seq = self.mission_seq
         self._send(self.mav.mission_item_reached_encode(seq))
         self._event(f"mission item {seq} reached")
@@ -483,6 +500,8 @@ class MockVehicle:
             self.speed_m_s = min(self.params["MPC_XY_CRUISE"], self.params["MPC_XY_VEL_MAX"])
         elif name == "MIS_TAKEOFF_ALT":
             self.takeoff_alt_m = self.params["MIS_TAKEOFF_ALT"]
+        elif name == "BAT_LOW_THR" and not self.airborne:
+            self._record_ground()  # the arming floor `stranded` compares with
 
     # ---- flight ----
 
@@ -515,6 +534,8 @@ class MockVehicle:
             # Report take-off and touch-down at once, not at the next 1 Hz report, so
             # clients see them in the order they happened (before an auto-disarm).
             self._send(streams.extended_sys_state(self))
+        if self.record.due(self.sim_time_s, (self.mode.name, self.armed, self.airborne)):
+            self._record_sample()
 
     def _step(self, dt_s: float) -> None:
         self.sim_time_s += dt_s
@@ -658,6 +679,7 @@ class MockVehicle:
             self.up_m = 0.0
             self.landed_state = LandedState.ON_GROUND
             self._landed_at_s = self.sim_time_s
+            self._record_landing()
             self._event("landed")
             self.statustext(M.MAV_SEVERITY_INFO, "Landing detected")
             return True
@@ -703,6 +725,7 @@ class MockVehicle:
                 if not self._go_to(self._item_target(item), dt, radius):
                     return
                 self._item_timer_s = self.sim_time_s
+                self._record_sample()  # the hold begins: the stay is measured from here
             self._hover()
             if cmd == M.MAV_CMD_NAV_LOITER_UNLIM:
                 return
@@ -807,6 +830,55 @@ class MockVehicle:
         self.armed = False
         self.crashed = True  # silent from now on
         self._leave_pad()
+        self.record.crashes.append(
+            Crash(self.sim_time_s, self.east_m, self.north_m, self.up_m, self.soc, why)
+        )
+        self._record_sample()
+
+    # ---- the flight record (flight_record.py) ----
+
+    def _record_sample(self) -> None:
+        self.record.sample(
+            TrackPoint(
+                self.sim_time_s,
+                self.east_m,
+                self.north_m,
+                self.up_m,
+                self.soc,
+                self.airborne,
+                self.armed,
+                self.mode.name,
+            )
+        )
+
+    def _station_id_here(self) -> str | None:
+        station = None if self._stations is None else self._stations.station_at(self.east_m, self.north_m)
+        return None if station is None else station.spec.id
+
+    def _record_ground(self) -> None:
+        """Where the vehicle stands, for `FlightRecord.stranded` (at boot, on landing)."""
+        self.record.ground = GroundState(self._station_id_here(), self.params["BAT_LOW_THR"])
+
+    def _record_landing(self) -> None:
+        self._record_ground()
+        ground = self.record.ground
+        station_id = None if ground is None else ground.station_id
+        self.record.landings.append(Landing(self.sim_time_s, self.east_m, self.north_m, self.soc, station_id))
+        self._record_sample()
+
+    def _record_mission(self) -> None:
+        items = tuple(self._item_flown(it) for it in self.missions.mission)
+        self.record.missions.append(MissionReceived(self.sim_time_s, items))
+
+    def _item_flown(self, item: StoredItem) -> MissionItemFlown:
+        east = north = up = math.nan
+        if item.has_position:
+            east, north, _ = self.geo.to_local(item.lat_deg, item.lon_deg)
+        if item.frame in POSITION_FRAMES and not (item.z == 0.0 and item.frame in RELATIVE_FRAMES):
+            up = item.z if item.frame in RELATIVE_FRAMES else item.z - self.geo.alt_m
+        held = item.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_DELAY)
+        hold = item.param1 if held and math.isfinite(item.param1) and item.param1 > 0.0 else 0.0
+        return MissionItemFlown(item.command, east, north, up, hold)
 
     # ---- telemetry (what each message holds: streams.py) ----
 

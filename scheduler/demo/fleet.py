@@ -6,8 +6,8 @@ they would stall whenever the daemon commits to SQLite (`synchronous=FULL`, an f
 change) or the live view renders, and at 100× a 20 ms stall is two mission seconds of frozen
 world. In a thread they only share the GIL, which the daemon's I/O waits release. Why not a
 child process: the demo reads the vehicles' ground truth (energy drawn from the batteries,
-crashes) for its metrics, as `tests/test_daemon.py` does, and a thread keeps that a plain
-attribute read; the MAVLink traffic between vehicles and daemon is real UDP either way.
+crashes, the flight records) for its metrics, as `tests/test_daemon.py` does, and a thread keeps
+that a plain attribute read; the MAVLink traffic between vehicles and daemon is real UDP either way.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from typing import Final
 
 from mavlink_bridge.transport import Address
 from mock_vehicle.px4.fleet import MockFleet
+from mock_vehicle.px4.flight_record import FlightRecord
 from mock_vehicle.scenarios.model import Scenario
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,15 @@ class FleetThread:
     def crashed(self) -> list[str]:
         """Names of the vehicles that crashed."""
         return [v.setup.name for v in self.fleet.vehicles if v.crashed]
+
+    def stranded(self) -> list[str]:
+        """Names of the vehicles stranded: down away from every station, below their arming floor
+        (`mock_vehicle.px4.flight_record`)."""
+        return [v.setup.name for v in self.fleet.vehicles if v.record.stranded]
+
+    def records(self) -> dict[str, FlightRecord]:
+        """What each vehicle actually flew (name → its append-only flight record)."""
+        return {v.setup.name: v.record for v in self.fleet.vehicles}
 
     def addresses(self) -> dict[str, Address]:
         """Each vehicle's own UDP address (name → (host, port))."""
