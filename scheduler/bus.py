@@ -170,7 +170,10 @@ class MqttBus:
     """The daemon's MQTT connection: reconnecting, resubscribing, queueing publishes while away.
 
     `client_id` must be fixed and unique per daemon: the broker keeps the
-    session (subscriptions, QoS 1 messages for it) under that id. Set
+    session (subscriptions, QoS 1 messages for it) under that id. Anyone who
+    connects with the same id takes that session over, so a persistent session
+    opened without credentials (no `username`, no client certificate) is logged
+    as a warning at the first connection, saying what to set. Set
     `persistent_session=False` for short-lived clients (e.g. the `submit` command).
     TLS (`tls`, implied by any `tls_*` file): the broker is verified against
     `tls_ca_file` (None: the system's CAs); `tls_cert_file` and `tls_key_file`
@@ -216,6 +219,7 @@ class MqttBus:
         self.client_id = client_id
         self._username = username
         self._password = password
+        self._client_cert = tls_cert_file is not None
         self._tls = (
             aiomqtt.TLSParameters(
                 ca_certs=_path_or_none(tls_ca_file),
@@ -499,6 +503,8 @@ class MqttBus:
                 self.counters.reconnects += 1
             self._last_error = None
             log.info("MQTT connected to %s:%d as %s", self.host, self.port, self.client_id)
+            if self.counters.connects == 1:
+                self._warn_if_anonymous()
             await self._notify()
             async with asyncio.TaskGroup() as group:
                 watcher = group.create_task(self._watch(link))
@@ -516,6 +522,23 @@ class MqttBus:
             with suppress(aiomqtt.MqttError, TimeoutError):
                 async with asyncio.timeout(DISCONNECT_TIMEOUT_S):
                     await client.__aexit__(None, None, None)
+
+    def _warn_if_anonymous(self) -> None:
+        # The client id is kept fixed so the broker keeps the session (see the class docstring);
+        # without credentials that fixed id is all that holds it, and an anonymous broker lets
+        # anyone connect with it: say so once, at start-up, with what to set.
+        if self._persistent and self._username is None and not self._client_cert:
+            log.warning(
+                "MQTT %s:%d: connected as %r without credentials (no mqtt.username, no client "
+                "certificate): any client that connects with this id takes over this session and "
+                "the submissions queued for it, and anyone may submit, cancel or forge statuses; "
+                "set mqtt.username and mqtt.password_file (or UAVSCHED_MQTT__PASSWORD), or "
+                "mqtt.cert_file and mqtt.key_file, on a broker that refuses anonymous clients "
+                '(docs/operations.md, "MQTT authorisation")',
+                self.host,
+                self.port,
+                self.client_id,
+            )
 
     def _check_session(self, client: _Client) -> None:
         # Within one run a persistent session must still be there on a reconnect; if it is not,
