@@ -22,8 +22,14 @@ from mock_vehicle.scenarios import generate
 from policies import registry
 from policies.sim import EventSimulator
 from scheduler.cli import app
+from scheduler.daemon import NEAR_M
 from scheduler.demo import DemoOptions, run_demo
+from scheduler.demo.clock import EpisodeClock
+from scheduler.demo.live_view import DemoInfo
+from scheduler.demo.recorder import Recorder
+from scheduler.demo.results import demo_metrics, summary_table
 from scheduler.demo.runner import DemoResult
+from scheduler.mqtt_api import Topics
 
 SCENARIO, N, SEED, SPEEDUP = "multi_constraint", 3, 2, 100.0
 # Stated tolerance: the demo's completion rate within 20 points of the fast simulator's for
@@ -38,6 +44,7 @@ SCENARIO, N, SEED, SPEEDUP = "multi_constraint", 3, 2, 100.0
 # varies from run to run (its decisions follow wall-clock timing).
 # Three tasks' margin still fails a broken chain (no dispatch: 0 %; the simulator: 80–93 %).
 TOLERANCE = 0.20
+SERVICE_SLACK_S = 0.5  # mission s: a hold starts and ends on a physics step (up to 0.2 s at 100×)
 DemoRun = tuple[DemoResult, Path, str, list[str]]  # the result, --out, what it printed, threads left
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TERMINAL = {"completed", "failed", "expired", "cancelled", "rejected"}
@@ -80,7 +87,7 @@ def test_the_outputs_exist_and_are_valid(demo_run: DemoRun) -> None:
     assert metrics["speedup"] == SPEEDUP
     assert metrics["policy"] == registry.DEFAULT_POLICY
     numbers = ("completion_rate", "failure_rate", "tasks_completed", "tasks_failed", "tasks_expired",
-               "energy_wh", "makespan_s", "vehicles_lost")  # fmt: skip
+               "energy_wh", "makespan_s", "vehicles_lost", "vehicles_stranded")  # fmt: skip
     for key in numbers:
         assert isinstance(metrics[key], int | float), key
     assert metrics["tasks_total"] == len(generate(SCENARIO, N, SEED).tasks)
@@ -137,6 +144,60 @@ def test_completion_rate_matches_the_fast_simulator(demo_run: DemoRun) -> None:
     )
     assert result.metrics.completion_rate == pytest.approx(sim.completion_rate, abs=TOLERANCE)
     assert result.metrics.vehicles_lost == 0
+
+
+def test_no_vehicle_was_left_stranded_by_what_the_vehicles_flew(demo_run: DemoRun) -> None:
+    result, out, _, _ = demo_run
+    records = result.flight_records
+    assert set(records) == {v.id for v in generate(SCENARIO, N, SEED).fleet.vehicles}
+    stranded = {name: r.landings[-1:] for name, r in records.items() if r.stranded}
+    assert stranded == {}, stranded  # name → its last touchdown: where, with what charge
+    assert not any(r.crashed for r in records.values())
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert (metrics["vehicles_stranded"], metrics["vehicles_lost"]) == (0, 0)
+
+
+def test_every_task_reported_completed_was_served_for_its_time_by_its_vehicle(demo_run: DemoRun) -> None:
+    """The daemon's word against the vehicles' own record: the vehicle it names stayed within
+    the daemon's `NEAR_M` of the task, in the air for a hover service, for the service time."""
+    result, out, _, _ = demo_run
+    tasks = {t.id: t for t in generate(SCENARIO, N, SEED).tasks}
+    completed: dict[str, str] = {}
+    for line in (out / "events.jsonl").read_text().splitlines():
+        e = json.loads(line)
+        if e["kind"] == "task_status" and e["details"]["state"] == "completed":
+            completed[e["task"]] = e["vehicle"]
+    assert completed  # the episode served something
+    short: dict[str, tuple[str, float, float]] = {}
+    for task_id, vehicle in completed.items():
+        task = tasks[task_id]
+        record = result.flight_records[vehicle]
+        stay_s = record.time_within_s(
+            task.east_m, task.north_m, NEAR_M, airborne=task.service_mode == "hover"
+        )
+        # The mission's hold is recorded at both of its edges: a stay is not cut by the sampling.
+        if stay_s < task.service_s - SERVICE_SLACK_S:
+            short[task_id] = (vehicle, round(stay_s, 1), task.service_s)
+    assert short == {}, short  # task → (vehicle, mission seconds within NEAR_M, service time)
+
+
+def test_stranded_vehicles_count_as_lost_in_the_metrics_and_the_table() -> None:
+    scenario = generate(SCENARIO, N, SEED)
+    recorder = Recorder(scenario, Topics("t"), EpisodeClock())
+    metrics = demo_metrics(
+        recorder, energy_wh=1.0, vehicles_crashed=1, vehicles_stranded=2, end_time_s=0.0, wall_s=0.0
+    )
+    assert (metrics.vehicles_lost, metrics.vehicles_stranded) == (3, 2)
+    assert metrics.as_dict()["vehicles_stranded"] == 2  # metrics.json carries it
+    sim = EventSimulator(scenario, registry.load("greedy"), SEED).run()
+    info = DemoInfo(SCENARIO, N, SEED, "greedy", SPEEDUP, "embedded", scenario.horizon_s)
+    printed = io.StringIO()
+    Console(file=printed, width=120).print(summary_table(info, metrics, sim))
+    rows = {
+        line.split("│")[1].strip(): line for line in printed.getvalue().splitlines() if line.count("│") > 2
+    }
+    assert rows["vehicles lost"].split("│")[2].strip() == "3"
+    assert rows["of them stranded"].split("│")[2].strip() == "2"
 
 
 def test_it_printed_log_lines_and_left_no_thread(demo_run: DemoRun) -> None:

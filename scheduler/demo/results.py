@@ -29,7 +29,11 @@ class DemoMetrics:
     - `completion_rate`, `failure_rate`: completed, failed (a deadline passed while a vehicle
       held the task) over all the scenario's tasks.
     - `energy_wh`: drawn from all batteries, losses included (the vehicles' own accounting).
-    - `vehicles_lost`: vehicles that crashed.
+    - `vehicles_lost`: vehicles lost to the fleet: crashed, or stranded (`vehicles_stranded`),
+      as the simulator's `EpisodeMetrics.vehicles_lost` counts them.
+    - `vehicles_stranded`: vehicles down (landed, disarmed) away from every station with a
+      charge below their arming floor `BAT_LOW_THR` at the end: they can never leave by
+      themselves (`mock_vehicle.px4.flight_record`, the vehicles' own record).
     - `tasks_open`: tasks not terminal when the demo ended (the horizon passed, or Ctrl-C).
     - `end_time_s`: episode time at the end; `wall_s`: wall seconds of the episode.
     - `micro_decisions`: the micro level's choices at leg checkpoints, by action (eco, cruise,
@@ -43,6 +47,7 @@ class DemoMetrics:
     energy_wh: float
     failure_rate: float
     vehicles_lost: int
+    vehicles_stranded: int
     tasks_total: int
     tasks_completed: int
     tasks_failed: int
@@ -67,12 +72,14 @@ def demo_metrics(
     recorder: Recorder,
     *,
     energy_wh: float,
-    vehicles_lost: int,
+    vehicles_crashed: int,
+    vehicles_stranded: int,
     end_time_s: float,
     wall_s: float,
     micro: MicroStats | None = None,
 ) -> DemoMetrics:
-    """The demo's metrics; `micro`: the daemon's micro level figures (None: it had none)."""
+    """The demo's metrics; `micro`: the daemon's micro level figures (None: it had none).
+    `vehicles_crashed` and `vehicles_stranded` are the vehicles' ground truth at the end."""
     micro = micro if micro is not None else MicroStats()
     counts = recorder.counts()
     total = len(recorder.tasks)
@@ -82,7 +89,8 @@ def demo_metrics(
         completion_rate=counts["completed"] / total if total else 0.0,
         energy_wh=energy_wh,
         failure_rate=counts["failed"] / total if total else 0.0,
-        vehicles_lost=vehicles_lost,
+        vehicles_lost=vehicles_crashed + vehicles_stranded,
+        vehicles_stranded=vehicles_stranded,
         tasks_total=total,
         tasks_completed=counts["completed"],
         tasks_failed=counts["failed"],
@@ -182,6 +190,7 @@ def summary_table(
         ("energy", f"{metrics.energy_wh:.0f} Wh", f"{sim.energy_wh:.0f} Wh"),
         ("makespan", f"{metrics.makespan_s / 60.0:.1f} min", f"{sim.makespan_s / 60.0:.1f} min"),
         ("vehicles lost", str(metrics.vehicles_lost), str(sim.vehicles_lost)),
+        ("of them stranded", str(metrics.vehicles_stranded), str(sim.vehicles_stranded)),
         ("charges", str(metrics.charges), str(sim.charges)),
         ("decisions", str(metrics.decisions), str(sim.decisions)),
         ("micro decisions", _kinds(metrics.micro_decisions), _kinds(sim_micro_decisions or {})),

@@ -39,6 +39,7 @@ from rich.live import Live
 import mavlink_bridge as mb
 from mavlink_bridge.state import VehicleState
 from mock_vehicle.geo import GeoOrigin
+from mock_vehicle.px4.flight_record import FlightRecord
 from mock_vehicle.scenarios import Scenario, generate
 from policies import registry
 from policies.interface import Policy
@@ -90,6 +91,8 @@ class DemoResult:
     interrupted: bool = False
     finished_by: str = ""
     """One of: all tasks terminal, horizon, interrupted."""
+    flight_records: dict[str, FlightRecord] = field(default_factory=dict)
+    """What each vehicle actually flew, by name (the mock's ground truth)."""
 
 
 # ---- entry points -------------------------------------------------------------------------------
@@ -166,7 +169,9 @@ async def run_demo(
     console.print(
         f"finished by: {finished_by}; wrote {', '.join(str(p) for p in files.values())}", highlight=False
     )
-    return DemoResult(info, metrics, sim, files, finished_by == "interrupted", finished_by)
+    return DemoResult(
+        info, metrics, sim, files, finished_by == "interrupted", finished_by, run.flight_records
+    )
 
 
 # ---- one episode through the whole chain ------------------------------------------------------------
@@ -202,6 +207,8 @@ class EpisodeRun:
     loop_lag_s: dict[str, float]
     """How late the event loop woke: p50, p99, max (wall seconds)."""
     loop_lag_p99_s: float
+    flight_records: dict[str, FlightRecord] = field(default_factory=dict)
+    """What each vehicle actually flew, by name (`FleetThread.records`)."""
 
 
 Show = Callable[[LiveView], contextlib.AbstractContextManager[Live]]
@@ -294,7 +301,7 @@ async def run_episode(
             end_t = clock.now()
             wall_s = time.monotonic() - wall_start
             # The world's ground truth at the end, before the vehicles fly on through the shutdown.
-            energy_wh, crashed = fleet.energy_wh(), fleet.crashed()
+            energy_wh, crashed, stranded = fleet.energy_wh(), fleet.crashed(), fleet.stranded()
             micro = daemon.micro_exec.stats.snapshot() if daemon.micro_exec is not None else None
             recorder.sample(_states(daemon))
             recorder.finish(end_t, finished_by)
@@ -308,12 +315,15 @@ async def run_episode(
     metrics = demo_metrics(
         recorder,
         energy_wh=energy_wh,
-        vehicles_lost=len(crashed),
+        vehicles_crashed=len(crashed),
+        vehicles_stranded=len(stranded),
         end_time_s=end_t,
         wall_s=wall_s,
         micro=micro,
     )
-    return EpisodeRun(info, recorder, metrics, end_t, finished_by, lag.summary(), lag.quantile(0.99))
+    return EpisodeRun(
+        info, recorder, metrics, end_t, finished_by, lag.summary(), lag.quantile(0.99), fleet.records()
+    )
 
 
 # ---- setting up -----------------------------------------------------------------------------------
