@@ -2,10 +2,20 @@
 
 A field a client leaves out keeps the vehicle's current value, as in PX4's
 `mavlink_receiver` and navigator: NaN in a COMMAND_LONG parameter, and
-INT32_MAX in COMMAND_INT's x / y (QGroundControl's "change altitude" is a
-DO_REPOSITION with x = y = INT32_MAX: same place, new altitude). A COMMAND_INT
-with x = y = 0 is also read as "no position" — no client means the Gulf of
-Guinea. The flight state machine in `vehicle.py` carries the commands out.
+INT32_MAX in both of COMMAND_INT's x and y (QGroundControl's "change
+altitude" is a DO_REPOSITION with x = y = INT32_MAX: same place, new
+altitude). A COMMAND_INT with x = y = 0 is also read as "no position" — no
+client means the Gulf of Guinea.
+
+What PX4 refuses is refused (DENIED, with a STATUSTEXT, nothing flown): its
+receiver's checks for a float sent in the wrong message (a COMMAND_INT whose
+x and y are both a NaN's bit pattern as an integer, a COMMAND_LONG whose
+param5 and param6 are both INT32_MAX as a float), and, so that the mock never
+flies toward a place that is not one, a command that goes somewhere
+(`POSITION_COMMANDS`) with a latitude outside ±90°, a longitude outside ±180°
+(one of x / y at INT32_MAX is such a coordinate, 214.7°) or an altitude
+outside the mission items' range (`mission.MIN_ALT_M`…`MAX_ALT_M`). The
+flight state machine in `vehicle.py` carries the commands out.
 """
 
 from __future__ import annotations
@@ -20,7 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.codec import MavMessage
 from mock_vehicle.px4 import streams
-from mock_vehicle.px4.mission import RELATIVE_FRAMES
+from mock_vehicle.px4.mission import MAX_ALT_M, MIN_ALT_M, NAN_AS_INT32, RELATIVE_FRAMES
 from mock_vehicle.px4.modes import Px4Mode
 
 if TYPE_CHECKING:
@@ -31,6 +41,15 @@ log = logging.getLogger(__name__)
 M = mavlink2
 INT32_MAX: Final = 2**31 - 1
 FORCE_MAGIC: Final = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
+# Commands that send the vehicle somewhere: their coordinates and altitude must be ones.
+POSITION_COMMANDS: Final = frozenset(
+    {
+        M.MAV_CMD_DO_REPOSITION,
+        M.MAV_CMD_NAV_TAKEOFF,
+        M.MAV_CMD_NAV_LAND,
+        M.MAV_CMD_NAV_LOITER_UNLIM,
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -42,6 +61,7 @@ class CommandArgs:
     lon_deg: float = math.nan
     z_m: float = math.nan
     frame: int = M.MAV_FRAME_GLOBAL
+    refusal: str | None = None  # why the message itself is refused, whatever the command
 
     @property
     def has_position(self) -> bool:
@@ -60,19 +80,37 @@ class CommandArgs:
         return cls((p[0], p[1], p[2], p[3]), lat_deg, lon_deg, z_m, frame)
 
 
-def _coordinate_e7(value: int) -> float:
-    return math.nan if value == INT32_MAX else value / 1e7
+def _is_int32_max(value: float) -> bool:
+    # A float32 holds INT32_MAX as 2**31: either is COMMAND_INT's "not given" in the wrong message.
+    return math.isclose(value, 2.0**31, rel_tol=1e-7)
 
 
 def decode(msg: MavMessage) -> CommandArgs:
     """The arguments of a COMMAND_LONG or COMMAND_INT."""
     p = (msg.param1, msg.param2, msg.param3, msg.param4)
     if msg.get_type() == "COMMAND_INT":
-        lat, lon = _coordinate_e7(msg.x), _coordinate_e7(msg.y)
-        if msg.x == 0 and msg.y == 0:
-            lat = lon = math.nan
-        return CommandArgs(p, lat, lon, msg.z, msg.frame)
+        x, y = int(msg.x), int(msg.y)
+        if x in NAN_AS_INT32 and y in NAN_AS_INT32:  # a NaN sent as an integer: not a place, not "keep"
+            return CommandArgs(p, frame=msg.frame, refusal="x/y are a NaN sent as integers")
+        if (x, y) in ((INT32_MAX, INT32_MAX), (0, 0)):
+            return CommandArgs(p, math.nan, math.nan, msg.z, msg.frame)
+        return CommandArgs(p, x / 1e7, y / 1e7, msg.z, msg.frame)
+    if _is_int32_max(msg.param5) and _is_int32_max(msg.param6):
+        # COMMAND_INT's "not given" sent in a COMMAND_LONG: not a place either.
+        return CommandArgs(p, refusal="param5/param6 are INT32_MAX sent as floats")
     return CommandArgs(p, msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL)
+
+
+def invalid_place(a: CommandArgs) -> str | None:
+    """Why these coordinates or this altitude are not a place to fly to; None when they are
+    (or are not given)."""
+    if math.isfinite(a.lat_deg) and not -90.0 <= a.lat_deg <= 90.0:
+        return f"latitude {a.lat_deg:g} out of range"
+    if math.isfinite(a.lon_deg) and not -180.0 <= a.lon_deg <= 180.0:
+        return f"longitude {a.lon_deg:g} out of range"
+    if math.isfinite(a.z_m) and not MIN_ALT_M <= a.z_m <= MAX_ALT_M:
+        return f"altitude {a.z_m:g} m out of range"
+    return None
 
 
 def as_int(value: float, default: int = 0) -> int:
@@ -85,6 +123,11 @@ Handler = Callable[["MockVehicle", CommandArgs, list[MavMessage]], int]
 
 def execute(v: MockVehicle, cmd: int, args: CommandArgs, follow_up: list[MavMessage]) -> int:
     """Carry out one command; the MAV_RESULT. Messages to send after the ACK go to follow_up."""
+    refusal = args.refusal or (invalid_place(args) if cmd in POSITION_COMMANDS else None)
+    if refusal is not None:
+        log.info("%s: command %d denied: %s", v.setup.name, cmd, refusal)
+        v.statustext(M.MAV_SEVERITY_CRITICAL, f"Command {cmd} denied: {refusal}")
+        return M.MAV_RESULT_DENIED
     handler = _HANDLERS.get(cmd)
     if handler is None:
         return M.MAV_RESULT_UNSUPPORTED

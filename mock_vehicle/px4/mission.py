@@ -9,6 +9,14 @@ client never answers is re-sent after `REQUEST_TIMEOUT_S`, up to
 ends the upload with the specific MAV_MISSION_RESULT. Downloads echo the
 stored items unchanged. Mission, fence and rally plans are kept apart; only
 the mission is flown.
+
+Coordinates: x = y = 0, and x = y = INT32_MAX (MAVLink's "not given"; NaN in
+both of a MISSION_ITEM's x and y), give no place: the item is flown where the
+vehicle is. Anything else must be a place: a latitude outside ±90° (a NaN's
+bit pattern sent as an integer reads as 214°) is INVALID_PARAM5_X, a
+longitude outside ±180° INVALID_PARAM6_Y, an altitude outside
+`MIN_ALT_M`…`MAX_ALT_M`, or below home for an item flown at its altitude,
+INVALID_PARAM7. The vehicle never flies toward a coordinate that is not one.
 """
 
 from __future__ import annotations
@@ -28,6 +36,20 @@ M = mavlink2
 MAX_ITEMS = 500
 REQUEST_TIMEOUT_S = 0.5
 REQUEST_RETRIES = 5
+MIN_ALT_M = -500.0  # the altitudes (z, in the item's frame) an item or command may give
+MAX_ALT_M = 10000.0
+INT32_MAX = 2**31 - 1
+# A float's NaN sent in an integer field: float64's high word, float32's quiet NaN. Both read as
+# latitudes of about 214°, never a place.
+NAN_AS_INT32 = frozenset({0x7FF80000, 0x7FC00000})
+
+# Items flown to their altitude: that altitude must not be below home.
+FLOWN_AT_ALTITUDE = {
+    M.MAV_CMD_NAV_WAYPOINT,
+    M.MAV_CMD_NAV_LOITER_UNLIM,
+    M.MAV_CMD_NAV_LOITER_TURNS,
+    M.MAV_CMD_NAV_LOITER_TIME,
+}
 
 # Frames the mock flies: global with altitude relative to home or AMSL, int or float.
 RELATIVE_FRAMES = {M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
@@ -72,7 +94,8 @@ class StoredItem:
 
     @property
     def has_position(self) -> bool:
-        return self.frame in POSITION_FRAMES and not (self.x == 0 and self.y == 0)
+        """False for x = y = 0 and x = y = INT32_MAX: no place given, the vehicle's own."""
+        return self.frame in POSITION_FRAMES and (self.x, self.y) not in ((0, 0), (INT32_MAX, INT32_MAX))
 
 
 class BadItemError(ValueError):
@@ -81,6 +104,16 @@ class BadItemError(ValueError):
     def __init__(self, result: int) -> None:
         super().__init__(f"bad mission item (MAV_MISSION_RESULT {result})")
         self.result = result
+
+
+def _float_field(value: float, frame: int, error: int) -> int:
+    """A MISSION_ITEM x or y as MISSION_ITEM_INT carries it (degE7 in global frames)."""
+    if not math.isfinite(value):
+        raise BadItemError(error)
+    stored = int(round(value * 1e7)) if frame in POSITION_FRAMES else int(value)
+    if not -INT32_MAX - 1 <= stored <= INT32_MAX:
+        raise BadItemError(error)  # no int32 holds it: no coordinate either
+    return stored
 
 
 def _from_message(msg: MavMessage) -> StoredItem:
@@ -100,14 +133,13 @@ def _from_message(msg: MavMessage) -> StoredItem:
             msg.z,
             getattr(msg, "mission_type", 0),
         )
-    # MISSION_ITEM: float degrees in global frames.
-    if not math.isfinite(msg.x):
-        raise BadItemError(M.MAV_MISSION_INVALID_PARAM5_X)
-    if not math.isfinite(msg.y):
-        raise BadItemError(M.MAV_MISSION_INVALID_PARAM6_Y)
-    is_global = msg.frame in POSITION_FRAMES
-    x = int(round(msg.x * 1e7)) if is_global else int(msg.x)
-    y = int(round(msg.y * 1e7)) if is_global else int(msg.y)
+    # MISSION_ITEM: float degrees in global frames; NaN in both x and y is "not given", stored as
+    # MISSION_ITEM_INT says it (INT32_MAX), one NaN alone is a bad coordinate.
+    if math.isnan(msg.x) and math.isnan(msg.y):
+        x = y = INT32_MAX
+    else:
+        x = _float_field(msg.x, msg.frame, M.MAV_MISSION_INVALID_PARAM5_X)
+        y = _float_field(msg.y, msg.frame, M.MAV_MISSION_INVALID_PARAM6_Y)
     return StoredItem(
         msg.seq,
         msg.frame,
@@ -126,8 +158,9 @@ def _from_message(msg: MavMessage) -> StoredItem:
     )
 
 
-def validate_item(item: StoredItem, max_speed_m_s: float) -> int:
-    """MAV_MISSION_ACCEPTED, or the specific error for this item."""
+def validate_item(item: StoredItem, max_speed_m_s: float, home_alt_m: float = 0.0) -> int:
+    """MAV_MISSION_ACCEPTED, or the specific error for this item. `home_alt_m`: AMSL of home,
+    below which an item flown at its altitude may not go."""
     cmd = item.command
     finite = all(
         math.isfinite(v) or math.isnan(v) for v in (item.param1, item.param2, item.param3, item.param4)
@@ -137,13 +170,16 @@ def validate_item(item: StoredItem, max_speed_m_s: float) -> int:
     if cmd in NAV_WITH_POSITION:
         if item.frame not in POSITION_FRAMES:
             return M.MAV_MISSION_UNSUPPORTED_FRAME
-        lat, lon = item.lat_deg, item.lon_deg
-        if not -90.0 <= lat <= 90.0:
-            return M.MAV_MISSION_INVALID_PARAM5_X
-        if not -180.0 <= lon <= 180.0:
-            return M.MAV_MISSION_INVALID_PARAM6_Y
-        if not (math.isfinite(item.z) and -500.0 <= item.z <= 10000.0):
+        if item.has_position:  # no place given (0/0, INT32_MAX/INT32_MAX): the vehicle's own
+            if not -90.0 <= item.lat_deg <= 90.0:
+                return M.MAV_MISSION_INVALID_PARAM5_X
+            if not -180.0 <= item.lon_deg <= 180.0:
+                return M.MAV_MISSION_INVALID_PARAM6_Y
+        if not (math.isfinite(item.z) and MIN_ALT_M <= item.z <= MAX_ALT_M):
             return M.MAV_MISSION_INVALID_PARAM7
+        height_m = item.z if item.frame in RELATIVE_FRAMES else item.z - home_alt_m
+        if cmd in FLOWN_AT_ALTITUDE and height_m < 0.0:
+            return M.MAV_MISSION_INVALID_PARAM7  # below home: into the ground (relative 0 keeps)
     if cmd == M.MAV_CMD_NAV_WAYPOINT:
         if item.param1 < 0.0:
             return M.MAV_MISSION_INVALID_PARAM1  # hold time
@@ -183,11 +219,13 @@ class MissionServer:
         max_speed_m_s: float,
         on_mission_replaced: Callable[[], None],
         nack_upload: Callable[[], int | None],
+        home_alt_m: float = 0.0,
     ) -> None:
         self._mav = mav
         self._send = send
         self._clock = clock_s
         self.max_speed_m_s = max_speed_m_s
+        self.home_alt_m = home_alt_m
         self._on_mission_replaced = on_mission_replaced
         self._nack_upload = nack_upload
         self.plans: dict[int, list[StoredItem]] = {
@@ -285,7 +323,7 @@ class MissionServer:
             self._ack(partner, err.result, mtype)
             return
         result = (
-            validate_item(item, self.max_speed_m_s)
+            validate_item(item, self.max_speed_m_s, self.home_alt_m)
             if mtype == M.MAV_MISSION_TYPE_MISSION
             else M.MAV_MISSION_ACCEPTED
         )
@@ -318,7 +356,10 @@ class MissionServer:
             self._send(self._mav.mission_item_int_encode(*head, *params, it.x, it.y, it.z, mtype))
             return
         scale = 1e-7 if it.frame in POSITION_FRAMES else 1.0  # MISSION_ITEM: float degrees
-        self._send(self._mav.mission_item_encode(*head, *params, it.x * scale, it.y * scale, it.z, mtype))
+        x, y = it.x * scale, it.y * scale
+        if (it.x, it.y) == (INT32_MAX, INT32_MAX):
+            x = y = math.nan  # "not given", as a float says it
+        self._send(self._mav.mission_item_encode(*head, *params, x, y, it.z, mtype))
 
     def poll(self) -> None:
         """Re-send a request the client has not answered; give up after the retries."""

@@ -194,6 +194,7 @@ class MockVehicle:
             spec.max_airspeed_m_s,
             self._mission_replaced,
             lambda: self.faults.nack_code if self.faults.take_nack() else None,
+            home_alt_m=self.geo.alt_m,  # home is on the ground at the origin's altitude
         )
         self.record = FlightRecord(self.sysid, setup.name)  # what it flew (flight_record.py)
         self._record_ground()
