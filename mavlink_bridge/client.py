@@ -116,6 +116,7 @@ class Vehicle:
         self._battery_level = 0
         self._last_reached: int | None = None
         self.messages_received = 0
+        self._now_s = time.monotonic()
 
     def __repr__(self) -> str:
         s = self._state
@@ -179,6 +180,7 @@ class Vehicle:
 
     def _handle(self, msg: MavMessage, kind: str) -> None:
         self.messages_received += 1
+        self._now_s = time.monotonic()  # the receive time the handlers stamp their fields with
         handler = _TELEMETRY.get(kind)
         if handler is not None:
             handler(self, msg)
@@ -205,7 +207,11 @@ class Vehicle:
         armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
         name = _mode_name(msg.custom_mode)
         old = self._update(
-            armed=armed, mode=name, custom_mode=msg.custom_mode, system_status=msg.system_status
+            armed=armed,
+            mode=name,
+            custom_mode=msg.custom_mode,
+            system_status=msg.system_status,
+            heartbeat_at_s=self._now_s,
         )
         if armed != old.armed:
             self._emit(EventKind.ARMED if armed else EventKind.DISARMED)
@@ -240,13 +246,15 @@ class Vehicle:
             vel_east_m_s=msg.vy / 100.0,
             vel_down_m_s=msg.vz / 100.0,
             heading_deg=NAN if msg.hdg == 65535 else msg.hdg / 100.0,
+            position_at_s=self._now_s,
+            position_boot_ms=int(msg.time_boot_ms),
             **self._boot_time(int(msg.time_boot_ms)),
         )
         self._told_reboots(old)
 
     def _on_extended_sys_state(self, msg: MavMessage) -> None:
         landed = LANDED_FROM_MAVLINK.get(msg.landed_state, LandedState.UNKNOWN)
-        old = self._update(landed_state=landed)
+        old = self._update(landed_state=landed, landed_at_s=self._now_s)
         was_air, is_air = old.in_air, self._state.in_air
         if is_air and not was_air:
             self._emit(EventKind.IN_AIR)
@@ -266,6 +274,7 @@ class Vehicle:
             changes["battery_remaining_pct"] = (
                 float(msg.battery_remaining) if msg.battery_remaining >= 0 else NAN
             )
+            changes["battery_at_s"] = self._now_s
         self._update(**changes)
         if not self._seen_battery_status:
             self._battery_events(self._state.battery_remaining_pct, 0)
@@ -279,6 +288,7 @@ class Vehicle:
             battery_current_a=msg.current_battery / 100.0 if msg.current_battery >= 0 else NAN,
             battery_remaining_pct=remaining,
             battery_charge_state=msg.charge_state,
+            battery_at_s=self._now_s,
         )
         self._battery_events(remaining, msg.charge_state)
 
@@ -306,7 +316,12 @@ class Vehicle:
 
     def _on_mission_current(self, msg: MavMessage) -> None:
         state = getattr(msg, "mission_state", 0)
-        old = self._update(mission_seq=msg.seq, mission_total=getattr(msg, "total", 0), mission_state=state)
+        old = self._update(
+            mission_seq=msg.seq,
+            mission_total=getattr(msg, "total", 0),
+            mission_state=state,
+            mission_at_s=self._now_s,
+        )
         if state == M.MISSION_STATE_COMPLETE and old.mission_state != M.MISSION_STATE_COMPLETE:
             self._emit(EventKind.MISSION_COMPLETE)
         if state != M.MISSION_STATE_COMPLETE and old.mission_state == M.MISSION_STATE_COMPLETE:

@@ -66,6 +66,14 @@ class VehicleState:
     wind_east_m_s: float = math.nan
     wind_var_horiz_m2_s2: float = math.nan
     last_heard_s: float = 0.0  # monotonic clock
+    # When each group of fields was last reported (monotonic clock; NaN: never). A reading is
+    # only as good as its age: the daemon's staleness rules (scheduler/freshness.py) read these.
+    position_at_s: float = math.nan  # GLOBAL_POSITION_INT: lat/lon/alt, velocities, heading
+    position_boot_ms: int = -1  # that report's own time (the autopilot's clock, time_boot_ms)
+    battery_at_s: float = math.nan  # BATTERY_STATUS (or SYS_STATUS until one is seen)
+    landed_at_s: float = math.nan  # EXTENDED_SYS_STATE: landed_state
+    mission_at_s: float = math.nan  # MISSION_CURRENT
+    heartbeat_at_s: float = math.nan  # HEARTBEAT: armed, mode
     link_up: bool = True
     # The autopilot's clock (time_boot_ms of GLOBAL_POSITION_INT and SYSTEM_TIME), and how many
     # times it went back since the link first heard the vehicle: a reboot, however quick.

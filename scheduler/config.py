@@ -451,9 +451,31 @@ class ThresholdsConfig(_Model):
     command_timeouts_out_of_service: Annotated[int, Field(ge=1)] = 8  # unanswered in a row
     command_retry_backoff_s: PositiveFloat = 5.0  # first pause after an unanswered one; doubles
     heartbeat_timeout_s: PositiveFloat = 3.0
+    # Readings and their age (scheduler/freshness.py), in mission seconds: older than this, a
+    # vehicle is not dispatchable (and in the air with a silent battery, sent to charge).
+    battery_max_age_s: PositiveFloat = 30.0
+    position_max_age_s: PositiveFloat = 10.0
+    # PX4's battery failsafe as the daemon assumes it when a vehicle does not answer for its
+    # BAT_CRIT_THR / BAT_EMERGEN_THR parameters (PX4's defaults); read from each vehicle otherwise.
+    failsafe_critical_pct: Percent = 7.0
+    failsafe_emergency_pct: Percent = 5.0
+    # In the air, a vehicle whose charge on arrival at its best station (estimated with this
+    # margin on the energy) would be within `reach_margin_pct` of its own critical threshold
+    # is sent there now, before PX4's failsafe returns it home or lands it in the field.
+    reach_margin_pct: Annotated[float, Field(ge=0.0, lt=50.0)] = 2.0
+    reach_energy_margin: Annotated[float, Field(ge=1.0, le=3.0)] = 1.2
+    # A vehicle not seen over its task within factor × its expected leg + slack (mission s)
+    # loses the task (no progress: it acknowledges everything and crawls).
+    progress_timeout_factor: Annotated[float, Field(ge=1.0)] = 2.0
+    progress_timeout_slack_s: Annotated[float, Field(ge=0.0)] = 60.0
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:
+        if self.failsafe_emergency_pct > self.failsafe_critical_pct:
+            raise ValueError(
+                f"failsafe_emergency_pct ({self.failsafe_emergency_pct}) must not exceed "
+                f"failsafe_critical_pct ({self.failsafe_critical_pct})"
+            )
         if self.battery_reserve_pct > self.battery_critical_pct:
             raise ValueError(
                 f"battery_reserve_pct ({self.battery_reserve_pct}) must not exceed "

@@ -42,8 +42,11 @@ from collections.abc import Callable, Coroutine, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
+import numpy as np
+
 import mavlink_bridge as mb
 from mock_vehicle.physics.battery import usable_capacity_wh
+from policies.estimates import leg_durations_s, spec_costs
 from policies.interface import (
     Charge,
     FleetArrays,
@@ -58,9 +61,11 @@ from policies.interface import (
     VehicleStatus,
     VehicleView,
 )
+from policies.micro import MAX_HOVERS_PER_LEG, MICRO_HOVER_S
 from policies.registry import load as load_policy
 from scheduler.bus import BusAuthError, BusError, MqttBus
 from scheduler.config import DaemonConfig, VehicleEntry
+from scheduler.freshness import FreshnessRules, age_s, estimated_soc, stale_reason
 from scheduler.micro_exec import MicroExecutor, fleet_wind
 from scheduler.mqtt_api import (
     DecisionMsg,
@@ -87,6 +92,7 @@ from scheduler.supervisor import (
     OverrideKind,
     StationFacts,
     VehicleFacts,
+    arrival_soc,
     is_transient,
     retry_backoff_s,
     safety_override,
@@ -111,10 +117,13 @@ TERMINAL = {TaskState.COMPLETED, TaskState.FAILED, TaskState.EXPIRED, TaskState.
 class JobAborted(Exception):  # noqa: N818 - control flow inside a job
     """A job that cannot go on; its task fails (`fail_task`) or goes back to the pool."""
 
-    def __init__(self, reason: str, fail_task: bool = False) -> None:
+    def __init__(self, reason: str, fail_task: bool = False, vehicle_fault: bool = False) -> None:
         super().__init__(reason)
         self.reason = reason
         self.fail_task = fail_task
+        # The vehicle's own doing (it claimed what it was not seen to do, or made no progress):
+        # counted as a refusal, so a vehicle that keeps at it is put out of service.
+        self.vehicle_fault = vehicle_fault
 
 
 @dataclass
@@ -124,6 +133,29 @@ class Job:
     station_id: str | None = None
     target_soc: float = 0.95
     task: asyncio.Task[None] | None = None
+
+
+@dataclass(frozen=True)
+class VehicleFailsafe:
+    """A vehicle's own battery failsafe (PX4: BAT_LOW_THR, BAT_CRIT_THR, BAT_EMERGEN_THR,
+    COM_LOW_BAT_ACT), in %, and where the figures came from ("vehicle" or "config")."""
+
+    low_pct: float
+    critical_pct: float
+    emergency_pct: float
+    action: int
+    source: str
+
+
+FAILSAFE_PARAMS_TIMEOUT_S = 5.0
+# The policies' reserve on arrival is kept at least this far above a vehicle's BAT_CRIT_THR.
+PLANNING_MARGIN_PCT = 1.0
+# A mission that ended before the vehicle was reported at the task: wait this long (wall s) for
+# reports at least POSITION_SETTLE_WALL_S newer than the last one (it may still be braking).
+END_POSITION_WAIT_S = 2.0
+POSITION_SETTLE_WALL_S = 0.3
+# A service seen for its time less this (mission s) still counts (position reports come in steps).
+SERVICE_TOLERANCE_S = 2.0  # wall seconds for the four parameter reads at attach
 
 
 @dataclass
@@ -139,6 +171,7 @@ class TrackedVehicle:
     published: tuple[object, ...] = field(default_factory=tuple)
     last_event_s: float | None = None  # monotonic time of the last event that ended a job
     recovering: bool = True  # until we know what it was doing before a restart: not free
+    failsafe: VehicleFailsafe | None = None  # its battery failsafe, read at attach
 
     @property
     def id(self) -> str:
@@ -201,6 +234,9 @@ class Daemon:
         self.intake_counts: dict[str, int] = {"accepted": 0, "duplicate": 0, "rejected": 0, "overloaded": 0}
         # The policy's micro level, if it has one, flies every job's leg (scheduler/micro_exec.py).
         self.micro_exec = MicroExecutor.for_daemon(self)
+        th = config.thresholds
+        self.freshness = FreshnessRules(th.battery_max_age_s, th.position_max_age_s)
+        self._costs = spec_costs(config.vehicle_spec)
 
     # ---- clock ----
 
@@ -210,6 +246,49 @@ class Daemon:
 
     def wall_seconds(self, mission_s: float) -> float:
         return mission_s / self.config.time_scale
+
+    # ---- readings (scheduler/freshness.py) ----
+
+    def capacity_wh(self, tv: TrackedVehicle) -> float:
+        return usable_capacity_wh(self.config.vehicle_spec.battery, tv.entry.state_of_health)
+
+    def soc_estimate(self, tv: TrackedVehicle) -> float:
+        """The vehicle's state of charge now (0–1): its last report less what it drew since."""
+        s = tv.state
+        if s is None:
+            return math.nan
+        return estimated_soc(
+            s,
+            time.monotonic(),
+            self.config.time_scale,
+            capacity_wh=self.capacity_wh(tv),
+            battery=self.config.vehicle_spec.battery,
+            hover_drain_w=self._costs.hover_w,
+        )
+
+    def stale_reason(self, tv: TrackedVehicle) -> str | None:
+        s = tv.state
+        if s is None:
+            return "not heard yet"
+        return stale_reason(s, time.monotonic(), self.config.time_scale, self.freshness)
+
+    def _failsafe(self, tv: TrackedVehicle) -> VehicleFailsafe:
+        if tv.failsafe is not None:
+            return tv.failsafe
+        th = self.config.thresholds
+        return VehicleFailsafe(
+            th.battery_critical_pct, th.failsafe_critical_pct, th.failsafe_emergency_pct, 3, "config"
+        )
+
+    def planning_soc(self, tv: TrackedVehicle) -> float:
+        """The charge the policy is shown: the estimate, lowered by however far the vehicle's own
+        return threshold (BAT_CRIT_THR) sits above `battery_reserve_pct − 1` — every policy keeps
+        that reserve on arrival (greedy's and the solvers' 8 %), and it must stay at least a
+        point above the level at which PX4 turns the vehicle home by itself."""
+        soc = self.soc_estimate(tv)
+        floor_pct = self._failsafe(tv).critical_pct + PLANNING_MARGIN_PCT
+        shift_pct = max(0.0, floor_pct - self.config.thresholds.battery_reserve_pct)
+        return max(0.0, soc - shift_pct / 100.0) if not math.isnan(soc) else soc
 
     # ---- lifecycle ----
 
@@ -333,6 +412,8 @@ class Daemon:
         if tv.vehicle is None:
             return
         log.info("vehicle %s attached", tv.id)
+        tv.failsafe = await self._read_failsafe(tv.vehicle)
+        self._check_failsafe(tv, tv.failsafe)
         try:
             await self._recover(tv)
         except Exception:  # the vehicle must still be served: log it, carry on without recovery
@@ -352,6 +433,40 @@ class Daemon:
                 self._wake.set()
             if self._stopped.is_set():
                 return
+
+    async def _read_failsafe(self, vehicle: mb.Vehicle) -> VehicleFailsafe:
+        """The vehicle's battery failsafe from its parameters; the config's figures when it does
+        not answer (a vehicle that is not PX4, a lossy link)."""
+        th = self.config.thresholds
+        try:
+            async with asyncio.timeout(FAILSAFE_PARAMS_TIMEOUT_S):
+                low = await vehicle.get_param("BAT_LOW_THR")
+                crit = await vehicle.get_param("BAT_CRIT_THR")
+                emerg = await vehicle.get_param("BAT_EMERGEN_THR")
+                action = await vehicle.get_param("COM_LOW_BAT_ACT")
+        except (mb.BridgeError, TimeoutError) as err:
+            log.warning(
+                "vehicle %d: battery failsafe parameters not read (%s); assuming return at %g %% and "
+                "landing at %g %% (thresholds.failsafe_*)",
+                vehicle.system_id, err or "no answer", th.failsafe_critical_pct, th.failsafe_emergency_pct,
+            )  # fmt: skip
+            return VehicleFailsafe(
+                th.battery_critical_pct, th.failsafe_critical_pct, th.failsafe_emergency_pct, 3, "config"
+            )
+        return VehicleFailsafe(low * 100.0, crit * 100.0, emerg * 100.0, int(action), "vehicle")
+
+    def _check_failsafe(self, tv: TrackedVehicle, fs: VehicleFailsafe) -> None:
+        th = self.config.thresholds
+        log.info(
+            "vehicle %s: battery failsafe (%s) low %.0f %%, return %.0f %%, land %.0f %%, action %d",
+            tv.id, fs.source, fs.low_pct, fs.critical_pct, fs.emergency_pct, fs.action,
+        )  # fmt: skip
+        if th.battery_critical_pct <= fs.critical_pct:
+            log.warning(
+                "vehicle %s: the daemon sends vehicles to charge at %g %% (thresholds.battery_critical_pct), "
+                "at or below the vehicle's own return threshold %.0f %%: PX4 will act first",
+                tv.id, th.battery_critical_pct, fs.critical_pct,
+            )  # fmt: skip
 
     async def _recover(self, tv: TrackedVehicle) -> None:
         """After a restart: keep following a task this vehicle is still flying, finish one it
@@ -788,6 +903,7 @@ class Daemon:
             and s.link_up
             and not math.isnan(s.lat_deg)
             and not math.isnan(s.battery_remaining_pct)
+            and self.stale_reason(tv) is None
         )
 
     def _expire(self, now: float) -> None:
@@ -808,29 +924,56 @@ class Daemon:
                     task, TaskState.FAILED, task.vehicle_id, "deadline passed before the service ended"
                 )
 
+    def _vehicle_facts(
+        self, tv: TrackedVehicle, s: mb.VehicleState, wind: tuple[float, float]
+    ) -> VehicleFacts:
+        """What the supervisor rules on: the estimated charge, the age of the battery reading,
+        and the charge on arrival at the station the vehicle reaches with the most left."""
+        east, north = self._local(s)
+        soc = self.soc_estimate(tv)
+        arrival_pct, arrival_id = math.nan, None
+        if s.in_air and self.stations and not math.isnan(east) and not math.isnan(soc):
+            ids = list(self.stations)
+            left = arrival_soc(
+                soc, east, north,
+                np.array([self.stations[i][1] for i in ids]), np.array([self.stations[i][2] for i in ids]),
+                self._costs, self.capacity_wh(tv), *wind, self.config.thresholds.reach_energy_margin,
+            )  # fmt: skip
+            best = int(np.argmax(left))
+            arrival_pct, arrival_id = float(left[best]) * 100.0, ids[best]
+        battery_age_s = age_s(s.battery_at_s, time.monotonic(), self.config.time_scale)
+        return VehicleFacts(
+            tv.id,
+            s.link_up,
+            tv.in_service,
+            s.in_air,
+            soc * 100.0,
+            east,
+            north,
+            tv.job is not None and tv.job.kind == "charge",
+            tv.failures,
+            at_station=not s.in_air and self._at_station(tv) is not None,
+            consecutive_timeouts=tv.timeouts,
+            battery_stale=battery_age_s > self.freshness.battery_max_age_s,
+            arrival_pct=arrival_pct,
+            arrival_station_id=arrival_id,
+            failsafe_critical_pct=self._failsafe(tv).critical_pct,
+        )
+
     def _supervise(self) -> None:
         stations = self._station_facts()
         th = self.config.thresholds
+        wind_e, wind_n, _ = fleet_wind(tv.state for tv in self.vehicles.values())
         for tv in self.vehicles.values():
             s = tv.state
             if s is None:
                 continue
-            facts = VehicleFacts(
-                tv.id,
-                s.link_up,
-                tv.in_service,
-                s.in_air,
-                s.battery_remaining_pct,
-                *self._local(s),
-                tv.job is not None and tv.job.kind == "charge",
-                tv.failures,
-                at_station=not s.in_air and self._at_station(tv) is not None,
-                consecutive_timeouts=tv.timeouts,
-            )
+            facts = self._vehicle_facts(tv, s, (wind_e, wind_n))
             ruling = safety_override(
                 facts, stations, battery_critical_pct=th.battery_critical_pct,
                 failures_out_of_service=th.command_failures_out_of_service,
                 timeouts_out_of_service=th.command_timeouts_out_of_service,
+                reach_margin_pct=th.reach_margin_pct,
             )  # fmt: skip
             if ruling is None:
                 continue
@@ -936,7 +1079,7 @@ class Daemon:
                     east,
                     north,
                     0.0 if not s.in_air else (s.rel_alt_m if not math.isnan(s.rel_alt_m) else 0.0),
-                    (s.battery_remaining_pct / 100.0) if not math.isnan(s.battery_remaining_pct) else 0.0,
+                    soc if not math.isnan(soc := self.planning_soc(tv)) else 0.0,
                     tv.entry.state_of_health,
                     usable_capacity_wh(spec.battery, tv.entry.state_of_health),
                     status,
@@ -1032,6 +1175,9 @@ class Daemon:
             raise
         except JobAborted as err:
             log.info("vehicle %s: job aborted: %s", tv.id, err.reason)
+            if err.vehicle_fault:
+                tv.failures += 1
+                log.warning("vehicle %s: %s (faults %d in a row)", tv.id, err.reason, tv.failures)
             task = self._held_by(job.task_id, tv) if job.task_id is not None else None
             if task is not None and err.fail_task and task.state not in TERMINAL:
                 self._set_state(task, TaskState.FAILED, tv.id, err.reason)
@@ -1078,39 +1224,159 @@ class Daemon:
             if not v.state.armed:
                 await v.arm()
             await v.start_mission()
+            started_at_s = time.monotonic()
         else:
             watch = MissionWatch(boot_count=v.state.boot_count)
-        # In progress once it is over the place, done when the mission completes.
-        deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
-        east, north = task.east_m, task.north_m
-        came_down = _came_down()
-
-        def there(s: mb.VehicleState) -> bool:
-            if math.isnan(s.lat_deg):
-                return False
-            e, n = self.config.to_local(s.lat_deg, s.lon_deg)
-            return math.hypot(e - east, n - north) <= NEAR_M and s.in_air
-
-        try:
-            await v.wait_until(
-                lambda s: watch.off_mission(s) is not None
-                or there(s)
-                or s.mission_state == MISSION_STATE_COMPLETE
-                or not s.link_up
-                or came_down(s),
-                max(deadline_wall, 0.1),
-            )
-        except TimeoutError:
-            raise JobAborted("deadline passed on the way", fail_task=True) from None
-        self._check_flying(v, watch, came_down)
+            started_at_s = -math.inf
+        # A MISSION_CURRENT heard before our start may still say the last mission is complete.
+        ended = _mission_ended_since(started_at_s)
+        # After a restart, the time since the store last heard of the task counts as service
+        # if the vehicle is over it when the service is watched (before this job writes anything).
+        credit_s = self._served_before_restart(tv, task) if resume else 0.0
+        await self._fly_to_task(tv, v, task, watch, ended)
         current = self._held_by(task.id, tv)
         if current is not None and current.state == TaskState.ASSIGNED:
             self._set_state(current, TaskState.IN_PROGRESS, tv.id, None)
-        deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
+        served_s = await self._watch_service(v, task, watch, ended, credit_s)
+        current = self._held_by(task.id, tv)
+        if current is not None and current.state == TaskState.IN_PROGRESS:
+            if self.mission_now() <= task.deadline_s + 1e-6:
+                note = f"seen over the task for {served_s:.0f} s of {task.service_s:.0f} s"
+                self._set_state(current, TaskState.COMPLETED, tv.id, note)
+            else:
+                self._set_state(current, TaskState.FAILED, tv.id, "service ended after the deadline")
+
+    def _over(self, task: StoredTask) -> Callable[[mb.VehicleState], bool]:
+        """Whether a state shows the vehicle in the air within `NEAR_M` of the task."""
+        east, north = task.east_m, task.north_m
+
+        def over(s: mb.VehicleState) -> bool:
+            if math.isnan(s.lat_deg) or not s.in_air:
+                return False
+            e, n = self.config.to_local(s.lat_deg, s.lon_deg)
+            return math.hypot(e - east, n - north) <= NEAR_M
+
+        return over
+
+    def _reached(self, task: StoredTask) -> Callable[[mb.VehicleState], bool]:
+        """Whether the vehicle has been seen at the task: a position report within `NEAR_M`, or
+        the straight flight between two consecutive reports in the air passing within it (at
+        a high time scale, or for a task with no service time, a vehicle flying through its
+        waypoint may be reported on either side of it only)."""
+        east, north = task.east_m, task.north_m
+        last: tuple[float, float] | None = None
+        seen = False  # once seen, seen
+
+        def reached(s: mb.VehicleState) -> bool:
+            nonlocal last, seen
+            if seen:
+                return True
+            if math.isnan(s.lat_deg) or not s.in_air:
+                last = None
+                return False
+            e, n = self.config.to_local(s.lat_deg, s.lon_deg)
+            prev, last = last, (e, n)
+            seen = math.hypot(e - east, n - north) <= NEAR_M or (
+                prev is not None and _segment_distance_m(prev, (e, n), (east, north)) <= NEAR_M
+            )
+            return seen
+
+        return reached
+
+    def _leg_budget_s(self, v: mb.Vehicle, task: StoredTask) -> float:
+        """Mission seconds the vehicle gets to be seen over its task before the task is taken
+        from it (no progress): `progress_timeout_factor` × its expected leg (climb, the way at
+        cruise in the mean wind, the micro level's hovers) + `progress_timeout_slack_s`."""
+        th, c = self.config.thresholds, self._costs
+        east, north = self._local(v.state)
+        if math.isnan(east):
+            return math.inf
+        we, wn, _ = fleet_wind(tv.state for tv in self.vehicles.values())
+        dur_s, _ = leg_durations_s(
+            np.array([east]), np.array([north]), np.array([task.east_m]), np.array([task.north_m]),
+            c.cruise_airspeed_m_s, we, wn,
+        )  # fmt: skip
+        expected_s = float(dur_s[0]) + c.cruise_alt_m / c.climb_rate_m_s + MAX_HOVERS_PER_LEG * MICRO_HOVER_S
+        return th.progress_timeout_factor * expected_s + th.progress_timeout_slack_s
+
+    async def _fly_to_task(
+        self,
+        tv: TrackedVehicle,
+        v: mb.Vehicle,
+        task: StoredTask,
+        watch: MissionWatch,
+        ended: Callable[[mb.VehicleState], bool],
+    ) -> None:
+        """Until the vehicle is seen over the task. A mission that ends (MISSION_CURRENT:
+        complete) without the vehicle seen there is not a completion: the vehicle's word is not
+        enough (the task goes back to the pool, counted against the vehicle)."""
+        over = self._reached(task)
+        came_down = _came_down()
+        until_deadline_s = task.deadline_s - self.mission_now()
+        budget_s = self._leg_budget_s(v, task)
         try:
             await v.wait_until(
                 lambda s: watch.off_mission(s) is not None
-                or s.mission_state == MISSION_STATE_COMPLETE
+                or over(s)
+                or ended(s)
+                or not s.link_up
+                or came_down(s),
+                max(self.wall_seconds(min(until_deadline_s, budget_s)), 0.1),
+            )
+        except TimeoutError:
+            if budget_s < until_deadline_s:
+                raise JobAborted(
+                    f"no progress: not over the task {budget_s:.0f} s after the start "
+                    f"(thresholds.progress_timeout_*)",
+                    vehicle_fault=True,
+                ) from None
+            raise JobAborted("deadline passed on the way", fail_task=True) from None
+        self._check_flying(v, watch, came_down)
+        if not over(v.state) and ended(v.state):
+            # MISSION_CURRENT may overtake the position report from the waypoint (no service
+            # time): PX4 holds where the mission ended, so the next reports show where that is.
+            heard_s = v.state.position_at_s
+            with contextlib.suppress(TimeoutError):
+                await v.wait_until(
+                    lambda s: over(s) or s.position_at_s > heard_s + POSITION_SETTLE_WALL_S,
+                    END_POSITION_WAIT_S,
+                )
+        if not over(v.state):  # the mission ended with the vehicle never seen at the task
+            raise JobAborted(
+                f"the vehicle reported its mission complete without being seen within {NEAR_M:g} m of "
+                "the task",
+                vehicle_fault=True,
+            )
+
+    def _served_before_restart(self, tv: TrackedVehicle, task: StoredTask) -> float:
+        """The service a resumed job is credited with, if its vehicle is over the task when the
+        daemon is back: the mission seconds since the store's last record of the task (its
+        arrival, or its assignment when the vehicle arrived while the daemon was down). The one
+        place the daemon takes on trust what it did not see: what the vehicle did in the dark."""
+        history = self.store.history(task.id)
+        mine = [e.mission_s for e in history if e.vehicle_id == tv.id]
+        return max(0.0, self.mission_now() - mine[-1]) if mine else 0.0
+
+    async def _watch_service(
+        self,
+        v: mb.Vehicle,
+        task: StoredTask,
+        watch: MissionWatch,
+        ended: Callable[[mb.VehicleState], bool],
+        credit_s: float = 0.0,
+    ) -> float:
+        """Until the mission moves on past the task; the mission seconds the vehicle was seen
+        over it. Less than the service time (less one report's gap) is no completion."""
+        seen = ServiceWatch(self._over(task))
+        if credit_s > 0.0 and seen.over(v.state):
+            seen.served_s = credit_s
+        came_down = _came_down()
+        deadline_wall = self.wall_seconds(task.deadline_s - self.mission_now())
+        try:
+            await v.wait_until(
+                lambda s: seen.see(s)
+                or watch.off_mission(s) is not None
+                or ended(s)
                 or not s.link_up
                 or came_down(s),
                 max(deadline_wall, 0.1),
@@ -1118,12 +1384,21 @@ class Daemon:
         except TimeoutError:
             raise JobAborted("deadline passed during the service", fail_task=True) from None
         self._check_flying(v, watch, came_down)
-        current = self._held_by(task.id, tv)
-        if current is not None and current.state == TaskState.IN_PROGRESS:
-            if self.mission_now() <= task.deadline_s + 1e-6:
-                self._set_state(current, TaskState.COMPLETED, tv.id, None)
-            else:
-                self._set_state(current, TaskState.FAILED, tv.id, "service ended after the deadline")
+        if ended(v.state):
+            # PX4 holds where the mission ended: the next report says whether it was still there.
+            heard_ms = v.state.position_boot_ms
+            with contextlib.suppress(TimeoutError):
+                await v.wait_until(
+                    lambda s: seen.see(s) or s.position_boot_ms != heard_ms, END_POSITION_WAIT_S
+                )
+            seen.see(v.state)
+        if seen.served_s + seen.tolerance_s < task.service_s:
+            raise JobAborted(
+                f"the mission moved on after {seen.served_s:.0f} s seen over the task, of its "
+                f"{task.service_s:.0f} s of service",
+                vehicle_fault=True,
+            )
+        return seen.served_s
 
     @staticmethod
     def _check_flying(
@@ -1174,7 +1449,7 @@ class Daemon:
         mission then takes it up again on a pack it cannot land with. The supervisor then
         rules on it (charge where it sits, or out of service)."""
         pct, critical = s.battery_remaining_pct, self.config.thresholds.battery_critical_pct
-        if not s.in_air and not math.isnan(pct) and pct <= critical:
+        if not s.in_air and not math.isnan(pct) and pct <= critical:  # on the ground: the report holds
             raise JobAborted(f"battery critical ({pct:.0f} %) on the ground: not taking off")
 
     def _held_by(self, task_id: str, tv: TrackedVehicle) -> StoredTask | None:
@@ -1195,6 +1470,39 @@ class Daemon:
             return
         with contextlib.suppress(mb.BridgeError):
             await tv.vehicle.hold()
+
+
+@dataclass
+class ServiceWatch:
+    """The seconds a vehicle was seen over its task, on the vehicle's own clock (the
+    time_boot_ms of its position reports, which also runs at the mock's time scale): the time
+    between consecutive reports that both show it there. `tolerance_s` allows for the gap
+    before the first report over it (the largest gap seen, at least `SERVICE_TOLERANCE_S`)."""
+
+    over: Callable[[mb.VehicleState], bool]
+    served_s: float = 0.0
+    largest_gap_s: float = 0.0
+    _last_ms: int = -1
+    _last_over: bool = False
+
+    def see(self, s: mb.VehicleState) -> bool:
+        """Take in a state (always False: a `wait_until` predicate's side channel)."""
+        at_ms = s.position_boot_ms
+        if at_ms < 0 or at_ms == self._last_ms:
+            return False
+        now_over = self.over(s)
+        if self._last_ms >= 0 and at_ms > self._last_ms:
+            gap_s = (at_ms - self._last_ms) / 1000.0
+            if now_over and self._last_over:
+                self.served_s += gap_s
+            if now_over or self._last_over:
+                self.largest_gap_s = max(self.largest_gap_s, gap_s)
+        self._last_ms, self._last_over = at_ms, now_over
+        return False
+
+    @property
+    def tolerance_s(self) -> float:
+        return max(SERVICE_TOLERANCE_S, self.largest_gap_s)
 
 
 @dataclass
@@ -1246,6 +1554,24 @@ def _flight_over() -> Callable[[mb.VehicleState], bool]:
         return not s.link_up or came_down(s) or (landed and s.mission_state == MISSION_STATE_COMPLETE)
 
     return over
+
+
+def _segment_distance_m(a: tuple[float, float], b: tuple[float, float], p: tuple[float, float]) -> float:
+    """The distance from p to the segment a–b (local metres)."""
+    ax, ay = a
+    dx, dy = b[0] - ax, b[1] - ay
+    length2 = dx * dx + dy * dy
+    t = 0.0 if length2 == 0.0 else max(0.0, min(1.0, ((p[0] - ax) * dx + (p[1] - ay) * dy) / length2))
+    return math.hypot(ax + t * dx - p[0], ay + t * dy - p[1])
+
+
+def _mission_ended_since(started_at_s: float) -> Callable[[mb.VehicleState], bool]:
+    """True once MISSION_CURRENT, received after `started_at_s` (monotonic), says complete."""
+
+    def ended(s: mb.VehicleState) -> bool:
+        return s.mission_state == MISSION_STATE_COMPLETE and s.mission_at_s >= started_at_s
+
+    return ended
 
 
 def _came_down() -> Callable[[mb.VehicleState], bool]:

@@ -7,6 +7,14 @@ Pure functions over what the daemon knows, so they are tested on their own:
   released for the others — unless it sits landed away from every station
   (PX4's own failsafe put it down in the field): taking off on a critical
   pack would risk a crash, so it is put out of service for recovery by hand;
+- a vehicle in the air that is not going to charge is sent to its best station now
+  (task released) when its estimated charge on arrival there (`arrival_soc`, the way
+  flown at the costlier of the cruise and the fast speed the micro level may pick, in the
+  mean wind, landing included, with a margin on the energy) falls within a margin of the
+  vehicle's own critical threshold (PX4's BAT_CRIT_THR, read from the vehicle): PX4 would
+  otherwise return it to its launch point or land it wherever it is, short of any pad;
+- a vehicle in the air whose battery has been silent longer than the freshness bound
+  (scheduler/freshness.py) is sent to its best station: its charge can no longer be told;
 - a vehicle whose link is lost has its task released and is not commanded
   until it is back;
 - a vehicle whose commands or uploads keep failing is put out of service: after
@@ -23,6 +31,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
+import numpy as np
+from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.errors import (
@@ -31,6 +41,10 @@ from mavlink_bridge.errors import (
     CommandTimeout,
     MissionTransferError,
 )
+from mock_vehicle.physics.leg import J_PER_WH
+from policies.estimates import SpecCosts, leg_durations_s
+
+FloatArray = NDArray[np.float64]
 
 MAX_RETRY_BACKOFF_S = 60.0
 
@@ -63,6 +77,12 @@ class VehicleFacts:
     consecutive_failures: int  # refused (the vehicle answered, not ACCEPTED)
     at_station: bool = False  # landed on a station's pad
     consecutive_timeouts: int = 0  # unanswered (no ack, or a transfer the link broke)
+    battery_stale: bool = False  # the battery reading is older than the freshness bound
+    # The estimated charge (%) on arrival at the station it reaches with the most left, and
+    # that station; NaN / None when not known (on the ground, or no station).
+    arrival_pct: float = math.nan
+    arrival_station_id: str | None = None
+    failsafe_critical_pct: float = 7.0  # the vehicle's own BAT_CRIT_THR, in %
 
 
 @dataclass(frozen=True)
@@ -92,6 +112,7 @@ def safety_override(
     battery_critical_pct: float,
     failures_out_of_service: int,
     timeouts_out_of_service: int | None = None,
+    reach_margin_pct: float = 2.0,
 ) -> Override | None:
     """The supervisor's ruling for one vehicle, or None to let the policy decide."""
     if not v.in_service:
@@ -118,12 +139,66 @@ def safety_override(
                 f"landed away from a station with a critical battery ({v.battery_pct:.0f} %): "
                 "recover it by hand",
             )
-        station = nearest_station(v, stations)
+        station = _station_by_id(stations, v.arrival_station_id) or nearest_station(v, stations)
         if station is not None:
             return Override(
                 OverrideKind.CHARGE, f"battery critical ({v.battery_pct:.0f} %)", station_id=station.id
             )
+    return _reach_override(v, stations, reach_margin_pct)
+
+
+def _reach_override(v: VehicleFacts, stations: Sequence[StationFacts], margin_pct: float) -> Override | None:
+    """In the air and not going to charge: home now when the battery went silent, or when the
+    charge on arrival at the best station nears the vehicle's own critical threshold."""
+    if not v.airborne or v.charging_or_going_to_charge:
+        return None
+    station = _station_by_id(stations, v.arrival_station_id) or nearest_station(v, stations)
+    if station is None:
+        return None
+    if v.battery_stale:
+        return Override(OverrideKind.CHARGE, "battery reading silent in the air", station_id=station.id)
+    if not math.isnan(v.arrival_pct) and v.arrival_pct <= v.failsafe_critical_pct + margin_pct:
+        return Override(
+            OverrideKind.CHARGE,
+            f"would reach {station.id} with {v.arrival_pct:.0f} % (the vehicle returns at "
+            f"{v.failsafe_critical_pct:.0f} %)",
+            station_id=station.id,
+        )
     return None
+
+
+def _station_by_id(stations: Sequence[StationFacts], station_id: str | None) -> StationFacts | None:
+    return next((s for s in stations if s.id == station_id), None) if station_id is not None else None
+
+
+def arrival_soc(
+    soc: float,
+    east_m: float,
+    north_m: float,
+    station_east_m: FloatArray,
+    station_north_m: FloatArray,
+    costs: SpecCosts,
+    capacity_wh: float,
+    wind_east_m_s: float,
+    wind_north_m_s: float,
+    energy_margin: float,
+) -> FloatArray:
+    """The charge (0–1) left on landing at each station from (east, north) at cruise altitude:
+    the leg at the costlier of the cruise and the fast airspeed (the micro level may fly
+    either) in the mean wind, plus the landing, the energy times `energy_margin`. -inf where
+    the wind makes a leg unflyable."""
+    origin_e, origin_n = np.array([east_m]), np.array([north_m])
+    worst_j = np.zeros(len(station_east_m))
+    for airspeed, power_w in (
+        (costs.cruise_airspeed_m_s, costs.cruise_w),
+        (costs.max_airspeed_m_s, costs.max_w),
+    ):
+        dur_s, _ = leg_durations_s(
+            origin_e, origin_n, station_east_m, station_north_m, airspeed, wind_east_m_s, wind_north_m_s
+        )
+        worst_j = np.maximum(worst_j, dur_s * power_w)
+    energy_j = (worst_j + costs.landing_j) * energy_margin
+    return np.where(np.isfinite(energy_j), soc - energy_j / (capacity_wh * J_PER_WH), -np.inf)
 
 
 def is_transient(err: BridgeError) -> bool:

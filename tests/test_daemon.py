@@ -269,7 +269,7 @@ async def test_a_failsafe_return_on_the_way_to_charge_does_not_hold_the_vehicle_
     assert math.hypot(mock.east_m - home.east_m, mock.north_m - home.north_m) < 6.0
     if to_home:
         await wait_until(lambda: tracked.job is None, 60.0, what="the charge job's end")
-        assert mock.soc >= 0.29
+        assert mock.soc >= 0.285  # the job ends on a report of 29 % (target less a point), rounded
     else:
         await wait_until(
             lambda: tracked.job is None or tracked.job.station_id == home.id,
