@@ -100,14 +100,8 @@ class FlightRecord:
     # ---- written by the vehicle ----
 
     def sample(self, point: TrackPoint) -> None:
+        """The vehicle samples at least every TRACK_INTERVAL_S and on every change."""
         self.track.append(point)
-
-    def due(self, at_s: float, state: tuple[str, bool, bool]) -> bool:
-        """Whether a sample is due at `at_s` for this (mode, armed, airborne)."""
-        if not self.track:
-            return True
-        last = self.track[-1]
-        return at_s - last.at_s >= TRACK_INTERVAL_S or state != (last.mode, last.armed, last.airborne)
 
     # ---- queries (any thread) ----
 

@@ -43,6 +43,7 @@ from mock_vehicle.physics.wind import ou_stationary_sample, ou_step
 from mock_vehicle.px4 import commands, streams
 from mock_vehicle.px4.faults import FaultConfig, FaultState
 from mock_vehicle.px4.flight_record import (
+    TRACK_INTERVAL_S,
     Crash,
     FlightRecord,
     GroundState,
@@ -197,6 +198,8 @@ class MockVehicle:
             home_alt_m=self.geo.alt_m,  # home is on the ground at the origin's altitude
         )
         self.record = FlightRecord(self.sysid, setup.name)  # what it flew (flight_record.py)
+        self._record_due_s = 0.0
+        self._recorded_mode, self._recorded_armed, self._recorded_airborne = self.mode, False, False
         self._record_ground()
         self._record_sample()
 
@@ -535,7 +538,13 @@ class MockVehicle:
             # Report take-off and touch-down at once, not at the next 1 Hz report, so
             # clients see them in the order they happened (before an auto-disarm).
             self._send(streams.extended_sys_state(self))
-        if self.record.due(self.sim_time_s, (self.mode.name, self.armed, self.airborne)):
+        # A track sample once a mission second, and at once on a change (cheap: the physics is hot).
+        if (
+            self.sim_time_s >= self._record_due_s
+            or self.mode is not self._recorded_mode
+            or self.armed is not self._recorded_armed
+            or (self.landed_state != LandedState.ON_GROUND) is not self._recorded_airborne
+        ):
             self._record_sample()
 
     def _step(self, dt_s: float) -> None:
@@ -839,6 +848,9 @@ class MockVehicle:
     # ---- the flight record (flight_record.py) ----
 
     def _record_sample(self) -> None:
+        self._record_due_s = self.sim_time_s + TRACK_INTERVAL_S
+        self._recorded_mode, self._recorded_armed = self.mode, self.armed
+        self._recorded_airborne = self.airborne
         self.record.sample(
             TrackPoint(
                 self.sim_time_s,
