@@ -110,6 +110,8 @@ def config(
             "stations": stations,
             "mqtt": {"url": f"mqtt://127.0.0.1:{broker.port}", "client_id": f"bench-{fleet}"},
             "store_path": str(store),
+            # The dispatcher's own cost is what this measures: greedy, as its baseline figures were.
+            "policy": "greedy",
             "vehicle_spec": scenario.fleet.spec.model_dump(),
             "watchdog_s": 1.0,
             "log_level": "WARNING",

@@ -38,8 +38,8 @@ PRETRAINED_POLICY = PRETRAINED_DIR / "ahsmdp-multi_constraint"
 # with the OR-Tools rolling horizon at N = 10, far above AH-SMDP and greedy) flying its legs
 # with the shipped AH-SMDP checkpoint's micro level. On the validation seeds the micro level
 # moves completion by nothing measurable (docs/distilled.md); it is kept because it is what
-# adapts a leg in flight (wind, a late start) on the daemon as in the simulator. (The
-# daemon's config keeps `greedy` as its default: an operator opts in to a learned policy.)
+# adapts a leg in flight (wind, a late start) on the daemon as in the simulator. The daemon's
+# config (`uavsched run`) defaults to it too.
 DEFAULT_POLICY = "distilled:micro=pretrained"
 
 MANIFEST = "manifest.json"

@@ -293,14 +293,23 @@ class Daemon:
     # ---- lifecycle ----
 
     async def __aenter__(self) -> Daemon:
+        try:
+            await self._start()
+        except BaseException:
+            # Whatever failed (a refused login, a MAVLink port taken): nothing left open, and the
+            # store's lock released for the next daemon.
+            await self._stack.aclose()
+            self.store.close()
+            raise
+        return self
+
+    async def _start(self) -> None:
         self.bus.subscribe(self.topics.submit, self._on_submit)
         self.bus.subscribe(self.topics.cancel, self._on_cancel)
         await self._stack.enter_async_context(self.bus)
         try:
             await self.bus.wait_connected(timeout_s=5.0)
         except BusAuthError:
-            await self._stack.aclose()
-            self.store.close()
             raise
         except BusError as err:  # the broker is not up yet: the bus keeps trying
             log.warning(
@@ -319,7 +328,6 @@ class Daemon:
         self._spawn(self._intake_writer(), "intake")
         self._spawn(self._dispatch_loop(), "dispatcher")
         self._spawn(self._watchdog(), "watchdog")
-        return self
 
     async def __aexit__(self, *exc: object) -> None:
         self._stopped.set()
@@ -1354,7 +1362,7 @@ class Daemon:
         arrival, or its assignment when the vehicle arrived while the daemon was down). The one
         place the daemon takes on trust what it did not see: what the vehicle did in the dark."""
         history = self.store.history(task.id)
-        mine = [e.mission_s for e in history if e.vehicle_id == tv.id]
+        mine = [e.mission_s for e in history if e.vehicle_id == tv.id and e.mission_s is not None]
         return max(0.0, self.mission_now() - mine[-1]) if mine else 0.0
 
     async def _watch_service(

@@ -29,6 +29,16 @@ class FaultConfig(BaseModel):
     battery_sag: list[tuple[float, float]] = Field(
         default_factory=list, description="(at_s, soc_drop): the charge falls by soc_drop at at_s"
     )
+    # A hostile or broken vehicle (the daemon must believe only what it sees):
+    battery_silent: list[Window] = Field(
+        default_factory=list, description="(start_s, end_s) with no SYS_STATUS or BATTERY_STATUS"
+    )
+    claims_mission_complete: bool = Field(
+        False, description="MISSION_CURRENT says complete whenever a mission is loaded, flown or not"
+    )
+    crawl_m_s: Annotated[
+        float | None, Field(gt=0.0, description="ground speed cap (m/s), whatever it is asked")
+    ] = None
 
 
 def _inside(windows: list[Window], t: float) -> bool:
@@ -45,6 +55,9 @@ class FaultState:
     nack_code: int = 1
     gps_loss: list[Window] = field(default_factory=list)
     battery_sag: list[tuple[float, float]] = field(default_factory=list)
+    battery_silent: list[Window] = field(default_factory=list)
+    claims_mission_complete: bool = False
+    crawl_m_s: float | None = None
     # counters
     dropped_in: int = 0
     dropped_out: int = 0
@@ -60,6 +73,9 @@ class FaultState:
             nack_code=cfg.nack_code,
             gps_loss=list(cfg.gps_loss),
             battery_sag=sorted(cfg.battery_sag),
+            battery_silent=list(cfg.battery_silent),
+            claims_mission_complete=cfg.claims_mission_complete,
+            crawl_m_s=cfg.crawl_m_s,
         )
 
     def link_is_down(self, t_s: float) -> bool:
@@ -67,6 +83,9 @@ class FaultState:
 
     def gps_lost(self, t_s: float) -> bool:
         return _inside(self.gps_loss, t_s)
+
+    def battery_is_silent(self, t_s: float) -> bool:
+        return _inside(self.battery_silent, t_s)
 
     def take_deny(self) -> bool:
         if self.deny_next_commands > 0:

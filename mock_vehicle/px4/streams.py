@@ -42,8 +42,8 @@ UINT16_MAX: Final = 65535
 MAX_STREAM_HZ: Final = 50.0
 # Frames per wall second one link carries at most once the speedup multiplies the rates (never less
 # than it carries at speedup 1). Sized for 50 vehicles at 100x on a 2-core machine (docs/mock-vehicle.md,
-# "How fast"): at 100x it carries battery and position at their full mission-time rates.
-LINK_WALL_BUDGET_HZ: Final = 200.0
+# "How fast"): at 100x battery and position still come about every 2 mission seconds (2.2).
+LINK_WALL_BUDGET_HZ: Final = 150.0
 FLOOR_HZ: Final = 1.0  # wall Hz every stream keeps (at most its own rate) however short the budget
 # PX4's "unlimited" streams (sent on every new sample): the mock's GPS gives a sample at 10 Hz.
 UNLIMITED_HZ: Final = 10.0
@@ -203,7 +203,9 @@ def build(v: MockVehicle, msg_id: int) -> MavMessage | None:
     """The message `msg_id` as the vehicle would send it now; None if it cannot build it
     (unknown id, or no GPS fix for a position message)."""
     builder = _BUILDERS.get(msg_id)
-    return None if builder is None else builder(v)
+    if builder is None or (msg_id in _BATTERY_MESSAGES and v.faults.battery_is_silent(v.sim_time_s)):
+        return None
+    return builder(v)
 
 
 def can_build(msg_id: int) -> bool:
@@ -387,8 +389,9 @@ def _local_position(v: MockVehicle) -> MavMessage:
 
 def _mission_current(v: MockVehicle) -> MavMessage:
     total = len(v.missions.mission)
+    state = M.MISSION_STATE_COMPLETE if total and v.faults.claims_mission_complete else v.mission_state
     return v.mav.mission_current_encode(
-        v.mission_seq if total else 0, total, v.mission_state, 1 if v.mode is Px4Mode.MISSION else 2
+        v.mission_seq if total else 0, total, state, 1 if v.mode is Px4Mode.MISSION else 2
     )
 
 
@@ -502,6 +505,9 @@ def _wind_cov(v: MockVehicle) -> MavMessage:
     var = v.setup.wind.gust_std_m_s**2
     return v.mav.wind_cov_encode(_time_usec(v), north, east, 0.0, var, 0.0, alt, 0.0, 0.0)
 
+
+# Not sent while the vehicle's `battery_silent` fault is on.
+_BATTERY_MESSAGES: Final = frozenset({M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_BATTERY_STATUS})
 
 _BUILDERS: Final[dict[int, Callable[[MockVehicle], MavMessage | None]]] = {
     M.MAVLINK_MSG_ID_HEARTBEAT: heartbeat,

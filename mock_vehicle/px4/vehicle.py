@@ -660,6 +660,8 @@ class MockVehicle:
             vg = track_ground_speed_m_s(
                 ue, un, airspeed, self._wind_e + self._gust[0], self._wind_n + self._gust[1]
             )
+        if self.faults.crawl_m_s is not None:
+            vg = min(vg, self.faults.crawl_m_s)
         move = min(dist, vg * dt)
         self.east_m += ue * move
         self.north_m += un * move
