@@ -173,11 +173,6 @@ class Pair:
         return self.daemon.energy_wh / self.event.energy_wh - 1.0 if self.event.energy_wh > 0 else math.nan
 
 
-def stranded(metrics: EpisodeMetrics) -> int:
-    """Vehicles stranded in an episode (0 where the metrics predate the field)."""
-    return int(getattr(metrics, "vehicles_stranded", 0))
-
-
 def _read_payload(path: Path) -> tuple[EpisodeMetrics, dict[str, Any]] | None:
     """The metrics of a result file (fields this code does not know are dropped) and the rest."""
     try:
@@ -235,10 +230,15 @@ def _summary_row(table: DaemonParityTable, setting: tuple[str, int], pairs: list
         f"| {_ci(c.completion_diff, '+.3f')} | {statistics.fmean(abs_diffs):.3f} | {max(abs_diffs):.3f} "
         f"| {d_energy:.0f} / {e_energy:.0f} | {_ci(c.energy_diff_wh, '+.0f')} "
         f"| {100 * (d_energy / e_energy - 1) if e_energy else math.nan:+.1f} % "
-        f"| {sum(stranded(p.daemon) for p in pairs)} / {sum(stranded(p.event) for p in pairs)} "
-        f"| {sum(p.daemon.vehicles_lost for p in pairs)} / {sum(p.event.vehicles_lost for p in pairs)} "
+        f"| {_total(pairs, 'vehicles_stranded')} | {_total(pairs, 'vehicles_lost')} "
         f"| {statistics.median(walls):.0f} |"
     )
+
+
+def _total(pairs: Sequence[Pair], field: str) -> str:
+    """`daemon / event` sums of an integer metric over the pairs."""
+    daemon = sum(int(getattr(p.daemon, field)) for p in pairs)
+    return f"{daemon} / {sum(int(getattr(p.event, field)) for p in pairs)}"
 
 
 def _mean_energies(pairs: Sequence[Pair]) -> tuple[float, float]:
@@ -253,7 +253,7 @@ def _episode_row(p: Pair) -> str:
     return (
         f"| {p.scenario} N={p.n} | {p.seed} | {p.daemon.completion_rate:.3f} / {p.event.completion_rate:.3f} "
         f"| {p.completion_diff:+.3f} | {p.daemon.energy_wh:.0f} / {p.event.energy_wh:.0f} "
-        f"| {100 * p.energy_rel:+.1f} % | {stranded(p.daemon)} / {stranded(p.event)} "
+        f"| {100 * p.energy_rel:+.1f} % | {p.daemon.vehicles_stranded} / {p.event.vehicles_stranded} "
         f"| {p.daemon.vehicles_lost} / {p.event.vehicles_lost} | {p.extras.get('tasks_open', '—')} "
         f"| {p.extras.get('finished_by', '—')} | {lag:.3f} | {p.daemon.wall_s:.0f} |"
     )
@@ -269,7 +269,7 @@ def _verdicts(table: DaemonParityTable, pairs: list[Pair]) -> list[str]:
     def verdict(ok: bool) -> str:
         return ("**met**" if ok else "**not met**") + partial
 
-    n_stranded = sum(stranded(p.daemon) for p in pairs)
+    n_stranded = sum(p.daemon.vehicles_stranded for p in pairs)
     mean_abs = statistics.fmean(abs(p.completion_diff) for p in pairs)
     worst = max(pairs, key=lambda p: abs(p.completion_diff))
     per_setting = {(p.scenario, p.n) for p in pairs}

@@ -22,7 +22,8 @@ The fields, against the event engine's (docs/experiments.md, "Daemon in the loop
 - `energy_wh`: drawn from the mock vehicles' batteries (their ground truth, losses included).
 - `distance_m`: the horizontal track through the positions the daemon received (5 Hz of wall
   time), so corners are cut between two reports: a slight underestimate.
-- `vehicles_lost`: vehicles that crashed.
+- `vehicles_lost`, `vehicles_stranded`: from the vehicles' flight records, as the demo counts
+  them (docs/demo.md): lost = crashed or stranded, as the simulator counts its own.
 - `decisions`: serve and charge decisions the daemon published, its safety supervisor's
   charges included (the simulator has no supervisor).
 - `decision_epochs`, `decide_cpu_s`, `invalid_actions`: counted around the policy's
@@ -30,7 +31,6 @@ The fields, against the event engine's (docs/experiments.md, "Daemon in the loop
   a task the snapshot does not offer it, or charges at an unknown station, is invalid).
 - `charges`: charges begun on a pad, as the vehicles reported them.
 - `wall_s`: wall seconds of the episode (from the first task on; setting up is not in it).
-- `vehicles_stranded`, when `EpisodeMetrics` has it: the demo's figure of it.
 
 The policy is loaded fresh and `reset(seed)` as the simulator does; the vehicles' gusts take
 the same seed. Two runs of one seed still differ: the daemon's decisions follow wall-clock
@@ -142,7 +142,6 @@ class DaemonEpisode:
     tasks_cancelled: int
     tasks_open: int
     """Not terminal when the episode ended (counted as failed or expired in `metrics`)."""
-    vehicles_stranded: int
     finished_by: str
     speedup: float
     loop_lag_s: dict[str, float]
@@ -208,17 +207,13 @@ async def daemon_episode(
         "wall_s": demo.wall_s,
         "decide_cpu_s": meter.cpu_s,
         "distance_m": sum(track_length_m(v.track) for v in run.recorder.vehicles.values()),
+        "vehicles_stranded": demo.vehicles_stranded,
     }
-    # Another change adds the stranded vehicles to both engines' metrics: filled once it is there.
-    stranded = int(getattr(demo, "vehicles_stranded", 0))
-    if "vehicles_stranded" in {f.name for f in dataclasses.fields(EpisodeMetrics)}:
-        fields["vehicles_stranded"] = stranded
     return DaemonEpisode(
         EpisodeMetrics(**fields),
         tasks_rejected=demo.tasks_rejected,
         tasks_cancelled=demo.tasks_cancelled,
         tasks_open=demo.tasks_open,
-        vehicles_stranded=stranded,
         finished_by=run.finished_by,
         speedup=speedup,
         loop_lag_s=run.loop_lag_s,
