@@ -940,6 +940,7 @@ class Daemon:
         east, north = self._local(s)
         soc = self.soc_estimate(tv)
         arrival_pct, arrival_id = math.nan, None
+        charge_id, charge_arrival_pct = None, math.nan
         if s.in_air and self.stations and not math.isnan(east) and not math.isnan(soc):
             ids = list(self.stations)
             left = arrival_soc(
@@ -949,6 +950,9 @@ class Daemon:
             )  # fmt: skip
             best = int(np.argmax(left))
             arrival_pct, arrival_id = float(left[best]) * 100.0, ids[best]
+            if tv.job is not None and tv.job.kind == "charge" and tv.job.station_id in ids:
+                charge_id = tv.job.station_id
+                charge_arrival_pct = float(left[ids.index(charge_id)]) * 100.0
         battery_age_s = age_s(s.battery_at_s, time.monotonic(), self.config.time_scale)
         return VehicleFacts(
             tv.id,
@@ -966,6 +970,8 @@ class Daemon:
             arrival_pct=arrival_pct,
             arrival_station_id=arrival_id,
             failsafe_critical_pct=self._failsafe(tv).critical_pct,
+            charge_station_id=charge_id,
+            charge_arrival_pct=charge_arrival_pct,
         )
 
     def _supervise(self) -> None:

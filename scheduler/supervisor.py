@@ -13,6 +13,8 @@ Pure functions over what the daemon knows, so they are tested on their own:
   mean wind, landing included, with a margin on the energy) falls within a margin of the
   vehicle's own critical threshold (PX4's BAT_CRIT_THR, read from the vehicle): PX4 would
   otherwise return it to its launch point or land it wherever it is, short of any pad;
+- a vehicle flying to charge at a station it would reach within that margin of its critical
+  threshold is sent to the station it reaches with the most left, when that is clearly more;
 - a vehicle in the air whose battery has been silent longer than the freshness bound
   (scheduler/freshness.py) is sent to its best station: its charge can no longer be told;
 - a vehicle whose link is lost has its task released and is not commanded
@@ -47,6 +49,8 @@ from policies.estimates import SpecCosts, leg_durations_s
 FloatArray = NDArray[np.float64]
 
 MAX_RETRY_BACKOFF_S = 60.0
+# A vehicle on its way to charge is sent to another station only for this much more on arrival.
+REROUTE_GAIN_PCT = 2.0
 
 
 class OverrideKind(StrEnum):
@@ -83,6 +87,9 @@ class VehicleFacts:
     arrival_pct: float = math.nan
     arrival_station_id: str | None = None
     failsafe_critical_pct: float = 7.0  # the vehicle's own BAT_CRIT_THR, in %
+    # On a charge job: its station, and the estimated charge on arrival there (%).
+    charge_station_id: str | None = None
+    charge_arrival_pct: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -150,8 +157,10 @@ def safety_override(
 def _reach_override(v: VehicleFacts, stations: Sequence[StationFacts], margin_pct: float) -> Override | None:
     """In the air and not going to charge: home now when the battery went silent, or when the
     charge on arrival at the best station nears the vehicle's own critical threshold."""
-    if not v.airborne or v.charging_or_going_to_charge:
+    if not v.airborne:
         return None
+    if v.charging_or_going_to_charge:
+        return _reroute(v, stations, margin_pct)
     station = _station_by_id(stations, v.arrival_station_id) or nearest_station(v, stations)
     if station is None:
         return None
@@ -165,6 +174,27 @@ def _reach_override(v: VehicleFacts, stations: Sequence[StationFacts], margin_pc
             station_id=station.id,
         )
     return None
+
+
+def _reroute(v: VehicleFacts, stations: Sequence[StationFacts], margin_pct: float) -> Override | None:
+    """A vehicle flying to charge at a station it would reach near its critical threshold goes
+    to the one it reaches with the most left, when that is clearly better (`REROUTE_GAIN_PCT`)."""
+    best = _station_by_id(stations, v.arrival_station_id)
+    if (
+        best is None
+        or v.charge_station_id is None
+        or best.id == v.charge_station_id
+        or math.isnan(v.charge_arrival_pct)
+        or v.charge_arrival_pct > v.failsafe_critical_pct + margin_pct
+        or v.arrival_pct < v.charge_arrival_pct + REROUTE_GAIN_PCT
+    ):
+        return None
+    return Override(
+        OverrideKind.CHARGE,
+        f"would reach {v.charge_station_id} with {v.charge_arrival_pct:.0f} %, {best.id} with "
+        f"{v.arrival_pct:.0f} % (the vehicle returns at {v.failsafe_critical_pct:.0f} %)",
+        station_id=best.id,
+    )
 
 
 def _station_by_id(stations: Sequence[StationFacts], station_id: str | None) -> StationFacts | None:
