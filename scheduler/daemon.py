@@ -824,8 +824,11 @@ class Daemon:
         s = tv.state
         if s is None:
             return
+        soc_pct = self.soc_estimate(tv) * 100.0
+        battery_age_s = age_s(s.battery_at_s, time.monotonic(), self.config.time_scale)
+        stale = battery_age_s > self.freshness.battery_max_age_s
         key = (s.armed, s.mode, s.landed_state, s.link_up, tv.in_service, tv.job.task_id if tv.job else None,
-               round(s.lat_deg, 5), round(s.lon_deg, 5), round(s.battery_remaining_pct, 0))  # fmt: skip
+               round(s.lat_deg, 5), round(s.lon_deg, 5), round(soc_pct, 0), stale)  # fmt: skip
         if key == tv.published:
             return
         tv.published = key
@@ -835,7 +838,8 @@ class Daemon:
             lat=s.lat_deg if not math.isnan(s.lat_deg) else 0.0,
             lon=s.lon_deg if not math.isnan(s.lon_deg) else 0.0,
             rel_alt_m=s.rel_alt_m if not math.isnan(s.rel_alt_m) else 0.0,
-            soc_pct=s.battery_remaining_pct if not math.isnan(s.battery_remaining_pct) else 0.0,
+            soc_pct=min(100.0, max(0.0, soc_pct)) if not math.isnan(soc_pct) else 0.0,
+            battery_age_s=battery_age_s if math.isfinite(battery_age_s) else None,
             mode=s.mode,
             armed=s.armed,
             landed_state=s.landed_state.value,

@@ -210,7 +210,21 @@ class VehicleStateMsg(_Payload):
     lat: Lat
     lon: Lon
     rel_alt_m: Annotated[float, Field(description="Metres above the home position")]
-    soc_pct: Annotated[float, Field(ge=0, le=100, description="Battery state of charge, percent")]
+    soc_pct: Annotated[
+        float,
+        Field(
+            ge=0,
+            le=100,
+            description=(
+                "Battery state of charge, percent: the daemon's estimate now (the last report less "
+                "what the vehicle drew since)"
+            ),
+        ),
+    ]
+    battery_age_s: Annotated[
+        float | None,
+        Field(ge=0, description="Mission seconds since the last battery report; null if none yet"),
+    ] = None
     mode: Annotated[str, Field(max_length=64, description="PX4 mode name, e.g. AUTO.MISSION")]
     armed: bool
     landed_state: LandedStateName
