@@ -262,23 +262,29 @@ def test_below_the_budget_each_stream_goes_speedup_times_faster_in_wall_time() -
         assert abs(counts[msg_id] - hz * 3.0 * 10.0) <= 1.0, msg_id  # hz per mission second
 
 
-def test_at_100x_battery_and_position_keep_their_mission_rate_and_the_link_its_budget() -> None:
+def test_at_100x_the_budget_goes_to_battery_and_position_in_equal_shares() -> None:
     schedule = StreamSchedule(StreamMode.NORMAL, speedup=100.0)
-    wall = schedule.wall_hz
+    wall, rates = schedule.wall_hz, schedule.rates_hz
     assert sum(wall.values()) == pytest.approx(LINK_WALL_BUDGET_HZ)
-    rates = schedule.rates_hz
-    # PX4's BATTERY_STATUS (0.5 Hz) still every 2 mission seconds: 50 wall Hz, the per-stream ceiling.
-    assert wall[M.MAVLINK_MSG_ID_BATTERY_STATUS] == pytest.approx(
-        rates[M.MAVLINK_MSG_ID_BATTERY_STATUS] * 100.0
-    )
-    for msg_id in _TIER_1:
-        assert wall[msg_id] == pytest.approx(min(rates[msg_id] * 100.0, MAX_STREAM_HZ))
-    others = [hz for m, hz in wall.items() if m not in _TIER_1 + _TIER_2]
-    for msg_id in _TIER_2:  # what is left goes to the state messages before anything else
-        assert max(others) < wall[msg_id] < MAX_STREAM_HZ
-    assert all(hz >= min(rates[m], FLOOR_HZ) for m, hz in wall.items())  # nothing goes silent
+    tier_1 = {wall[m] for m in _TIER_1}
+    assert len(tier_1) == 1  # SYS_STATUS, BATTERY_STATUS, GLOBAL_POSITION_INT: equal wall Hz
+    # PX4's BATTERY_STATUS (0.5 Hz) at least every 2.2 mission seconds: over 45 of the 150 frames/s.
+    assert 100.0 / wall[M.MAVLINK_MSG_ID_BATTERY_STATUS] <= 2.2
+    floors = {m: min(rates[m], FLOOR_HZ) for m in wall if m not in _TIER_1}
+    assert {m: wall[m] for m in floors} == pytest.approx(floors)  # the rest keep their floors
     counts = _count_sent(schedule, 2.0)
-    assert counts[M.MAVLINK_MSG_ID_BATTERY_STATUS] in (100, 101)
+    assert abs(counts[M.MAVLINK_MSG_ID_BATTERY_STATUS] - 2.0 * wall[M.MAVLINK_MSG_ID_BATTERY_STATUS]) <= 1
+
+
+def test_at_20x_battery_position_and_state_messages_have_all_they_want_first() -> None:
+    schedule = StreamSchedule(StreamMode.NORMAL, speedup=20.0)
+    wall, rates = schedule.wall_hz, schedule.rates_hz
+    assert sum(wall.values()) == pytest.approx(LINK_WALL_BUDGET_HZ)
+    for msg_id in _TIER_1 + _TIER_2:  # their mission-time rates, within the per-stream ceiling
+        assert wall[msg_id] == pytest.approx(min(rates[msg_id] * 20.0, MAX_STREAM_HZ))
+    others = [m for m in wall if m not in _TIER_1 + _TIER_2]
+    assert all(min(rates[m], FLOOR_HZ) <= wall[m] < rates[m] * 20.0 for m in others)  # shared out
+    assert all(wall[m] < wall[M.MAVLINK_MSG_ID_HEARTBEAT] for m in others)
 
 
 def test_a_short_budget_goes_to_the_first_tier_first_shared_max_min() -> None:
@@ -337,14 +343,19 @@ def _mission_times_of(g: Gcs, kind: str, wall_s: float) -> list[float]:
     return times
 
 
-def test_at_100x_a_client_hears_the_battery_every_2_mission_seconds() -> None:
+def test_at_100x_a_client_hears_the_battery_about_every_2_mission_seconds() -> None:
     with gcs() as g:
         setup = VehicleSetup(1, "v1", VehicleSpec(), ORIGIN, speedup=100.0, gcs=("127.0.0.1", g.port))
         with VehicleThread(setup) as vt:
             times = _mission_times_of(g, "BATTERY_STATUS", 3.0)
             vt.assert_healthy()
     gaps = sorted(b - a for a, b in itertools.pairwise(times))
-    assert len(gaps) > 100, len(gaps)  # 300 mission seconds: PX4's 0.5 Hz gives 150 reports
-    # Scheduling hiccups of the shared test machine stretch a few gaps: the typical one is PX4's 2 s.
-    assert gaps[len(gaps) // 2] == pytest.approx(2.0, abs=0.15)
+    assert len(gaps) > 100, len(gaps)  # 300 mission seconds: about 137 reports
+    # Scheduling hiccups of the shared test machine stretch a few gaps: the typical one is the
+    # budget's 2.2 s (PX4's 2 s, at 45.7 of the 50 wall Hz it would take).
+    expected_s = (
+        100.0 / allocate_wall_hz(default_rates_hz(StreamMode.NORMAL), 100.0)[M.MAVLINK_MSG_ID_BATTERY_STATUS]
+    )
+    assert expected_s <= 2.2
+    assert gaps[len(gaps) // 2] == pytest.approx(expected_s, abs=0.15)
     assert gaps[int(len(gaps) * 0.9)] <= 3.0, gaps[-10:]
