@@ -154,7 +154,7 @@ def allocate_wall_hz(
     for tier in (*PRIORITY_TIERS, frozenset(want) - ranked):
         members = [m for m in want if m in tier]
         needed = sum(want[m] - floor[m] for m in members)
-        if needed <= left:
+        if not members or needed <= left:
             wall.update((m, want[m]) for m in members)
             left -= needed
             continue
