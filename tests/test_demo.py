@@ -36,8 +36,9 @@ SCENARIO, N, SEED, SPEEDUP = "multi_constraint", 3, 2, 100.0
 # the same scenario, seed and policy. Why so wide: with 15 tasks one task is 6.7 points, and the
 # two worlds are one physics but not one realisation: the mock vehicles draw their own gusts
 # (per vehicle, per physics step) where the simulator draws one per leg, PX4's battery failsafes
-# (RTL, land) take over in the mock and not in the simulator, and at 100× every MAVLink report
-# (5 Hz position, 1 Hz battery) is 20–100 mission seconds apart. Measured with greedy on
+# (RTL, land) take over in the mock and not in the simulator, and the daemon hears the world in
+# reports (at 100× battery and position every 2.2 mission seconds: docs/mock-vehicle.md; 20–100
+# when these figures were measured, with wall-clock telemetry rates). Measured with greedy on
 # multi_constraint N=3, seeds 0–4 at 200×: differences of −1 to +2 tasks (−6.7 to +13.3 points);
 # with the shipped policy, seed 2: 1.000 twice at 100× against the simulator's 0.933, but 0.733
 # once at 200× on a machine saturated by two training runs — hence 100× here. The demo also
