@@ -23,6 +23,7 @@ from mavlink_bridge.errors import (
     LinkError,
     MissionTimeout,
     MissionTransferError,
+    VehicleConflictError,
     VehicleNotFoundError,
 )
 from mavlink_bridge.items import (
@@ -66,6 +67,7 @@ __all__ = [
     "ReturnToLaunch",
     "Takeoff",
     "Vehicle",
+    "VehicleConflictError",
     "VehicleEvent",
     "VehicleNotFoundError",
     "VehicleState",

@@ -28,6 +28,7 @@ from mavlink_bridge.errors import (
     CommandTimeout,
     MissionTimeout,
     MissionTransferError,
+    VehicleConflictError,
     command_error,
 )
 from mavlink_bridge.items import MissionItem, RawItem, from_raw, to_raw
@@ -49,6 +50,13 @@ NAN = math.nan
 FORCE_MAGIC = 21196
 PREARM_CHECK = 0x10000000
 REBOOT_SLACK_MS = 1000  # how far back the autopilot clock may seem to go without a reboot
+# Two sources for one system id (docs/bridge.md): two reboots this close together are two clocks
+# read in turn (a PX4 takes longer than this to boot), and no airframe moves POSITION_JUMP_M
+# between two reports this close on both clocks (200 m/s: beyond any PX4 vehicle).
+CLOCK_CONFLICT_WINDOW_S = 3.0
+POSITION_JUMP_M = 200.0
+POSITION_JUMP_WINDOW_S = 1.0
+M_PER_DEG_LAT = 111_320.0
 MISSION_MESSAGES = frozenset(
     {
         "MISSION_REQUEST",
@@ -95,11 +103,15 @@ class Vehicle:
         command_policy: CommandPolicy,
         mission_policy: MissionPolicy,
         battery: BatteryThresholds,
+        describe_source: Callable[[], str] | None = None,
     ) -> None:
         self.system_id = system_id
         self.component_id = component_id
         self._mav = mav
-        self._send = send
+        self._send_raw = send
+        self._send: Sender = self._send_unless_conflict  # every outgoing message passes the check
+        self._describe_source = describe_source or (lambda: "an unknown address")
+        self._reboot_at_s = -math.inf  # when the last reboot was counted (monotonic)
         self.command_policy = command_policy
         self.mission_policy = mission_policy
         self.battery_thresholds = battery
@@ -172,6 +184,58 @@ class Vehicle:
             self._update(link_up=False)
             self._emit(EventKind.LINK_LOST)
 
+    # ---- a second source for this system id ----
+
+    def _flag_conflict(self, reason: str, sources: str | None = None) -> None:
+        """Mark this system id as two vehicles (the first rule that fires names the reason)."""
+        if self._state.conflict is not None:
+            return
+        self._update(conflict=reason)
+        log.warning(
+            "vehicle %d: system id in conflict (%s); heard from %s; nothing is sent to it until "
+            "clear_conflict()",
+            self.system_id,
+            reason,
+            sources or f"one address only, {self._describe_source()}",
+        )
+        self._emit(EventKind.CONFLICT, text=reason)
+
+    def clear_conflict(self) -> None:
+        """An operator's word that this system id is one vehicle again: commands and missions
+        are sent again, and the rules watch afresh (a second source still there is flagged
+        again at its next message from another address, or its next clock or position)."""
+        if self._state.conflict is None:
+            return
+        self._reboot_at_s = -math.inf
+        self._update(conflict=None)
+        log.warning("vehicle %d: conflict cleared by the operator", self.system_id)
+        self._emit(EventKind.CONFLICT_CLEARED)
+
+    def _send_unless_conflict(self, msg: MavMessage) -> None:
+        conflict = self._state.conflict
+        if conflict is not None:
+            raise VehicleConflictError(self.system_id, conflict)
+        self._send_raw(msg)
+
+    def _check_position_jump(self, msg: MavMessage) -> None:
+        """Flag two reports no one airframe gives: more than POSITION_JUMP_M apart, less than
+        POSITION_JUMP_WINDOW_S apart on the receive clock and on the autopilot's (which keeps
+        a burst of queued reports from one vehicle, or a fast-running mock, from counting)."""
+        s = self._state
+        if s.position_boot_ms < 0 or self._now_s - s.position_at_s >= POSITION_JUMP_WINDOW_S:
+            return
+        if abs(int(msg.time_boot_ms) - s.position_boot_ms) >= POSITION_JUMP_WINDOW_S * 1000.0:
+            return
+        if (msg.lat == 0 and msg.lon == 0) or (s.lat_deg == 0.0 and s.lon_deg == 0.0):
+            return  # 0/0: "no position" from some autopilots, not a place
+        d_north_m = (msg.lat / 1e7 - s.lat_deg) * M_PER_DEG_LAT
+        d_lon_deg = (msg.lon / 1e7 - s.lon_deg + 180.0) % 360.0 - 180.0
+        d_east_m = d_lon_deg * M_PER_DEG_LAT * math.cos(math.radians(s.lat_deg))
+        jump_m = math.hypot(d_north_m, d_east_m)
+        if jump_m > POSITION_JUMP_M:
+            gap_s = self._now_s - s.position_at_s
+            self._flag_conflict(f"the position jumped {jump_m:.0f} m in {gap_s:.2f} s: two airframes")
+
     # ---- incoming ----
 
     def handle(self, msg: MavMessage) -> None:
@@ -221,10 +285,20 @@ class Vehicle:
     def _boot_time(self, time_boot_ms: int) -> dict[str, int]:
         """The state changes of a clock reading, for the message's own update: a clock that
         goes back by more than REBOOT_SLACK_MS (reordered UDP packets go back by less) is a
-        new boot, counted (`_told_reboots` then emits the event)."""
+        new boot, counted (`_told_reboots` then emits the event). A second one within
+        CLOCK_CONFLICT_WINDOW_S is two clocks read in turn: a conflict, not counted; in
+        conflict no reboot is counted and the clock only goes forward."""
         last = self._state.time_boot_ms
         if last >= 0 and time_boot_ms < last - REBOOT_SLACK_MS:
-            return {"time_boot_ms": time_boot_ms, "boot_count": self._state.boot_count + 1}
+            if self._state.conflict is None:
+                if self._now_s - self._reboot_at_s >= CLOCK_CONFLICT_WINDOW_S:
+                    self._reboot_at_s = self._now_s
+                    return {"time_boot_ms": time_boot_ms, "boot_count": self._state.boot_count + 1}
+                self._flag_conflict(
+                    f"the autopilot clock went back twice within {CLOCK_CONFLICT_WINDOW_S:g} s "
+                    f"(to {time_boot_ms} ms from {last} ms): two clocks"
+                )
+            return {}
         return {"time_boot_ms": time_boot_ms} if time_boot_ms > last else {}
 
     def _told_reboots(self, old: VehicleState) -> None:
@@ -237,6 +311,8 @@ class Vehicle:
             self._told_reboots(self._update(**changes))
 
     def _on_global_position(self, msg: MavMessage) -> None:
+        if self._state.conflict is None:
+            self._check_position_jump(msg)
         old = self._update(
             lat_deg=msg.lat / 1e7,
             lon_deg=msg.lon / 1e7,

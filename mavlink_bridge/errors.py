@@ -30,6 +30,16 @@ class VehicleNotFoundError(BridgeError):
         self.timeout_s = timeout_s
 
 
+class VehicleConflictError(BridgeError):
+    """The vehicle's system id is claimed by a second source (two autopilots with one id on a
+    link): nothing is sent to it until the conflict is cleared (`Vehicle.clear_conflict`)."""
+
+    def __init__(self, system_id: int, reason: str) -> None:
+        super().__init__(f"vehicle {system_id}: nothing sent, its system id is in conflict: {reason}")
+        self.system_id = system_id
+        self.reason = reason
+
+
 class CommandError(BridgeError):
     """A command the vehicle answered with something other than ACCEPTED."""
 

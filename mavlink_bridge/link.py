@@ -17,6 +17,12 @@ own messages reach it. The link sends its ground-station HEARTBEAT (default
 255/190) at 1 Hz to every vehicle it knows, watches every vehicle's
 heartbeat (LINK_LOST after `heartbeat_timeout_s`, LINK_REGAINED when it is
 back), and stops every background task on exit.
+
+One system id is one vehicle: on UDP a message with that id from a second address while
+the first was heard within `heartbeat_timeout_s` puts the vehicle in conflict (see
+`Vehicle.clear_conflict`, docs/bridge.md); the reply address then stays where it was and the
+second source's messages are dropped (`conflict_messages`). A vehicle silent that long at its
+old address may move to a new one.
 """
 
 from __future__ import annotations
@@ -130,6 +136,7 @@ class Link:
         self._tasks: list[asyncio.Task[None]] = []
         self._closed = False
         self.foreign_messages = 0  # from components that are not autopilots, or before a heartbeat
+        self.conflict_messages = 0  # dropped: a second address speaking with a known system id
 
     # ---- lifecycle ----
 
@@ -224,6 +231,10 @@ class Link:
                 await asyncio.wait_for(self._new_vehicle.wait(), left)
         return self.vehicles()
 
+    def address(self, system_id: int) -> Address | None:
+        """Where the vehicle is answered (UDP); None on a stream link or before it was heard."""
+        return self._addresses.get(system_id)
+
     @property
     def stats(self) -> CodecStats:
         return self.codec.stats
@@ -269,8 +280,13 @@ class Link:
             if compid != vehicle.component_id:
                 self.foreign_messages += 1  # a camera, gimbal… of that system: not the autopilot
                 continue
-            if addr is not None and self._addresses.get(sysid) != addr:
-                self._addresses[sysid] = addr
+            if (
+                addr is not None
+                and self._addresses.get(sysid) != addr
+                and not self._new_address(vehicle, addr, now)
+            ):
+                self.conflict_messages += 1
+                continue
             if kind == "HEARTBEAT":
                 vehicle._heard(now)
             try:
@@ -278,10 +294,38 @@ class Link:
             except Exception:
                 log.exception("vehicle %d: failed to handle %s", sysid, kind)
 
+    def _new_address(self, vehicle: Vehicle, addr: Address, now_s: float) -> bool:
+        """A message for `vehicle` from an address other than its reply address: its first, or
+        the vehicle moved (no heartbeat at the old one for the heartbeat timeout: the link was
+        lost), or a second source with its system id (a conflict; its messages are dropped).
+        True: the vehicle's to handle. Only the reply address's heartbeats reach the vehicle,
+        so its `last_heard_s` says when that one was last alive."""
+        sysid = vehicle.system_id
+        known = self._addresses.get(sysid)
+        silent_s = now_s - vehicle.state.last_heard_s
+        in_conflict = vehicle.state.conflict is not None
+        if known is None or (not in_conflict and silent_s > self.config.heartbeat_timeout_s):
+            self._addresses[sysid] = addr
+            return True
+        if not in_conflict:
+            vehicle._flag_conflict(
+                f"a second source address {_show(addr)} while {_show(known)} was heard "
+                f"{silent_s:.1f} s ago",
+                f"{_show(known)} and {_show(addr)}",
+            )
+        return False
+
     def _add_vehicle(self, sysid: int, compid: int) -> Vehicle:
         cfg = self.config
         vehicle = Vehicle(
-            sysid, compid, self.codec.mav, self._sender(sysid), cfg.command, cfg.mission, cfg.battery
+            sysid,
+            compid,
+            self.codec.mav,
+            self._sender(sysid),
+            cfg.command,
+            cfg.mission,
+            cfg.battery,
+            describe_source=lambda: _show(self._addresses.get(sysid)),
         )
         self._vehicles[sysid] = vehicle
         self._new_vehicle.set()
@@ -310,6 +354,10 @@ class Link:
             now = time.monotonic()
             for vehicle in list(self._vehicles.values()):
                 vehicle._check_link(now, timeout)
+
+
+def _show(addr: Address | None) -> str:
+    return f"{addr[0]}:{addr[1]}" if addr is not None else "a stream link"
 
 
 def connect(

@@ -79,6 +79,10 @@ class VehicleState:
     # times it went back since the link first heard the vehicle: a reboot, however quick.
     time_boot_ms: int = -1
     boot_count: int = 0
+    # Why this system id seems to be two vehicles (a second source address, two clocks, an
+    # impossible position jump; docs/bridge.md); None while it is one. Nothing is sent to a
+    # vehicle in conflict; it stays until `Vehicle.clear_conflict()`.
+    conflict: str | None = None
 
     @property
     def in_air(self) -> bool:
@@ -113,6 +117,8 @@ class EventKind(StrEnum):
     LINK_REGAINED = "link_regained"
     STATUSTEXT = "statustext"
     REBOOTED = "rebooted"  # time_boot_ms went back
+    CONFLICT = "conflict"  # a second source for this system id (text: the reason)
+    CONFLICT_CLEARED = "conflict_cleared"  # Vehicle.clear_conflict()
 
 
 @dataclass(frozen=True)
