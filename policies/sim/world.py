@@ -41,7 +41,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mock_vehicle.physics.battery import battery_drain_rate_w, usable_capacity_wh
-from mock_vehicle.physics.charging import charge_time_s
 from mock_vehicle.physics.failsafe import BatteryFailsafe, FailsafeResponse
 from mock_vehicle.physics.leg import J_PER_WH, track_ground_speed_m_s
 from mock_vehicle.physics.power import forward_power_w, vertical_power_w
@@ -56,7 +55,6 @@ from policies.interface import (
     Policy,
     Serve,
     SpeedLevel,
-    StationView,
     TaskView,
     VehicleStatus,
 )
@@ -73,6 +71,7 @@ from policies.micro import (
     speed_level,
 )
 from policies.sim.metrics import EpisodeMetrics
+from policies.snapshot import PadCharge, StationState, WindEstimate, pad_free_at_s, snapshot_from_fleet
 
 log = logging.getLogger(__name__)
 
@@ -161,6 +160,7 @@ class VehicleRT:
     __slots__ = (
         "alt",
         "cap_wh",
+        "charge",
         "charge_count",
         "decisions_now",
         "decisions_now_t",
@@ -235,6 +235,7 @@ class VehicleRT:
         self.home_east, self.home_north = east, north  # where PX4's return flies to
         self.failsafe: FailsafeResponse | None = None  # what the failsafe did this flight
         self.stranded = False  # down in the field below the arming floor: lost
+        self.charge: PadCharge | None = None  # on a pad: what its charge's end is computed from
 
     @property
     def airborne(self) -> bool:
@@ -298,6 +299,7 @@ class FleetWorld(abc.ABC):
         self._drain_cache: dict[float, float] = {}
         self.hover_power_w = self.rotor.hover_power_w
         self._vehicle_ids = tuple(v.id for v in self.vehicles)
+        self._vehicle_row = {v.id: v.idx for v in self.vehicles}
         self._station_ids = tuple(s.spec.id for s in self.stations)
         self._soh = np.array([v.soh for v in self.vehicles])
         self._cap_wh = np.array([v.cap_wh for v in self.vehicles])
@@ -306,6 +308,7 @@ class FleetWorld(abc.ABC):
         # A policy with a micro level flies its legs checkpoint by checkpoint.
         self.micro: MicroHook | None = getattr(policy, "micro", None)
         self.clock_s = 0.0  # the time of the event being handled (for subclasses' bookkeeping)
+        self._wind_estimate = WindEstimate(self.wind_e, self.wind_n, self.wind.gust_std_m_s)
         # None: no failsafe, no arming floor, no stranding (the simulator before it had them).
         self.failsafe = failsafe
         self.failsafe_returns = 0  # returns to home the failsafe started
@@ -808,13 +811,15 @@ class FleetWorld(abc.ABC):
         step = v.step
         target = step.target_soc if step is not None else 0.95
         v.status = VehicleStatus.CHARGING
-        st.busy[v.idx] = t + charge_time_s(v.soc, target, v.cap_wh, st.charger)
+        v.charge = PadCharge(target, t, v.soc)
+        st.busy[v.idx] = pad_free_at_s(v.charge, v.soc, v.cap_wh, st.charger, t)
         v.step_t0, v.step_soc0 = t, v.soc
 
     def _leave_station_pad(self, v: VehicleRT, t: float) -> None:
         st = self.stations[v.station]
         if v.idx in st.busy:
             del st.busy[v.idx]
+            v.charge = None
             while st.queue and len(st.busy) < st.spec.pads:
                 nxt = self.vehicles[st.queue.popleft()]
                 self._start_charging(nxt, st, t)
@@ -825,12 +830,14 @@ class FleetWorld(abc.ABC):
     # ---- snapshot and metrics ----
 
     def snapshot(self, t: float) -> FleetSnapshot:
+        """The policies' view at t, built by `policies.snapshot` (the daemon's builder too)."""
         vs = self.vehicles
         n = len(vs)
         east, north, alt, soc = self._fleet_now(t)
+        ids = self._vehicle_ids
         station_ids = self._station_ids
         fleet = FleetArrays(
-            ids=self._vehicle_ids,
+            ids=ids,
             east_m=east,
             north_m=north,
             alt_m=alt,
@@ -844,30 +851,33 @@ class FleetWorld(abc.ABC):
             task_id=tuple(self.tasks[v.task].spec.id if v.task >= 0 else None for v in vs),
             station_id=tuple(station_ids[v.station] if v.station >= 0 else None for v in vs),
         )
-        stations = tuple(
-            StationView(
-                s.spec.id,
-                s.spec.east_m,
-                s.spec.north_m,
-                s.spec.pads,
-                len(s.busy),
-                len(s.queue),
-                s.spec.charge_power_w,
-                s.spec.swap_time_s,
-                s.spec.cv_knee_soc,
-                tuple(sorted(s.busy.values())),
+        charges: dict[str, PadCharge] = {}
+        stations = []
+        for s in self.stations:
+            for i in s.busy:
+                charge = vs[i].charge
+                if charge is not None:
+                    charges[ids[i]] = charge
+            stations.append(
+                StationState(
+                    s.spec.id,
+                    s.spec.east_m,
+                    s.spec.north_m,
+                    s.spec.pads,
+                    s.charger,
+                    tuple(ids[i] for i in s.busy),
+                    tuple(ids[i] for i in s.queue),
+                )
             )
-            for s in self.stations
-        )
-        return FleetSnapshot(
-            time_s=t,
-            fleet=fleet,
-            tasks=tuple(task.view for task in self.open_tasks.values()),
-            stations=stations,
-            spec=self.spec,
-            wind_east_m_s=self.wind_e,
-            wind_north_m_s=self.wind_n,
-            gust_std_m_s=self.wind.gust_std_m_s,
+        return snapshot_from_fleet(
+            t,
+            fleet,
+            charges,
+            stations,
+            tuple(task.view for task in self.open_tasks.values()),
+            self.spec,
+            self._wind_estimate,
+            self._vehicle_row,
         )
 
     def metrics(self, end_time_s: float, wall_s: float) -> EpisodeMetrics:
