@@ -19,6 +19,16 @@ docs/daemon.md asks):
    median, p99, max; the daemon's CPU (this process, feeder included) as a share of one core;
    and what is still open at the end (nothing should be).
 
+   With `--backlog N` the dispatch phase runs twice, each with its own daemon, store and mock
+   fleet: as above, then with N open tasks submitted first (deadlines a day of mission time
+   away, so none expires during the run) and taken in before the feed starts. Printed side by
+   side: event -> upload median and p95 over the feed (and the drain, if any: give
+   `--drain-s 0` to compare the same window), the samples, and this process's resident memory
+   (VmRSS from /proc/self/status: once the vehicles are attached, after the backlog is stored,
+   at the end; and the peak, VmHWM). The process holds the daemon only (the fleet is a child),
+   but also the benchmark's own MQTT client, and Python returns little memory to the system:
+   the backlog's cost is the rise from "attached" to "backlog stored" within one run.
+
 3. Paced flood (`--flood-rate R --flood-seconds S`, off by default): R submissions a second for
    S seconds, live, into a running daemon, on a mosquitto that runs the shipped
    examples/mosquitto/mosquitto.conf and its ACL as they are (listeners moved to free ports;
@@ -35,7 +45,9 @@ docs/daemon.md asks):
 Run:  .venv/bin/python benchmarks/bench_daemon.py [--vehicles 50] [--rate 2] [--seconds 60]
       [--speedup 10] [--drain-s 600] [--flood 3000] [--clients 4]
       [--flood-rate 1000 --flood-seconds 10 [--max-open-tasks N] [--max-pending N]]
+      [--backlog 5000]
 The flood alone: --flood 0 --seconds 0 --flood-rate 1000 --flood-seconds 10
+A backlog's cost, short: --flood 0 --backlog 5000 --seconds 40 --drain-s 0
 """
 
 from __future__ import annotations
@@ -73,6 +85,7 @@ SHIPPED = Path(__file__).resolve().parents[1] / "examples" / "mosquitto"
 FLOOD_USERS = {"uavsched-demo": "daemon-pw", "dispatch-demo": "dispatch-pw", "observer-demo": "observer-pw"}
 RESUBMIT_EVERY = 11  # every eleventh submission repeats an id ...
 RESUBMIT_BACK = 100  # ... sent this many submissions before (0.1 s at 1000/s)
+BACKLOG_DEADLINE_IN_S = 86_400.0  # mission seconds: a day away, nothing of the backlog expires
 
 
 class Broker(MosquittoBroker):
@@ -120,14 +133,22 @@ def config(
     )
 
 
-def bodies(scenario: Scenario, prefix: str, n: int, seed: int) -> list[tuple[str, bytes]]:
+def bodies(
+    scenario: Scenario, prefix: str, n: int, seed: int, deadline_in_s: float = 3000.0
+) -> list[tuple[str, bytes]]:
     geo = GeoOrigin(scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
     rng = np.random.default_rng(seed)
     out = []
     for k in range(n):
         east, north = rng.uniform(200.0, scenario.area.width_m - 200.0, 2)
         lat, lon, _ = geo.to_geodetic(east, north)
-        body = {"id": f"{prefix}{k}", "lat": lat, "lon": lon, "deadline_in_s": 3000.0, "service_s": 30.0}
+        body = {
+            "id": f"{prefix}{k}",
+            "lat": lat,
+            "lon": lon,
+            "deadline_in_s": deadline_in_s,
+            "service_s": 30.0,
+        }
         out.append((f"{prefix}{k}", json.dumps(body).encode()))
     return out
 
@@ -310,9 +331,39 @@ def percentile(sorted_samples: list[float], q: float) -> float:
     return sorted_samples[min(len(sorted_samples) - 1, int(q * len(sorted_samples)))]
 
 
-async def dispatch(args: argparse.Namespace, scenario: Scenario, broker: Broker, tmp: Path) -> dict[str, Any]:
+def memory_kib() -> dict[str, int]:
+    """This process's resident memory now (VmRSS) and at its peak (VmHWM), KiB (Linux)."""
+    out = {}
+    for line in Path("/proc/self/status").read_text(encoding="utf-8").splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = int(value.split()[0])
+    return out
+
+
+async def submit_backlog(
+    daemon: Daemon, client: aiomqtt.Client, scenario: Scenario, fleet: str, n: int
+) -> float:
+    """`n` open tasks with far deadlines, published at once; the wall seconds until all are stored."""
+    start = time.monotonic()
+    for _, body in bodies(scenario, "k", n, seed=3, deadline_in_s=BACKLOG_DEADLINE_IN_S):
+        await client.publish(f"uavsched/{fleet}/tasks/submit", body, qos=1)
+    while sum(daemon.store.counts().values()) < n:
+        if time.monotonic() - start > max(120.0, n / 20.0):
+            raise RuntimeError(f"backlog: {sum(daemon.store.counts().values())} of {n} stored")
+        await asyncio.sleep(0.2)
+    return time.monotonic() - start
+
+
+async def dispatch(
+    args: argparse.Namespace, scenario: Scenario, broker: Broker, tmp: Path, backlog: int = 0
+) -> dict[str, Any]:
     port = free_udp_port()
-    cfg = config(scenario, broker, tmp / "store.db", port, "bench", time_scale=args.speedup)
+    fleet = "bench" if not backlog else "bench-backlog"
+    n_feed = int(args.rate * args.seconds)
+    limits = {"max_open_tasks": backlog + n_feed + 100, "max_pending_submissions": backlog + n_feed + 100}
+    cfg = config(scenario, broker, tmp / f"{fleet}.db", port, fleet, time_scale=args.speedup,
+                 **(limits if backlog else {}))  # fmt: skip
     mock = subprocess.Popen(
         [
             sys.executable, "-m", "scheduler.cli", "mock", "--count", str(args.vehicles),
@@ -326,14 +377,19 @@ async def dispatch(args: argparse.Namespace, scenario: Scenario, broker: Broker,
         async with Daemon(cfg) as daemon, aiomqtt.Client("127.0.0.1", broker.port) as client:
             while sum(1 for tv in daemon.vehicles.values() if tv.vehicle is not None) < args.vehicles:
                 await asyncio.sleep(0.2)
+            memory = {"attached": memory_kib()}
+            backlog_wall = await submit_backlog(daemon, client, scenario, fleet, backlog) if backlog else 0.0
+            memory["backlog stored"] = memory_kib()
+            open_at_feed = len(daemon.store.open_tasks())
+            daemon.reaction_s.clear()  # the feed's window only (the backlog's intake is not measured)
             cpu0, wall0 = time.process_time(), time.monotonic()
-            work = bodies(scenario, "b", int(args.rate * args.seconds), seed=0)
+            work = bodies(scenario, "b", n_feed, seed=0)
             for _, body in work:
-                await client.publish("uavsched/bench/tasks/submit", body, qos=1)
+                await client.publish(f"uavsched/{fleet}/tasks/submit", body, qos=1)
                 await asyncio.sleep(1.0 / args.rate)
             feed_wall = time.monotonic() - wall0
             drain0 = time.monotonic()
-            while time.monotonic() - drain0 < args.drain_s:
+            while time.monotonic() - drain0 < args.drain_s and not backlog:
                 counts = daemon.store.counts()
                 if sum(counts.values()) >= len(work) and not any(
                     counts[s] for s in (TaskState.ACCEPTED, TaskState.ASSIGNED, TaskState.IN_PROGRESS)
@@ -342,7 +398,12 @@ async def dispatch(args: argparse.Namespace, scenario: Scenario, broker: Broker,
                 await asyncio.sleep(1.0)
             wall = time.monotonic() - wall0
             cpu = time.process_time() - cpu0
+            memory["end"] = memory_kib()
             return {
+                "backlog": backlog,
+                "backlog_wall": backlog_wall,
+                "open_at_feed": open_at_feed,
+                "memory": memory,
                 "n_tasks": len(work),
                 "feed_wall": feed_wall,
                 "drain_wall": time.monotonic() - drain0,
@@ -373,6 +434,7 @@ async def run(args: argparse.Namespace) -> int:
         if args.seconds <= 0:
             return 0 if ok else 1
         r = await dispatch(args, scenario, broker, tmp)
+        with_backlog = await dispatch(args, scenario, broker, tmp, args.backlog) if args.backlog else None
     print(
         f"{args.vehicles} vehicles at speedup {args.speedup:g}, {r['n_tasks']} tasks at {args.rate:g}/s "
         f"over {r['feed_wall']:.0f} s, drained in {r['drain_wall']:.0f} s"
@@ -387,7 +449,37 @@ async def run(args: argparse.Namespace) -> int:
     print(f"daemon process CPU: {r['cpu_share']:.1%} of one core")
     print("tasks:", ", ".join(f"{k}={v}" for k, v in r["counts"].items() if v))
     print(f"still open at the end: {len(r['stuck'])}", *r["stuck"][:10])
+    if with_backlog is not None:
+        print_backlog(r, with_backlog)
     return 0 if ok else 1
+
+
+def print_backlog(plain: dict[str, Any], loaded: dict[str, Any]) -> None:
+    """The two dispatch runs side by side (module docstring, 2.)."""
+
+    def ms(r: dict[str, Any], q: float) -> str:
+        s = r["samples"]
+        return f"{(statistics.median(s) if q == 0.5 else percentile(s, q)) * 1000:.1f}" if s else "-"
+
+    def mib(r: dict[str, Any], when: str, key: str = "VmRSS") -> str:
+        return f"{r['memory'][when][key] / 1024:.1f}"
+
+    rows = [
+        ("open tasks when the feed starts", str(plain["open_at_feed"]), str(loaded["open_at_feed"])),
+        ("backlog stored in (s)", "-", f"{loaded['backlog_wall']:.1f}"),
+        ("event -> upload median (ms)", ms(plain, 0.5), ms(loaded, 0.5)),
+        ("event -> upload p95 (ms)", ms(plain, 0.95), ms(loaded, 0.95)),
+        ("samples", str(len(plain["samples"])), str(len(loaded["samples"]))),
+        ("daemon process CPU (share of a core)", f"{plain['cpu_share']:.1%}", f"{loaded['cpu_share']:.1%}"),
+        ("RSS, vehicles attached (MiB)", mib(plain, "attached"), mib(loaded, "attached")),
+        ("RSS, backlog stored (MiB)", mib(plain, "backlog stored"), mib(loaded, "backlog stored")),
+        ("RSS, end (MiB)", mib(plain, "end"), mib(loaded, "end")),
+        ("RSS peak, VmHWM (MiB)", mib(plain, "end", "VmHWM"), mib(loaded, "end", "VmHWM")),
+        ("still open at the end", str(len(plain["stuck"])), str(len(loaded["stuck"]))),
+    ]
+    print(f"\n{'':38} {'no backlog':>12} {str(loaded['backlog']) + ' open':>12}")
+    for label, a, b in rows:
+        print(f"{label:38} {a:>12} {b:>12}")
 
 
 def main() -> None:
@@ -405,6 +497,9 @@ def main() -> None:
     parser.add_argument("--flood-seconds", type=float, default=10.0, help="paced flood duration")
     parser.add_argument("--max-open-tasks", type=int, help="daemon limit in the flood (default: shipped)")
     parser.add_argument("--max-pending", type=int, help="daemon max_pending_submissions in the flood")
+    parser.add_argument(
+        "--backlog", type=int, default=0, help="dispatch again with this many open tasks first"
+    )
     sys.exit(asyncio.run(run(parser.parse_args())))
 
 
