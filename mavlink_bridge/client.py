@@ -57,6 +57,9 @@ CLOCK_CONFLICT_WINDOW_S = 3.0
 POSITION_JUMP_M = 200.0
 POSITION_JUMP_WINDOW_S = 1.0
 M_PER_DEG_LAT = 111_320.0
+# Less than this on both axes is less than POSITION_JUMP_M (a degree of longitude is no longer
+# than one of latitude): the receive path's cheap test, the common case.
+JUMP_BOX_DEG = POSITION_JUMP_M / M_PER_DEG_LAT / math.sqrt(2.0)
 MISSION_MESSAGES = frozenset(
     {
         "MISSION_REQUEST",
@@ -222,15 +225,18 @@ class Vehicle:
         POSITION_JUMP_WINDOW_S apart on the receive clock and on the autopilot's (which keeps
         a burst of queued reports from one vehicle, or a fast-running mock, from counting)."""
         s = self._state
+        d_lat_deg = msg.lat * 1e-7 - s.lat_deg  # NaN before the first report: not in the box
+        d_lon_deg = msg.lon * 1e-7 - s.lon_deg
+        if -JUMP_BOX_DEG < d_lat_deg < JUMP_BOX_DEG and -JUMP_BOX_DEG < d_lon_deg < JUMP_BOX_DEG:
+            return
         if s.position_boot_ms < 0 or self._now_s - s.position_at_s >= POSITION_JUMP_WINDOW_S:
             return
         if abs(int(msg.time_boot_ms) - s.position_boot_ms) >= POSITION_JUMP_WINDOW_S * 1000.0:
             return
         if (msg.lat == 0 and msg.lon == 0) or (s.lat_deg == 0.0 and s.lon_deg == 0.0):
             return  # 0/0: "no position" from some autopilots, not a place
-        d_north_m = (msg.lat / 1e7 - s.lat_deg) * M_PER_DEG_LAT
-        d_lon_deg = (msg.lon / 1e7 - s.lon_deg + 180.0) % 360.0 - 180.0
-        d_east_m = d_lon_deg * M_PER_DEG_LAT * math.cos(math.radians(s.lat_deg))
+        d_north_m = d_lat_deg * M_PER_DEG_LAT
+        d_east_m = ((d_lon_deg + 180.0) % 360.0 - 180.0) * M_PER_DEG_LAT * math.cos(math.radians(s.lat_deg))
         jump_m = math.hypot(d_north_m, d_east_m)
         if jump_m > POSITION_JUMP_M:
             gap_s = self._now_s - s.position_at_s
