@@ -9,7 +9,8 @@ how much charge it may have used, since the reading, and both run on the vehicle
 The rules (docs/daemon.md, "Readings and their age"):
 - a vehicle is dispatchable only while its battery reading is at most
   `battery_max_age_s` old and its position at most `position_max_age_s` old (a reading
-  never received counts as infinitely old);
+  never received counts as infinitely old) — and, whatever the time scale, for at least
+  `min_wall_s` wall seconds (at 100× a busy machine's pause must not read as silence);
 - between two battery reports the charge is estimated: the last reported charge less the
   chemical energy drawn since, at the power the vehicle last reported (terminal voltage ×
   current, through the pack's discharge efficiency), or the hover power of its type when
@@ -37,9 +38,12 @@ class FreshnessRules:
 
     battery_max_age_s: float
     position_max_age_s: float
+    # And at least this many wall seconds: at a time scale of 100, 30 mission seconds are 0.3
+    # wall seconds, and a busy machine's pause (or a quick reboot) must not read as silence.
+    min_wall_s: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("battery_max_age_s", "position_max_age_s"):
+        for name in ("battery_max_age_s", "position_max_age_s", "min_wall_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"FreshnessRules.{name} must be > 0, got {getattr(self, name)}")
 
@@ -51,15 +55,31 @@ def age_s(reported_at_s: float, now_mono_s: float, time_scale: float) -> float:
     return max(0.0, now_mono_s - reported_at_s) * time_scale
 
 
+def too_old(
+    reported_at_s: float, now_mono_s: float, time_scale: float, bound_s: float, rules: FreshnessRules
+) -> bool:
+    """A reading older than `bound_s` mission seconds and `rules.min_wall_s` wall seconds."""
+    if math.isnan(reported_at_s):
+        return True
+    wall_s = now_mono_s - reported_at_s
+    return wall_s * time_scale > bound_s and wall_s > rules.min_wall_s
+
+
+def battery_stale(
+    state: mb.VehicleState, now_mono_s: float, time_scale: float, rules: FreshnessRules
+) -> bool:
+    return too_old(state.battery_at_s, now_mono_s, time_scale, rules.battery_max_age_s, rules)
+
+
 def stale_reason(
     state: mb.VehicleState, now_mono_s: float, time_scale: float, rules: FreshnessRules
 ) -> str | None:
     """Why this vehicle's readings are too old to plan on, or None when they are fresh."""
-    battery = age_s(state.battery_at_s, now_mono_s, time_scale)
-    if battery > rules.battery_max_age_s:
+    if battery_stale(state, now_mono_s, time_scale, rules):
+        battery = age_s(state.battery_at_s, now_mono_s, time_scale)
         return _too_old("battery", battery, rules.battery_max_age_s)
-    position = age_s(state.position_at_s, now_mono_s, time_scale)
-    if position > rules.position_max_age_s:
+    if too_old(state.position_at_s, now_mono_s, time_scale, rules.position_max_age_s, rules):
+        position = age_s(state.position_at_s, now_mono_s, time_scale)
         return _too_old("position", position, rules.position_max_age_s)
     return None
 

@@ -58,9 +58,10 @@ from policies.micro import (
     micro_context,
     speed_level,
 )
+from scheduler.records import CRUISE_ALT_M, Job, TrackedVehicle
 
 if TYPE_CHECKING:
-    from scheduler.daemon import Daemon, Job, TrackedVehicle
+    from scheduler.host import DaemonHost
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +136,7 @@ def fleet_wind(states: Iterable[mb.VehicleState | None]) -> tuple[float, float, 
 class MicroExecutor:
     """Follows every job's leg for the daemon and carries out the micro level's choices."""
 
-    def __init__(self, daemon: Daemon, micro: MicroHook) -> None:
+    def __init__(self, daemon: DaemonHost, micro: MicroHook) -> None:
         self.daemon = daemon
         self.micro = CountingMicro(micro)
         self.stats = MicroStats(decisions=self.micro.counts)
@@ -143,7 +144,7 @@ class MicroExecutor:
         self._fast_position: set[str] = set()  # vehicles asked for POSITION_RATE_HZ
 
     @classmethod
-    def for_daemon(cls, daemon: Daemon) -> MicroExecutor | None:
+    def for_daemon(cls, daemon: DaemonHost) -> MicroExecutor | None:
         """An executor if the daemon's policy has a micro level, else None."""
         micro: MicroHook | None = getattr(daemon.policy, "micro", None)
         return cls(daemon, micro) if micro is not None else None
@@ -152,7 +153,7 @@ class MicroExecutor:
         """Start following `job`'s leg (called when the daemon starts the job)."""
         leg = self._leg(tv, job)
         if leg is not None and tv.vehicle is not None:
-            self.daemon._spawn(self._follow(tv, tv.vehicle, job, leg), f"micro-{tv.id}")
+            self.daemon.spawn(self._follow(tv, tv.vehicle, job, leg), f"micro-{tv.id}")
 
     def _leg(self, tv: TrackedVehicle, job: Job) -> Leg | None:
         d = self.daemon
@@ -161,10 +162,9 @@ class MicroExecutor:
             station = d.stations.get(job.station_id or "")
             if station is None:
                 return None
-            from scheduler.daemon import CRUISE_ALT_M  # the charge mission's altitude
 
             return Leg(index, station[1], station[2], CRUISE_ALT_M, on_charge_leg=True)
-        task = d._get(job.task_id or "")
+        task = d.get_task(job.task_id or "")
         if task is None:
             return None
         return Leg(
@@ -325,7 +325,7 @@ class MicroExecutor:
         )
         self.stats.diverts += 1
         log.info("vehicle %s: micro level diverts it to charge on %s", tv.id, station_id)
-        d._cancel_job(tv, release_reason="the micro level diverted the vehicle to charge")
+        d.cancel_job(tv, release_reason="the micro level diverted the vehicle to charge")
         charge = replace(
             job,
             kind="charge",
@@ -334,8 +334,8 @@ class MicroExecutor:
             target_soc=DIVERT_CHARGE_TARGET_SOC,
             task=None,
         )
-        d._start_job(tv, charge)
-        d._decision(tv, "charge", None, station_id, "micro: divert to charge")
+        d.start_job(tv, charge)
+        d.decision(tv, "charge", None, station_id, "micro: divert to charge")
 
     # ---- helpers ----
 

@@ -49,7 +49,7 @@ async def test_a_full_store_refuses_new_work_keeps_flying_and_recovers(
     # ...and the vehicle flies the task to the end.
     await wait_until(lambda: mock.mission_state == MISSION_STATE_COMPLETE, 60.0, what="held flown")
     assert daemon.bus.connected
-    assert not daemon._stopped.is_set()  # still running
+    assert not daemon.stopped.is_set()  # still running
 
     daemon.store.limit_size(None)  # space is back
     await status_log.wait_state("held", "completed", 30.0)

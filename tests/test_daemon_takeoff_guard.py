@@ -66,7 +66,7 @@ async def test_a_vehicle_landed_on_a_critical_pack_mid_upload_is_not_flown_again
         await link.wait_until(lambda s: s.battery_remaining_pct <= CRITICAL_PCT and s.armed, 10.0)
 
     monkeypatch.setattr(mb.Vehicle, "upload_mission", upload_then_failsafe)
-    caplog.set_level(logging.INFO, logger="scheduler.daemon")
+    caplog.set_level(logging.INFO, logger="scheduler")  # the daemon and its parts (jobs, dispatch)
     # One vehicle at the depot station; st1 is 1.5 km away.
     fleet = await mock_fleet_factory(scenario=generate("baseline", 1, 0), seed=0, speedup=SPEEDUP)
     daemon = await uavsched_daemon_factory(fleet, policy=ChargeAtSt1())

@@ -10,7 +10,7 @@ from mavlink_bridge.state import LandedState, VehicleState
 from mock_vehicle.physics.battery import BatteryParams, battery_drain_rate_w
 from scheduler.freshness import FreshnessRules, age_s, estimated_soc, stale_reason
 
-RULES = FreshnessRules(battery_max_age_s=30.0, position_max_age_s=10.0)
+RULES = FreshnessRules(battery_max_age_s=30.0, position_max_age_s=10.0, min_wall_s=0.1)
 BATTERY = BatteryParams()
 
 
@@ -42,6 +42,13 @@ def test_a_reading_older_than_its_bound_makes_the_vehicle_stale() -> None:
     assert position is not None
     assert "position" in position
     assert stale_reason(state(battery_at_s=math.nan), 100.0, 1.0, RULES) == "no battery reading yet"
+
+
+def test_at_a_high_time_scale_a_reading_is_stale_only_after_a_wall_second_too() -> None:
+    rules = FreshnessRules(battery_max_age_s=30.0, position_max_age_s=10.0, min_wall_s=1.0)
+    assert stale_reason(state(), 100.5, 100.0, rules) is None  # 50 mission s, but half a wall second
+    assert stale_reason(state(), 101.1, 100.0, rules) is not None
+    assert stale_reason(state(), 131.0, 1.0, rules) is not None  # at 1x the mission bound rules
 
 
 def test_the_charge_falls_between_reports_at_the_reported_load_or_hover() -> None:
