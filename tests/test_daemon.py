@@ -87,6 +87,18 @@ async def test_five_vehicles_twenty_tasks_match_the_fast_simulator(
     print(f"daemon: completion {completed / len(ids):.2f}, energy {energy_wh:.0f} Wh; "
           f"fast simulator: completion {sim:.2f}, energy {sim_energy:.0f} Wh")  # fmt: skip
     assert lost == 0
+    # Ground truth, from what the vehicles flew (their flight records), not the daemon's word:
+    # no vehicle stranded, and every task reported completed served there by its vehicle.
+    records = {r.name: r for r in fleet.mock.records().values()}
+    assert not fleet.mock.stranded()
+    by_id = {t.id: t for t in scenario.tasks}
+    for task_id in ids:
+        if status_log.last(task_id) != "completed":
+            continue
+        vehicle = status_log.by_task[task_id][-1]["vehicle"]
+        t = by_id[task_id]
+        served_s = records[vehicle].time_within_s(t.east_m, t.north_m, 8.0)
+        assert served_s >= t.service_s - 2.0, (task_id, vehicle, served_s, t.service_s)
     # Stated tolerance: completion within 10 points, energy within 30 % of the fast simulator.
     assert completed / len(ids) == pytest.approx(sim, abs=0.10)
     assert energy_wh == pytest.approx(sim_energy, rel=0.30)
