@@ -18,11 +18,11 @@ own messages reach it. The link sends its ground-station HEARTBEAT (default
 heartbeat (LINK_LOST after `heartbeat_timeout_s`, LINK_REGAINED when it is
 back), and stops every background task on exit.
 
-One system id is one vehicle: on UDP a message with that id from a second address while
-the first was heard within `heartbeat_timeout_s` puts the vehicle in conflict (see
-`Vehicle.clear_conflict`, docs/bridge.md); the reply address then stays where it was and the
-second source's messages are dropped (`conflict_messages`). A vehicle silent that long at its
-old address may move to a new one.
+One system id is one vehicle: on UDP a message with that id from a second address is held
+back (dropped, `conflict_messages`) while the first address still speaks; the first heard
+again within `heartbeat_timeout_s` of the second puts the vehicle in conflict (see
+`Vehicle.clear_conflict`, docs/bridge.md), its reply address staying with the first. A first
+address silent for `MOVE_AFTER_S` (a reboot onto another port) hands the vehicle to the new one.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import socket
 import time
 from collections.abc import Callable
@@ -52,6 +53,11 @@ GCS_TYPES = {M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER}
 UDP_RECEIVE_BUFFER_BYTES = 4 << 20
 
 
+# A reply address silent this long (wall s) while another speaks for its system id: the vehicle
+# moved (a reboot onto another port). A live PX4 link sends something every 0.2 s or more often.
+MOVE_AFTER_S = 0.5
+
+
 @dataclass(frozen=True)
 class LinkConfig:
     system_id: int = 255
@@ -64,10 +70,20 @@ class LinkConfig:
     battery: BatteryThresholds = field(default_factory=BatteryThresholds)
 
 
+# A reply address silent this long (wall s) while another speaks for its system id: the vehicle
+# moved (a reboot onto another port). A live PX4 link sends something every 0.2 s or more often.
+MOVE_AFTER_S = 0.5
+
+
 class _Wire(Protocol):
     def send(self, data: bytes, dest: Address | None) -> None: ...
 
     def close(self) -> None: ...
+
+
+# A reply address silent this long (wall s) while another speaks for its system id: the vehicle
+# moved (a reboot onto another port). A live PX4 link sends something every 0.2 s or more often.
+MOVE_AFTER_S = 0.5
 
 
 class _UdpWire(asyncio.DatagramProtocol):
@@ -101,6 +117,11 @@ class _UdpWire(asyncio.DatagramProtocol):
             self.transport.close()
 
 
+# A reply address silent this long (wall s) while another speaks for its system id: the vehicle
+# moved (a reboot onto another port). A live PX4 link sends something every 0.2 s or more often.
+MOVE_AFTER_S = 0.5
+
+
 class _StreamWire:
     def __init__(self, writer: asyncio.StreamWriter) -> None:
         self.writer = writer
@@ -120,6 +141,11 @@ def _host_port(url: str, parsed_netloc: str) -> Address:
     return host.strip("[]"), int(port)
 
 
+# A reply address silent this long (wall s) while another speaks for its system id: the vehicle
+# moved (a reboot onto another port). A live PX4 link sends something every 0.2 s or more often.
+MOVE_AFTER_S = 0.5
+
+
 class Link:
     """One MAVLink connection and the vehicles on it (see the module docstring)."""
 
@@ -132,6 +158,8 @@ class Link:
         self._wire: _Wire | None = None
         self._vehicles: dict[int, Vehicle] = {}
         self._addresses: dict[int, Address] = {}
+        self._reply_heard_s: dict[int, float] = {}  # the last message from each reply address
+        self._second: dict[int, tuple[Address, float]] = {}  # another address, when last heard
         self._new_vehicle = asyncio.Event()
         self._tasks: list[asyncio.Task[None]] = []
         self._closed = False
@@ -280,13 +308,15 @@ class Link:
             if compid != vehicle.component_id:
                 self.foreign_messages += 1  # a camera, gimbal… of that system: not the autopilot
                 continue
-            if (
-                addr is not None
-                and self._addresses.get(sysid) != addr
-                and not self._new_address(vehicle, addr, now)
-            ):
-                self.conflict_messages += 1
-                continue
+            if addr is not None:
+                if self._addresses.get(sysid) != addr:
+                    if not self._new_address(vehicle, addr, now):
+                        self.conflict_messages += 1
+                        continue
+                else:
+                    self._reply_heard_s[sysid] = now
+                    if sysid in self._second:
+                        self._both_alive(vehicle, addr, now)
             if kind == "HEARTBEAT":
                 vehicle._heard(now)
             try:
@@ -295,25 +325,34 @@ class Link:
                 log.exception("vehicle %d: failed to handle %s", sysid, kind)
 
     def _new_address(self, vehicle: Vehicle, addr: Address, now_s: float) -> bool:
-        """A message for `vehicle` from an address other than its reply address: its first, or
-        the vehicle moved (no heartbeat at the old one for the heartbeat timeout: the link was
-        lost), or a second source with its system id (a conflict; its messages are dropped).
-        True: the vehicle's to handle. Only the reply address's heartbeats reach the vehicle,
-        so its `last_heard_s` says when that one was last alive."""
+        """A message for `vehicle` from an address other than its reply address: its first; or
+        a move (the reply address silent for `MOVE_AFTER_S`: PX4 rebooted onto another port, or
+        the link came back elsewhere); else held back (False) — a second source, a conflict as
+        soon as the first is heard again (`_both_alive`). True: the vehicle's to handle."""
         sysid = vehicle.system_id
         known = self._addresses.get(sysid)
-        silent_s = now_s - vehicle.state.last_heard_s
-        in_conflict = vehicle.state.conflict is not None
-        if known is None or (not in_conflict and silent_s > self.config.heartbeat_timeout_s):
+        silent_s = now_s - self._reply_heard_s.get(sysid, -math.inf)
+        if known is None or (vehicle.state.conflict is None and silent_s > MOVE_AFTER_S):
             self._addresses[sysid] = addr
+            self._reply_heard_s[sysid] = now_s
+            self._second.pop(sysid, None)
             return True
-        if not in_conflict:
-            vehicle._flag_conflict(
-                f"a second source address {_show(addr)} while {_show(known)} was heard "
-                f"{silent_s:.1f} s ago",
-                f"{_show(known)} and {_show(addr)}",
-            )
+        self._second[sysid] = (addr, now_s)
         return False
+
+    def _both_alive(self, vehicle: Vehicle, addr: Address, now_s: float) -> None:
+        """The reply address speaks while another spoke within the heartbeat timeout: two sources."""
+        sysid = vehicle.system_id
+        other, heard_s = self._second[sysid]
+        if now_s - heard_s > self.config.heartbeat_timeout_s:
+            del self._second[sysid]  # the other went quiet long ago: a stray, forgotten
+            return
+        if vehicle.state.conflict is None:
+            vehicle._flag_conflict(
+                f"a second source address {_show(other)} while {_show(addr)} was heard "
+                f"{now_s - heard_s:.1f} s apart",
+                f"{_show(addr)} and {_show(other)}",
+            )
 
     def _add_vehicle(self, sysid: int, compid: int) -> Vehicle:
         cfg = self.config
