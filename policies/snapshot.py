@@ -14,31 +14,33 @@ charger). Nothing here imports the daemon: scheduler -> policies -> mock_vehicle
 simulator's path, which projects every vehicle at once) and the pad charges by
 vehicle id. Both end in the same station derivation.
 
-How the daemon calls it (`scheduler/daemon.py`, `Daemon.snapshot(now)`), for
-each tracked vehicle `tv` whose `tv.state` (`s`) is known:
+How the daemon calls it (its snapshot is `FleetView.snapshot(now, open_tasks, free)` in
+`scheduler/fleet_view.py`), for each tracked vehicle `tv` whose `tv.state` (`s`) is known:
 
-- `VehicleState(id=tv.id, east_m, north_m` = `self._local(s)`,
-  `alt_m` = `s.rel_alt_m` in the air (0.0 on the ground or when NaN),
-  `soc` = `self.planning_soc(tv)` (0.0 when NaN), `state_of_health` =
+- `VehicleState(id=tv.id, east_m, north_m` = `self.local(s)`, `alt_m` =
+  `s.rel_alt_m` in the air (0.0 on the ground or when NaN), `soc` =
+  `self.host.planning_soc(tv)` (0.0 when NaN), `state_of_health` =
   `tv.entry.state_of_health`, `usable_capacity_wh` =
-  `usable_capacity_wh(spec.battery, tv.entry.state_of_health)`, `status` and
-  `free` as today (`self._is_free(tv)`), `task_id` = `tv.job.task_id` (None
-  without a job), `station_id` = `self._at_station(tv)`, `vel_east_m_s` /
+  `usable_capacity_wh(spec.battery, tv.entry.state_of_health)`, `status` as it
+  is worked out today, `free` = `free(tv)`, `task_id` = `tv.job.task_id` (None
+  without a job), `station_id` = `self.at_station(tv)`, `vel_east_m_s` /
   `vel_north_m_s` = `s.vel_east_m_s` / `s.vel_north_m_s` (0.0 when NaN),
-  `charge` = on a pad (`self._charging(tv)` and `self._at_station(tv)` not
-  None): `PadCharge(target_soc=tv.job.target_soc)` with a charge job,
-  `PadCharge(target_soc=0.99)` (the mock's pad charges to 0.99) without one,
+  `charge` = on a pad (`self.charging(tv)` and `self.at_station(tv)` not None):
+  `PadCharge(target_soc=tv.job.target_soc)` with a charge job,
+  `PadCharge(target_soc=0.99)` without one (the mock's pad charges to 0.99),
   and, if the daemon records it, `started_s` / `soc_at_start` = the mission
-  time and charge when `battery_charge_state` turned CHARGING; None otherwise.
-- `StationState(id=sid, east_m, north_m` from `self.stations[sid]`, `pads` =
-  `st.pads`, `charger` = `ChargerParams(st.charge_power_w, st.swap_time_s)`
-  (the knee defaults to `DEFAULT_CV_KNEE_SOC`, 0.8, until `StationEntry` has a
-  `cv_knee_soc` to pass), `charging` = ids of the vehicles on its pads (as
-  above), `queued` = ids of the vehicles landed at it, not charging, whose pad
-  is still to come (a charge job under way at that station, or a charge below
-  0.99 that the mock's pad queue holds)).
-- `tasks` = the `TaskView`s it builds today; `spec` = `self.config.vehicle_spec`;
-  `wind` = `WindEstimate(*fleet_wind(...))`; `time_s` = `now`.
+  time and the charge when `battery_charge_state` turned CHARGING (needed for a
+  swap station, whose swap otherwise counts from now); None off a pad.
+- `StationState(id=sid, east_m, north_m` from `self.host.stations[sid]`,
+  `pads` = `st.pads`, `charger` = `ChargerParams(st.charge_power_w,
+  st.swap_time_s)` (the knee is `DEFAULT_CV_KNEE_SOC`, 0.8, until
+  `StationEntry` has a `cv_knee_soc` to pass as the third argument), `charging`
+  = the ids of the vehicles on its pads (as above), `queued` = the ids of the
+  vehicles landed at it and not charging whose pad is still to come (a charge
+  job at that station, or a charge below 0.99, which the mock's pad queue holds).
+- `tasks` = the `TaskView`s built today; `spec` = `self.host.config.vehicle_spec`;
+  `wind` = `WindEstimate(*fleet_wind(...))`; `time_s` = `now`; then
+  `build_snapshot(now, vehicles, stations, tasks, spec, wind)`.
 
 The station then reports `pads_busy` = len(charging), `queue_length` =
 len(queued), `pad_free_at_s` from each charge, and `cv_knee_soc` from the charger.
