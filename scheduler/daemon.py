@@ -730,5 +730,6 @@ _WAKING_EVENTS = frozenset(
         mb.EventKind.LINK_LOST,
         mb.EventKind.LINK_REGAINED,
         mb.EventKind.DISARMED,
+        mb.EventKind.CONFLICT,
     }
 )

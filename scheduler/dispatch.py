@@ -158,6 +158,7 @@ class Dispatcher:
             failsafe_critical_pct=self.host.failsafe(tv).critical_pct,
             charge_station_id=charge_id,
             charge_arrival_pct=charge_arrival_pct,
+            conflict=s.conflict,
         )
 
     def _supervise(self) -> None:

@@ -17,6 +17,8 @@ Pure functions over what the daemon knows, so they are tested on their own:
   threshold is sent to the station it reaches with the most left, when that is clearly more;
 - a vehicle in the air whose battery has been silent longer than the freshness bound
   (scheduler/freshness.py) is sent to its best station: its charge can no longer be told;
+- a vehicle whose system id is in conflict (two airframes answer to it: mavlink_bridge
+  refuses to command it) is put out of service, its task released;
 - a vehicle whose link is lost has its task released and is not commanded
   until it is back;
 - a vehicle whose commands or uploads keep failing is put out of service: after
@@ -90,6 +92,8 @@ class VehicleFacts:
     # On a charge job: its station, and the estimated charge on arrival there (%).
     charge_station_id: str | None = None
     charge_arrival_pct: float = math.nan
+    # Two sources speak for its system id (mavlink_bridge: VehicleState.conflict), the reason.
+    conflict: str | None = None
 
 
 @dataclass(frozen=True)
@@ -124,6 +128,12 @@ def safety_override(
     """The supervisor's ruling for one vehicle, or None to let the policy decide."""
     if not v.in_service:
         return None
+    if v.conflict is not None:
+        return Override(
+            OverrideKind.OUT_OF_SERVICE,
+            f"its system id is in conflict ({v.conflict}): nothing is sent to either vehicle; "
+            "remove the duplicate and restart the daemon",
+        )
     if v.consecutive_failures >= failures_out_of_service:
         return Override(
             OverrideKind.OUT_OF_SERVICE, f"{v.consecutive_failures} commands or uploads refused in a row"

@@ -192,3 +192,41 @@ async def test_the_vehicles_own_failsafe_thresholds_set_the_planning_reserve(
     await wait_until(lambda: not math.isnan(daemon.soc_estimate(tracked)), 10.0, what="a battery reading")
     shown = daemon.planning_soc(tracked)
     assert shown == pytest.approx(daemon.soc_estimate(tracked) - 0.05, abs=0.003)
+
+
+@pytest.mark.mock_fleet(1, seed=4, speedup=SPEEDUP)
+async def test_a_second_vehicle_with_the_same_system_id_is_put_out_of_service(
+    mock_fleet: FleetHandle, uavsched_daemon_factory: DaemonFactory, status_log: StatusLog
+) -> None:
+    """Another airframe starts talking with system id 1 on the daemon's link: the bridge refuses
+    to command either; the daemon takes the vehicle out of the schedule, releases its task, and
+    says why on MQTT — it does not bounce the task between the two."""
+    from mock_vehicle.px4.vehicle import MockVehicle, VehicleSetup
+
+    first = mock_fleet.vehicles[0]
+    daemon = await uavsched_daemon_factory(mock_fleet, policy=ServeWhatIsOpen())
+    tracked = daemon.vehicles[mock_fleet.vehicle_ids[0]]
+    home = mock_fleet.depot
+    far = mock_fleet.task("far", home.east_m + 1500.0, home.north_m, deadline_in_s=20000.0, service_s=300.0)
+    assert (await submit(daemon, far)).state == "accepted"
+    await status_log.wait_state("far", "assigned", 20.0)
+    twin = MockVehicle(
+        VehicleSetup(
+            system_id=first.sysid,
+            name="twin",
+            spec=first.setup.spec,
+            origin=first.setup.origin,
+            start_east_m=home.east_m + 300.0,
+            start_north_m=home.north_m,
+            speedup=SPEEDUP,
+            gcs=(mock_fleet.host, mock_fleet.gcs_port),
+        )
+    )
+    async with twin:
+        await wait_until(lambda: not tracked.in_service, 20.0, what="out of service")
+        assert "conflict" in (tracked.reason or "")
+        await status_log.wait_for(lambda: status_log.last("far") == "accepted", 10.0, what="released")
+        assert not twin.armed  # nothing was sent to the newcomer
+    states = status_log.states("far")
+    assert states.count("assigned") == 1, states  # released once, never bounced
+    assert status_log.vehicles[tracked.id]["in_service"] is False

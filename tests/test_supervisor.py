@@ -176,3 +176,10 @@ def test_arrival_soc_counts_the_costlier_speed_the_landing_and_the_margin() -> N
     # A leg the wind makes unflyable is -inf, never chosen.
     blown = arrival_soc(0.5, 0.0, 0.0, np.array([3000.0]), np.array([0.0]), c, cap_wh, -60.0, 0.0, 1.0)
     assert blown[0] == -np.inf
+
+
+def test_a_vehicle_whose_system_id_is_in_conflict_is_put_out_of_service() -> None:
+    ruling = rule(replace(BASE, conflict="a second source address 10.0.0.2:14550"))
+    assert ruling is not None
+    assert ruling.kind is OverrideKind.OUT_OF_SERVICE
+    assert "conflict" in ruling.reason
