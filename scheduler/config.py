@@ -275,6 +275,9 @@ class StationEntry(_Model):
     pads: Annotated[int, Field(ge=1)] = 1
     charge_power_w: PositiveFloat = 400.0
     swap_time_s: PositiveFloat | None = None
+    # The charge above which the charger tapers (constant voltage): what the policies' estimate
+    # of when a pad frees up reads, as the simulator's stations have it.
+    cv_knee_soc: Annotated[float, Field(gt=0.0, le=1.0)] = 0.8
 
 
 CLIENT_ID_RE = re.compile(r"[A-Za-z0-9_.-]{1,128}")

@@ -9,25 +9,27 @@ from collections.abc import Callable
 
 import mavlink_bridge as mb
 from mock_vehicle.physics.battery import usable_capacity_wh
-from policies.interface import (
-    FleetArrays,
-    FleetSnapshot,
-    StationView,
-    TaskView,
-    VehicleStatus,
-    VehicleView,
-)
+from mock_vehicle.physics.charging import ChargerParams
+from policies.interface import FleetSnapshot, TaskView, VehicleStatus
+from policies.snapshot import PadCharge, StationState, WindEstimate, build_snapshot
+from policies.snapshot import VehicleState as SnapshotVehicle
 from scheduler.host import DaemonHost
 from scheduler.micro_exec import fleet_wind
 from scheduler.records import NEAR_M, TrackedVehicle
 from scheduler.store import StoredTask, TaskState
 from scheduler.supervisor import StationFacts
 
+# A pad charges a vehicle with no charge job this far (the mock's pads, as PX4 docks do, stop
+# at full less a margin).
+PAD_FULL_SOC = 0.99
+
 
 class FleetView:
     def __init__(self, host: DaemonHost) -> None:
         self.host = host
         self._station_of: dict[str, tuple[mb.VehicleState, str | None]] = {}  # see at_station
+        # When (mission s) and at what charge each vehicle on a pad began charging there.
+        self._charge_began: dict[str, tuple[float, float]] = {}
 
     def local(self, s: mb.VehicleState) -> tuple[float, float]:
         if math.isnan(s.lat_deg):
@@ -70,64 +72,94 @@ class FleetView:
     def snapshot(
         self, now: float, open_tasks: list[StoredTask], free: Callable[[TrackedVehicle], bool]
     ) -> FleetSnapshot:
-        """The policies' view of the fleet at mission time `now`."""
+        """The policies' view of the fleet at mission time `now`, built by the simulators' own
+        builder (`policies.snapshot`): pads busy, queues and pad free times worked out the same way."""
         spec = self.host.config.vehicle_spec
         # Over its task (`in_progress`) a vehicle serves: the policies' estimates of when it
         # frees up, and AH-SMDP's status channel, read SERVING as the simulator reports it.
         serving = {t.vehicle_id for t in open_tasks if t.state == TaskState.IN_PROGRESS}
-        views = []
+        vehicles: list[SnapshotVehicle] = []
+        on_pads: dict[str, list[str]] = {sid: [] for sid in self.host.stations}
+        waiting: dict[str, list[str]] = {sid: [] for sid in self.host.stations}
         for tv in self.host.vehicles.values():
             s = tv.state
             if s is None:
                 continue
-            east, north = self.local(s)
-            if not s.link_up:
-                status = VehicleStatus.LOST
-            elif tv.job is not None and tv.job.kind == "charge":
-                status = VehicleStatus.CHARGING if self.charging(tv) else VehicleStatus.CRUISING
-            elif tv.job is not None:
-                status = VehicleStatus.SERVING if tv.id in serving else VehicleStatus.CRUISING
-            elif self.charging(tv):
-                status = VehicleStatus.CHARGING
-            else:
-                status = VehicleStatus.HOLDING if s.in_air else VehicleStatus.LANDED
-            views.append(
-                VehicleView(
-                    tv.id,
-                    east,
-                    north,
-                    0.0 if not s.in_air else (s.rel_alt_m if not math.isnan(s.rel_alt_m) else 0.0),
-                    soc if not math.isnan(soc := self.host.planning_soc(tv)) else 0.0,
-                    tv.entry.state_of_health,
-                    usable_capacity_wh(spec.battery, tv.entry.state_of_health),
-                    status,
-                    free(tv),
-                    tv.job.task_id if tv.job else None,
-                    self.at_station(tv),
-                    s.vel_east_m_s if not math.isnan(s.vel_east_m_s) else 0.0,
-                    s.vel_north_m_s if not math.isnan(s.vel_north_m_s) else 0.0,
-                )  # fmt: skip
-            )
+            record = self._vehicle(tv, s, now, tv.id in serving, free(tv))
+            vehicles.append(record)
+            if record.station_id is not None and record.station_id in on_pads:
+                if record.charge is not None:
+                    on_pads[record.station_id].append(tv.id)
+                elif (
+                    tv.job is not None and tv.job.kind == "charge" and tv.job.station_id == record.station_id
+                ):
+                    waiting[record.station_id].append(tv.id)  # landed there, its pad still to come
         tasks = tuple(
             TaskView(
                 t.id, t.east_m, t.north_m, t.release_s, t.deadline_s, t.service_s, t.priority, t.vehicle_id
             )
             for t in open_tasks
         )
-        facts = {f.id: f for f in self.station_facts()}
-        stations = tuple(
-            StationView(
+        stations = [
+            StationState(
                 sid,
                 east,
                 north,
                 st.pads,
-                st.pads - facts[sid].pads_free,
-                0,
-                st.charge_power_w,
-                st.swap_time_s,
-                0.8,
+                ChargerParams(st.charge_power_w, st.swap_time_s, st.cv_knee_soc),
+                tuple(on_pads[sid]),
+                tuple(waiting[sid]),
             )
             for sid, (st, east, north) in self.host.stations.items()
+        ]
+        wind = WindEstimate(*fleet_wind(tv.state for tv in self.host.vehicles.values()))  # WIND_COV
+        return build_snapshot(now, vehicles, stations, tasks, spec, wind)
+
+    def _vehicle(
+        self, tv: TrackedVehicle, s: mb.VehicleState, now: float, serving: bool, free: bool
+    ) -> SnapshotVehicle:
+        spec = self.host.config.vehicle_spec
+        east, north = self.local(s)
+        charging = self.charging(tv)
+        if not s.link_up:
+            status = VehicleStatus.LOST
+        elif tv.job is not None and tv.job.kind == "charge":
+            queued = not s.in_air and self.at_station(tv) == tv.job.station_id  # down there, no pad yet
+            status = (
+                VehicleStatus.CHARGING
+                if charging
+                else VehicleStatus.QUEUED
+                if queued
+                else VehicleStatus.CRUISING
+            )
+        elif tv.job is not None:
+            status = VehicleStatus.SERVING if serving else VehicleStatus.CRUISING
+        elif charging:
+            status = VehicleStatus.CHARGING
+        else:
+            status = VehicleStatus.HOLDING if s.in_air else VehicleStatus.LANDED
+        soc = self.host.planning_soc(tv)
+        station_id = self.at_station(tv)
+        charge = None
+        if charging and station_id is not None:
+            began = self._charge_began.setdefault(tv.id, (now, soc))
+            target = tv.job.target_soc if tv.job is not None and tv.job.kind == "charge" else PAD_FULL_SOC
+            charge = PadCharge(target, started_s=began[0], soc_at_start=began[1])
+        else:
+            self._charge_began.pop(tv.id, None)
+        return SnapshotVehicle(
+            tv.id,
+            east,
+            north,
+            0.0 if not s.in_air else (s.rel_alt_m if not math.isnan(s.rel_alt_m) else 0.0),
+            soc if not math.isnan(soc) else 0.0,
+            tv.entry.state_of_health,
+            usable_capacity_wh(spec.battery, tv.entry.state_of_health),
+            status,
+            free,
+            tv.job.task_id if tv.job else None,
+            station_id,
+            s.vel_east_m_s if not math.isnan(s.vel_east_m_s) else 0.0,
+            s.vel_north_m_s if not math.isnan(s.vel_north_m_s) else 0.0,
+            charge,
         )
-        wind = fleet_wind(tv.state for tv in self.host.vehicles.values())  # PX4's estimates (WIND_COV)
-        return FleetSnapshot(now, FleetArrays.from_views(views), tasks, stations, spec, *wind)

@@ -61,6 +61,7 @@ def daemon_config(
             station["swap_time_s"] = st.swap_time_s
         else:
             station["charge_power_w"] = st.charge_power_w
+        station["cv_knee_soc"] = st.cv_knee_soc
         stations.append(station)
     mqtt: dict[str, Any] = {"url": broker.url, "client_id": f"uavsched-{fleet_id}-{secrets.token_hex(4)}"}
     if broker.users:

@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Protocol
 
 import aiomqtt
 import yaml
@@ -38,6 +38,7 @@ from rich.live import Live
 
 import mavlink_bridge as mb
 from mavlink_bridge.state import VehicleState
+from mavlink_bridge.transport import Address
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.px4.flight_record import FlightRecord
 from mock_vehicle.scenarios import Scenario, generate
@@ -49,7 +50,7 @@ from scheduler.config import ConfigError, DaemonConfig, load_config
 from scheduler.daemon import Daemon
 from scheduler.demo.clock import EpisodeClock, LoopLag
 from scheduler.demo.feeder import TaskFeeder
-from scheduler.demo.fleet import FleetThread
+from scheduler.demo.fleet import FleetThread, ReportSink
 from scheduler.demo.live_view import DemoInfo, LiveView, PlainLog
 from scheduler.demo.options import DemoError, DemoInputError, DemoOptions, mqtt_host_port
 from scheduler.demo.plots import PlotTitle, draw_map, draw_timeline
@@ -215,16 +216,44 @@ Show = Callable[[LiveView], contextlib.AbstractContextManager[Live]]
 """Opens the live view around the episode (the demo on a terminal); None shows nothing."""
 
 
+class EpisodeFleet(Protocol):
+    """The mock vehicles as an episode uses them (`FleetThread`'s surface)."""
+
+    async def start(self) -> None: ...
+
+    async def stop(self) -> None: ...
+
+    def energy_wh(self) -> float: ...
+
+    def crashed(self) -> list[str]: ...
+
+    def stranded(self) -> list[str]: ...
+
+    def records(self) -> dict[str, FlightRecord]: ...
+
+
+FleetFactory = Callable[[Scenario, Address, float, int, ReportSink], EpisodeFleet]
+"""`factory(scenario, gcs address, speedup, seed, report sink)`: the episode's vehicles."""
+
+
+def _fleet_thread(
+    scenario: Scenario, gcs: Address, speedup: float, seed: int, on_report: ReportSink
+) -> EpisodeFleet:
+    return FleetThread(scenario, gcs, speedup=speedup, seed=seed, on_report=on_report)
+
+
 async def run_episode(
     spec: EpisodeSpec,
     *,
     stop: asyncio.Event | None = None,
     listeners: Iterable[EventListener] = (),
     show: Show | None = None,
+    fleet_factory: FleetFactory = _fleet_thread,
 ) -> EpisodeRun:
     """One episode through the broker, the daemon, the mock fleet and the feeder, started and
     stopped in order; no files, no console. `stop` set ends it early; `listeners` get every
-    event as it is recorded. `DemoError` when something failed on the way."""
+    event as it is recorded. `fleet_factory` makes the vehicles (default: in a thread of their
+    own, `scheduler.demo.fleet`). `DemoError` when something failed on the way."""
     scenario = spec.scenario
     stop = stop if stop is not None else asyncio.Event()
     fleet_id = f"demo-{secrets.token_hex(4)}"  # its own topics, also on a shared broker
@@ -265,13 +294,8 @@ async def run_episode(
             # The daemon holds its MAVLink port before any vehicle sends to it (see _open_daemon).
             daemon, udp_port = await _open_daemon(config_for, spec.policy)
             try:
-                fleet = FleetThread(
-                    scenario,
-                    ("127.0.0.1", udp_port),
-                    speedup=spec.speedup,
-                    seed=spec.seed,
-                    on_report=recorder.on_report,
-                )
+                gcs = ("127.0.0.1", udp_port)
+                fleet = fleet_factory(scenario, gcs, spec.speedup, spec.seed, recorder.on_report)
                 stack.push_async_callback(fleet.stop)
                 await fleet.start()
             except BaseException:
@@ -434,6 +458,7 @@ def _daemon_config(
         lat, lon, _ = geo.to_geodetic(st.east_m, st.north_m)
         entry: dict[str, Any] = {"id": st.id, "lat_deg": lat, "lon_deg": lon, "pads": st.pads}
         entry["charge_power_w"] = st.charge_power_w
+        entry["cv_knee_soc"] = st.cv_knee_soc
         if st.swap_time_s is not None:
             entry["swap_time_s"] = st.swap_time_s
         stations.append(entry)
