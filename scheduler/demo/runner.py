@@ -275,6 +275,9 @@ async def run_episode(
                     raise DemoError(str(err)) from err
                 host, port = broker.host, broker.port
                 info = replace(info, broker=f"embedded {broker.url}")
+                # Loopback only, made for this run: the daemon's warning about a broker without
+                # credentials (right beside a fleet) says nothing here.
+                stack.enter_context(_quiet_about_credentials())
             else:
                 host, port = mqtt_host_port(spec.mqtt_url)
                 await _probe_broker(spec.mqtt_url, host, port)
@@ -581,6 +584,21 @@ def _live_display(view: LiveView, console: Console) -> Iterator[Live]:
     live = Live(view, console=console, auto_refresh=False, redirect_stdout=True, redirect_stderr=True)
     with live, _logging_into_live():
         yield live
+
+
+class _NoCredentialsWarning(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "without credentials" not in str(record.msg)
+
+
+@contextlib.contextmanager
+def _quiet_about_credentials() -> Iterator[None]:
+    bus_log, quiet = logging.getLogger("scheduler.bus"), _NoCredentialsWarning()
+    bus_log.addFilter(quiet)
+    try:
+        yield
+    finally:
+        bus_log.removeFilter(quiet)
 
 
 @contextlib.contextmanager
