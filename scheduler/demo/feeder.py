@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections.abc import Callable
+from typing import Final
 
 from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.scenarios.model import Scenario, Task
@@ -20,6 +21,8 @@ from scheduler.demo.clock import EpisodeClock
 from scheduler.mqtt_api import TaskSubmit, Topics
 
 log = logging.getLogger(__name__)
+
+MIN_WAIT_S: Final = 1e-6  # wall
 
 
 def submission(task: Task, geo: GeoOrigin) -> TaskSubmit:
@@ -65,9 +68,11 @@ class TaskFeeder:
     async def run(self) -> None:
         for release_s, payload in self._queue:
             # Sleep in wall seconds until the mission clock reaches the release; re-read the
-            # clock after waking, the loop may have been busy.
-            while (wait_mission_s := release_s - self.clock.now()) > 0:
-                await asyncio.sleep(wait_mission_s / self.speedup)
+            # clock after waking, the loop may have been busy. A wait shorter than a microsecond
+            # counts as none: a loop whose clock has that resolution (a virtual clock) would wake
+            # at once, not later, and never get there.
+            while (wait_s := (release_s - self.clock.now()) / self.speedup) > MIN_WAIT_S:
+                await asyncio.sleep(wait_s)
             await self.bus.publish(self.topics.submit, payload, qos=1)
             self.sent += 1
             if self.on_submitted is not None:
