@@ -24,6 +24,7 @@ from policies.greedy import GreedyPolicy
 from policies.interface import Charge, FleetSnapshot, Hold, Serve, TaskView
 from policies.sim import EventSimulator
 from policies.sim.paired import play
+from scheduler.bus import MqttBus
 from scheduler.cli import app
 from scheduler.config import DaemonConfig
 from scheduler.daemon_engine import (
@@ -35,9 +36,10 @@ from scheduler.daemon_engine import (
 )
 from scheduler.demo import runner
 from scheduler.demo.clock import EpisodeClock
+from scheduler.demo.feeder import TaskFeeder
 from scheduler.demo.recorder import Recorder
 from scheduler.embedded_broker import EmbeddedBroker
-from scheduler.mqtt_api import Topics
+from scheduler.mqtt_api import TaskSubmit, Topics
 
 SCENARIO, N, SEED, SPEEDUP = "temporal", 2, 1000, 200.0
 
@@ -201,3 +203,36 @@ def test_evaluate_refuses_a_bad_speedup(extra: list[str], message: str) -> None:
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 2
     assert message in result.output
+
+
+class _FrozenClock(EpisodeClock):
+    """A clock a nanosecond short of the next release, that never moves on by itself (as a
+    virtual clock that cannot advance by less than its resolution)."""
+
+    def __init__(self, releases: list[float]) -> None:
+        super().__init__()
+        self.releases = releases
+        self.feeder: TaskFeeder | None = None
+
+    def now(self) -> float:
+        sent = self.feeder.sent if self.feeder is not None else 0
+        return self.releases[min(sent, len(self.releases) - 1)] - 1e-9
+
+
+class _Bus:
+    def __init__(self) -> None:
+        self.sent: list[str] = []
+
+    async def publish(self, topic: str, payload: TaskSubmit, qos: int = 0) -> None:
+        self.sent.append(payload.id)
+
+
+def test_the_feeder_sends_a_task_its_clock_is_a_hair_short_of() -> None:
+    scenario = generate(SCENARIO, N, SEED)
+    releases = sorted(t.release_s for t in scenario.tasks)
+    clock = _FrozenClock(releases)
+    bus = _Bus()
+    feeder = TaskFeeder(cast(MqttBus, bus), Topics("t"), scenario, clock, 1.0)
+    clock.feeder = feeder
+    asyncio.run(asyncio.wait_for(feeder.run(), timeout=5.0))
+    assert len(bus.sent) == len(scenario.tasks)
