@@ -146,7 +146,7 @@ class TaskRT:
 
 
 class StationRT:
-    __slots__ = ("busy", "charger", "idx", "queue", "spec")
+    __slots__ = ("busy", "charger", "idx", "queue", "spec", "state")
 
     def __init__(self, idx: int, spec: Station) -> None:
         self.idx = idx
@@ -154,6 +154,8 @@ class StationRT:
         self.charger = spec.charger
         self.busy: dict[int, float] = {}  # vehicle index -> expected end of its charge
         self.queue: deque[int] = deque()
+        # Its description for the snapshot builder, dropped when its pads or queue change.
+        self.state: StationState | None = None
 
 
 class VehicleRT:
@@ -805,6 +807,7 @@ class FleetWorld(abc.ABC):
             self._start_charging(v, st, t)
         else:
             st.queue.append(v.idx)
+            st.state = None
             v.status = VehicleStatus.QUEUED
 
     def _start_charging(self, v: VehicleRT, st: StationRT, t: float) -> None:
@@ -813,10 +816,12 @@ class FleetWorld(abc.ABC):
         v.status = VehicleStatus.CHARGING
         v.charge = PadCharge(target, t, v.soc)
         st.busy[v.idx] = pad_free_at_s(v.charge, v.soc, v.cap_wh, st.charger, t)
+        st.state = None
         v.step_t0, v.step_soc0 = t, v.soc
 
     def _leave_station_pad(self, v: VehicleRT, t: float) -> None:
         st = self.stations[v.station]
+        st.state = None
         if v.idx in st.busy:
             del st.busy[v.idx]
             v.charge = None
@@ -858,8 +863,8 @@ class FleetWorld(abc.ABC):
                 charge = vs[i].charge
                 if charge is not None:
                     charges[ids[i]] = charge
-            stations.append(
-                StationState(
+            if s.state is None:
+                s.state = StationState(
                     s.spec.id,
                     s.spec.east_m,
                     s.spec.north_m,
@@ -868,7 +873,7 @@ class FleetWorld(abc.ABC):
                     tuple(ids[i] for i in s.busy),
                     tuple(ids[i] for i in s.queue),
                 )
-            )
+            stations.append(s.state)
         return snapshot_from_fleet(
             t,
             fleet,
