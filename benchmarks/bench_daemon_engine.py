@@ -7,7 +7,8 @@ MAVLink UDP in a thread, tasks fed over MQTT; mission time at `--speedup` × wal
 Reported per engine: the median over seeds of the wall time per episode, end to end (the
 daemon's set-up and shut-down included: broker, store, sockets, the vehicles attaching), and
 for the daemon the episode alone (first task to the end, `EpisodeMetrics.wall_s`); the median
-of the per-seed ratio daemon / event; and the mission time each episode covered. The daemon's
+of the per-seed ratio daemon / event; and the mission time each episode covered. The policy is
+loaded once before the first seed (imports), then afresh in every episode of both engines. The daemon's
 episode is bounded below by its mission time over the speedup: that floor is printed too.
 
 Run:  .venv/bin/python benchmarks/bench_daemon_engine.py [--scenario multi_constraint] [--n 5]
@@ -47,6 +48,7 @@ def _daemon(scenario_name: str, n: int, seed: int, policy: str, speedup: float) 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     seeds = parse_seeds(args.seeds)
+    load(args.policy)  # imports and first load (torch, a checkpoint) out of the first seed's timing
     rows = []
     for seed in seeds:
         event_s, event_mission_s = _event(args.scenario, args.n, seed, args.policy)
