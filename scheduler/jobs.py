@@ -346,7 +346,9 @@ class JobRunner:
             if not v.state.armed:
                 await v.arm()
             await v.start_mission()
-            await v.wait_until(_flight_over(), 3600.0)
+            flight_over = _flight_over()  # one predicate: it remembers that the vehicle flew
+            await self._land_in_land_mode(v, time.monotonic(), flight_over)
+            await v.wait_until(flight_over, 3600.0)
             if not v.state.link_up:
                 raise JobAborted("link lost")
             if self.host.view.at_station(tv) != st.id:
@@ -359,6 +361,23 @@ class JobRunner:
             ),
             self.host.wall_seconds(6 * 3600.0),
         )  # fmt: skip
+
+    async def _land_in_land_mode(
+        self, v: mb.Vehicle, started_at_s: float, flight_over: Callable[[mb.VehicleState], bool]
+    ) -> None:
+        """Once over the pad (the mission's landing item current), land in PX4's Land mode
+        (MAV_CMD_NAV_LAND): its battery failsafe does not turn a landing in Land mode into a
+        return, as it does a mission's landing item — a pack crossing BAT_CRIT_THR on the way
+        down would otherwise send the vehicle up again for its launch point, and strand it
+        there. The mission's own landing item stays: should the command fail, it still lands."""
+        await v.wait_until(
+            lambda s: flight_over(s)
+            or (s.mission_at_s >= started_at_s and s.mission_total == 2 and s.mission_seq >= 1),
+            3600.0,
+        )
+        if v.state.in_air and not flight_over(v.state):
+            with contextlib.suppress(mb.BridgeError):
+                await v.land()
 
     def check_take_off(self, s: mb.VehicleState) -> None:
         """Refuse to start a mission from the ground on a pack at or below the critical level.

@@ -230,3 +230,56 @@ async def test_a_second_vehicle_with_the_same_system_id_is_put_out_of_service(
     states = status_log.states("far")
     assert states.count("assigned") == 1, states  # released once, never bounced
     assert status_log.vehicles[tracked.id]["in_service"] is False
+
+
+class ChargeAtFarthest:
+    """Sends the free vehicle to charge at the station farthest from the depot, once."""
+
+    name = "charge-far"
+
+    def __init__(self, station_id: str) -> None:
+        self.station_id = station_id
+        self.sent = False
+
+    def reset(self, seed: int) -> None:
+        return None
+
+    def decide(self, snapshot: Any) -> dict[str, Any]:
+        from policies.interface import Charge, Hold
+
+        free = [v.id for v in snapshot.free_vehicles]
+        if free and not self.sent:
+            self.sent = True
+            return {free[0]: Charge(self.station_id, 0.3)}
+        return {vid: Hold() for vid in free}
+
+
+@pytest.mark.mock_fleet(1, seed=4, speedup=SPEEDUP)
+async def test_a_pack_going_critical_on_the_way_down_to_a_pad_lands_there(
+    mock_fleet: FleetHandle, uavsched_daemon_factory: DaemonFactory
+) -> None:
+    """Over the pad the daemon lands the vehicle in PX4's Land mode: the pack crossing
+    BAT_CRIT_THR on the way down does not send it back up for its launch point (as it does
+    from a mission's landing item), so it lands on the pad and is not stranded on the way home."""
+    from mavlink_bridge.px4_modes import Px4Mode
+
+    mock = mock_fleet.vehicles[0]
+    home = mock_fleet.depot
+    far = max(
+        mock_fleet.scenario.stations,
+        key=lambda s: math.hypot(s.east_m - home.east_m, s.north_m - home.north_m),
+    )
+    assert far.id != home.id
+    daemon = await uavsched_daemon_factory(mock_fleet, policy=ChargeAtFarthest(far.id))
+    tracked = daemon.vehicles[mock_fleet.vehicle_ids[0]]
+    await wait_until(
+        lambda: mock.airborne and mock.mode is Px4Mode.LAND, 60.0, what="landing at the far pad in Land mode"
+    )
+    assert tracked.job is not None
+    assert tracked.job.station_id == far.id
+    mock.set_soc(mock.params["BAT_CRIT_THR"] - 0.002)
+    await wait_until(lambda: not mock.airborne and not mock.armed, 30.0, what="down")
+    landing = mock_fleet.mock.records()[mock.sysid].landings[-1]
+    assert landing.station_id == far.id, landing
+    assert math.hypot(mock.east_m - far.east_m, mock.north_m - far.north_m) < 6.0
+    assert not mock_fleet.mock.stranded()

@@ -262,3 +262,32 @@ def test_engines_agree_on_failsafes_in_a_generated_episode_without_gusts() -> No
     assert (ma.vehicles_stranded, ma.tasks_completed) == (mb.vehicles_stranded, mb.tasks_completed)
     assert mb.energy_wh == pytest.approx(ma.energy_wh, rel=0.002)
     assert math.isclose(mb.makespan_s, ma.makespan_s, rel_tol=0.002)
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_a_vehicle_reaching_the_critical_level_while_landing_at_a_pad_lands_on(engine: Engine) -> None:
+    """The daemon lands at a pad in PX4's Land mode, which the battery failsafe does not turn
+    into a return: crossing 7 % half-way down onto a pad 2.8 km from home, the vehicle lands
+    there and charges — it does not climb back for home and strand on the way."""
+    spec = VehicleSpec(battery_capacity_wh=80.0)
+    pad_east = HOME[0] + 2800.0
+    soc0 = (
+        FS.critical_soc
+        + climb_soc(spec)
+        + 2800.0 / spec.cruise_airspeed_m_s * cruise_soc_per_s(spec)
+        + 0.5 * landing_soc(spec)
+    )
+    assert soc0 > FS.low_soc  # it may take off
+    scenario = one_vehicle([hover_task(HOME[0] + 100.0, service_s=10.0)], soc=soc0, spec=spec)
+    scenario = scenario.model_copy(
+        update={"stations": [*scenario.stations, Station(id="pad", east_m=pad_east, north_m=HOME[1], pads=1)]}
+    )
+    policy = Once(lambda snap: {v.id: Charge("pad", 0.5) for v in snap.free_vehicles})
+    sim = engine(scenario, policy, seed=0)
+    m = sim.run()
+    v = sim.vehicles[0]
+    assert (v.east, v.north) == pytest.approx((pad_east, HOME[1]), abs=1e-6)
+    assert v.alt == 0.0
+    assert sim.failsafe_returns == 0
+    assert (m.vehicles_lost, m.vehicles_stranded) == (0, 0)
+    assert v.soc > FS.critical_soc  # it charged there

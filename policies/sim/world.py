@@ -20,7 +20,8 @@ Rules (documented in docs/simulator.md):
 - PX4's battery failsafe (`BatteryFailsafe`, the mock's parameters): a flying
   vehicle at the critical charge gives its task back to the pool and returns
   to its home (its start position) and lands; at the emergency charge it lands
-  where it is. On the ground below the low charge it cannot take off; down
+  where it is. One already landing lands on (PX4's Land mode, in which the
+  daemon lands at a pad, takes no return). On the ground below the low charge it cannot take off; down
   away from every station so, it is stranded (lost).
 - Battery at 0 in the air: the vehicle is lost, its task failed.
 - Vehicles wait for a pad landed (no energy); pads serve first come, first served.
@@ -714,6 +715,15 @@ class FleetWorld(abc.ABC):
         fs = self.failsafe
         if fs is None:  # pragma: no cover - the clocks only ask with a failsafe
             return
+        if self._landing(v):
+            # Already on its way down (the daemon lands at a pad in PX4's Land mode, which the
+            # battery failsafe does not turn into a return): it lands on, the threshold passed.
+            v.failsafe = response
+            rest = list(v.plan)
+            self._interrupt(v, t)
+            v.plan = deque([self._land_step(v.alt), *rest])
+            self._next_step(v, t)
+            return
         self._interrupt(v, t)
         self._release_task(v)
         v.failsafe = response
@@ -726,6 +736,16 @@ class FleetWorld(abc.ABC):
         log.debug("t=%.1f vehicle %s battery failsafe at soc %.3f: %s", t, v.id, v.soc, response.value)
         v.plan = deque(plan)
         self._next_step(v, t)
+
+    @staticmethod
+    def _landing(v: VehicleRT) -> bool:
+        step = v.step
+        return (
+            step is not None
+            and step.kind is StepKind.VERTICAL
+            and step.vertical_speed_m_s < 0.0
+            and step.alt_to_m <= 0.0
+        )
 
     def _stranded_here(self, v: VehicleRT) -> bool:
         """Down away from every station below the arming floor: it can neither charge nor fly."""
