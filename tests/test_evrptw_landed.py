@@ -162,7 +162,9 @@ def _fly(instance: EvrptwInstance, routes: Sequence[Sequence[str]], **kwargs: ob
         ]
         for i, route in enumerate(routes)
     }
-    sim = EventSimulator(scenario, RoutePolicy(plans), seed=0)
+    # The instance's own model knows no PX4 battery failsafe (a feasible route may run the pack
+    # to 0 %): what is checked here is the import's mapping, so it is flown without one.
+    sim = EventSimulator(scenario, RoutePolicy(plans), seed=0, failsafe=None)
     sim.run()
     return sim
 

@@ -132,6 +132,11 @@ class _EnvWorld(EventSimulator):
         self._env._credit(v.idx, t, -self._env.config.reward.vehicle_lost_penalty)
         super().vehicle_lost(v, t)
 
+    def vehicle_stranded(self, v: VehicleRT, t: float) -> None:
+        # Down in the field below the arming floor (PX4's failsafe): lost for the episode, as a crash.
+        self._env._credit(v.idx, t, -self._env.config.reward.vehicle_lost_penalty)
+        super().vehicle_stranded(v, t)
+
     def epoch_scheduled(self, t: float) -> None:
         self._env._epoch_scheduled(t)
 
