@@ -168,7 +168,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         == {k: v for k, v in results[0].items() if k != "real_wall_s"}
         for r in results
     )
-    console.print(f"{len(results)} runs {'identical' if same else 'DIFFER'} (every metric, wall time aside)")
+    if len(results) > 1:
+        verdict = "identical" if same else "DIFFER"
+        console.print(f"{len(results)} runs {verdict} (every metric, wall time aside)")
     return 0 if same else 1
 
 
