@@ -19,7 +19,11 @@ def register(app: typer.Typer, fail: Fail) -> None:
             str,
             typer.Option(
                 "--profile",
-                help="Sweep to run: quick (minutes), paper (hours) or evrptw (the E-VRPTW benchmark, hours).",
+                help=(
+                    "Sweep to run: quick (minutes), paper (hours), evrptw (the E-VRPTW benchmark, hours), "
+                    "daemon (the daemon flying mock vehicles beside the event engine, paired: ~40 min) "
+                    "or daemon-smoke (one pair)."
+                ),
             ),
         ] = "quick",
         out: Annotated[
