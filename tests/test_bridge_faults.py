@@ -259,8 +259,11 @@ async def test_link_down_window_gives_link_lost_then_link_regained() -> None:
         t_end = await window_end
         assert EventKind.LINK_LOST not in {e.kind for e in between}
         assert v.state.link_up
-        # The first heartbeat after the window (1 Hz) brings it back.
-        assert 0.0 <= regained.time_s - t_end <= 1.0 + slack_s
+        # The first heartbeat after the window (1 Hz of mission time: 10 Hz of wall time at 10x)
+        # brings it back; `t_end` is seen by polling the mock's clock every 5 ms (later on a busy
+        # machine), so the event may come a few milliseconds before it.
+        poll_slack_s = 0.05
+        assert -poll_slack_s <= regained.time_s - t_end <= 1.0 + slack_s
         assert regained.time_s - lost.time_s > 3.0
         assert mock.faults.dropped_in > 0  # our heartbeats were lost too
 
