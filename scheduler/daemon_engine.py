@@ -20,8 +20,8 @@ The fields, against the event engine's (docs/experiments.md, "Daemon in the loop
   not released) as expired. Rejected and cancelled tasks (the daemon refused them; none in a
   healthy run) count in `tasks_total` only.
 - `energy_wh`: drawn from the mock vehicles' batteries (their ground truth, losses included).
-- `distance_m`: the horizontal track through the positions the daemon received (5 Hz of wall
-  time), so corners are cut between two reports: a slight underestimate.
+- `distance_m`: the horizontal track through the positions the daemon received (about every 2
+  mission seconds at 100×), so corners are cut between two reports: a slight underestimate.
 - `vehicles_lost`, `vehicles_stranded`: from the vehicles' flight records, as the demo counts
   them (docs/demo.md): lost = crashed or stranded, as the simulator counts its own.
 - `decisions`: serve and charge decisions the daemon published, its safety supervisor's

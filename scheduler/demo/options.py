@@ -17,9 +17,9 @@ DEFAULT_N: Final = 5
 DEFAULT_SEED: Final = 0
 # Mission seconds per wall second. The default episode (multi_constraint, N=5, seed 0) lasts
 # about 2000 mission seconds, so at 100× it is done in about 25 s of wall time (docs/demo.md has
-# the measurement). Faster is possible but the MAVLink telemetry rates are wall-clock (5 Hz
-# position, 1 Hz battery), so each report then covers more mission time; 100× keeps the daemon's
-# view within a few mission seconds of the vehicles' and the completion rate on the simulator's.
+# the measurement). Faster is possible, but the mock's telemetry (PX4's rates in mission time)
+# then meets its per-link budget of wall frames, and each report covers more mission time; at
+# 100× battery and position still come about every 2 mission seconds (docs/mock-vehicle.md).
 DEFAULT_SPEEDUP: Final = 100.0
 DEFAULT_OUT: Final = Path("demo-out")
 MIN_SPEEDUP: Final = 1.0

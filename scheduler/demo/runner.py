@@ -69,7 +69,7 @@ from scheduler.mqtt_api import Topics
 
 log = logging.getLogger(__name__)
 
-SAMPLE_EVERY_S: Final = 0.1  # wall: telemetry comes at 5 Hz (position), so 10 Hz misses none
+SAMPLE_EVERY_S: Final = 0.1  # wall: enough for the view and the map (position comes faster)
 REFRESH_EVERY_S: Final = 0.25  # wall: the live view
 PROBE_TIMEOUT_S: Final = 3.0
 LATE_WARNING_MISSION_S: Final = 20.0  # loop lateness (p99, in mission seconds) worth a note
