@@ -222,8 +222,10 @@ class Daemon:
         return stale_reason(s, time.monotonic(), self.config.time_scale, self.freshness)
 
     def failsafe(self, tv: TrackedVehicle) -> VehicleFailsafe:
-        if tv.failsafe is not None:
-            return tv.failsafe
+        return tv.failsafe if tv.failsafe is not None else self._assumed_failsafe()
+
+    def _assumed_failsafe(self) -> VehicleFailsafe:
+        """PX4's failsafe as the config has it, for a vehicle whose parameters are not known."""
         th = self.config.thresholds
         return VehicleFailsafe(
             th.battery_critical_pct, th.failsafe_critical_pct, th.failsafe_emergency_pct, 3, "config"
@@ -407,9 +409,7 @@ class Daemon:
                 "landing at %g %% (thresholds.failsafe_*)",
                 vehicle.system_id, err or "no answer", th.failsafe_critical_pct, th.failsafe_emergency_pct,
             )  # fmt: skip
-            return VehicleFailsafe(
-                th.battery_critical_pct, th.failsafe_critical_pct, th.failsafe_emergency_pct, 3, "config"
-            )
+            return self._assumed_failsafe()
         return VehicleFailsafe(low * 100.0, crit * 100.0, emerg * 100.0, int(action), "vehicle")
 
     def _check_failsafe(self, tv: TrackedVehicle, fs: VehicleFailsafe) -> None:

@@ -30,6 +30,10 @@ log = logging.getLogger(__name__)
 class Dispatcher:
     def __init__(self, host: DaemonHost) -> None:
         self.host = host
+        # The stations stay where the config puts them: their coordinates as arrays, once.
+        self._station_ids = list(host.stations)
+        self._station_east_m = np.array([host.stations[i][1] for i in self._station_ids])
+        self._station_north_m = np.array([host.stations[i][2] for i in self._station_ids])
 
     async def watchdog(self) -> None:
         while not self.host.stopped.is_set():
@@ -125,13 +129,11 @@ class Dispatcher:
         soc = self.host.soc_estimate(tv)
         arrival_pct, arrival_id = math.nan, None
         charge_id, charge_arrival_pct = None, math.nan
-        if s.in_air and self.host.stations and not math.isnan(east) and not math.isnan(soc):
-            ids = list(self.host.stations)
-            stations, th = self.host.stations, self.host.config.thresholds
+        ids = self._station_ids
+        if s.in_air and ids and not math.isnan(east) and not math.isnan(soc):
             left = arrival_soc(
-                soc, east, north,
-                np.array([stations[i][1] for i in ids]), np.array([stations[i][2] for i in ids]),
-                self.host.costs, self.host.capacity_wh(tv), *wind, th.reach_energy_margin,
+                soc, east, north, self._station_east_m, self._station_north_m, self.host.costs,
+                self.host.capacity_wh(tv), *wind, self.host.config.thresholds.reach_energy_margin,
             )  # fmt: skip
             best = int(np.argmax(left))
             arrival_pct, arrival_id = float(left[best]) * 100.0, ids[best]
