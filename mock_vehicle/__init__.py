@@ -1,1 +1,2 @@
-"""The emulated world: physics, scenarios, and (later) the PX4-like MAVLink vehicle."""
+"""The emulated world: physics (power, wind, battery, charging, PX4's battery failsafe), scenarios,
+and the PX4-like MAVLink vehicle and fleet (`mock_vehicle.px4`)."""
