@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -39,14 +40,30 @@ from policies.sim import EpisodeMetrics, EventSimulator, TickSimulator
 from scheduler import demo as uavsched_demo
 
 if TYPE_CHECKING:
+    from mock_vehicle.px4.fleet import MockFleet
+    from mock_vehicle.px4.streams import StreamMode
     from scheduler.config import MqttConfig
 
 app = typer.Typer(
     name="uavsched",
-    help="Fleet scheduler for PX4 drones: scenarios, simulation, (later) training and the daemon.",
+    help="Fleet scheduler for PX4 drones: scenarios, simulation, training and evaluation, mock "
+    "vehicles, an MQTT broker for trying it, and the daemon.",
     no_args_is_help=True,
     add_completion=False,
 )
+# The commands that keep the BLAS libraries' default threads (training's large batches);
+# every other command decides with small matrices, on one thread (policies/threads.py).
+TRAINING_COMMANDS = frozenset({"train"})
+
+
+@app.callback()
+def _limit_threads(ctx: typer.Context) -> None:
+    if ctx.invoked_subcommand not in TRAINING_COMMANDS:
+        from policies.threads import limit_blas_threads
+
+        limit_blas_threads()
+
+
 scenario_app = typer.Typer(help="Built-in scenarios and scenario files.", no_args_is_help=True)
 app.add_typer(scenario_app, name="scenario")
 
@@ -231,18 +248,32 @@ def simulate(
 
 @app.command()
 def mock(
+    config_path: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            help="A daemon's fleet file: start exactly its vehicles (ids, system ids, the ports they "
+            "send to, signing keys, stations) at its time_scale (env UAVSCHED_… overrides, as for "
+            "`run`). Not with --count/--gcs/--scenario/--port-per-vehicle/--base-sysid/--speedup.",
+        ),
+    ] = None,
     count: Annotated[
         int | None, typer.Option("--count", help="Vehicles to start (default: the scenario's fleet).")
     ] = None,
     gcs: Annotated[
-        str, typer.Option("--gcs", help="Where the vehicles send first: udp://HOST:PORT.")
-    ] = "udp://127.0.0.1:14550",
+        str | None,
+        typer.Option("--gcs", help="Where the vehicles send first: udp://HOST:PORT (udp://127.0.0.1:14550)."),
+    ] = None,
     scenario_name: Annotated[str | None, typer.Option("--scenario", help="Built-in scenario name.")] = None,
     n: NOption = None,
     scenario_file: Annotated[Path | None, typer.Option("--scenario-file", help="Scenario file.")] = None,
     seed: SeedOption = 0,
-    speedup: Annotated[float, typer.Option("--speedup", help="Simulated seconds per wall second.")] = 1.0,
-    base_sysid: Annotated[int, typer.Option("--base-sysid", help="System id of the first vehicle.")] = 1,
+    speedup: Annotated[
+        float | None, typer.Option("--speedup", help="Simulated seconds per wall second (1).")
+    ] = None,
+    base_sysid: Annotated[
+        int | None, typer.Option("--base-sysid", help="System id of the first vehicle (1).")
+    ] = None,
     signing_key_file: Annotated[
         Path | None,
         typer.Option("--signing-key-file", help="MAVLink 2 signing key (32 bytes, 64 hex, or a passphrase)."),
@@ -262,40 +293,112 @@ def mock(
         str, typer.Option("--mavlink-mode", help="PX4 link mode, its streams and rates: normal or onboard.")
     ] = "normal",
 ) -> None:
-    """Run PX4-like mock vehicles on MAVLink until Ctrl-C (SITL without SITL)."""
-    import asyncio
-    import signal
-
-    from mavlink_bridge.transport import TransportError, UdpAddress
-    from mock_vehicle.px4.fleet import MockFleet, load_signing_key
+    """Run PX4-like mock vehicles on MAVLink until Ctrl-C (SITL without SITL): a fleet file's
+    vehicles (--config, what `uavsched run` expects), or a scenario's sent to --gcs."""
+    from mavlink_bridge.transport import TransportError
     from mock_vehicle.px4.streams import StreamMode
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
-    if scenario_name is None and scenario_file is None:
-        scenario_name, n = "baseline", n or (count or 1)
-    scenario = _resolve_scenario(scenario_name, n, seed, scenario_file)
     modes = [m.value for m in StreamMode]
     if mavlink_mode not in modes:
         raise _fail(f"--mavlink-mode must be one of {', '.join(modes)}, not {mavlink_mode!r}")
+    common = _MockCommon(seed, StreamMode(mavlink_mode), faults_file)
     try:
-        gcs_addr = UdpAddress.parse(gcs).pair
-        key = load_signing_key(signing_key_file) if signing_key_file is not None else None
-        faults = _load_faults(faults_file) if faults_file is not None else None
-        fleet = MockFleet(
-            scenario,
-            gcs_addr,
-            count=count,
-            speedup=speedup,
-            base_sysid=base_sysid,
-            seed=seed,
-            signing_key=key,
-            faults=faults,
-            on_event=lambda name, text: out.print(f"{name}: {escape(text)}", highlight=False),
-            port_per_vehicle=port_per_vehicle,
-            stream_mode=StreamMode(mavlink_mode),
-        )
+        if config_path is not None:
+            given = {
+                "--count": count, "--gcs": gcs, "--scenario": scenario_name, "--n": n,
+                "--scenario-file": scenario_file, "--speedup": speedup, "--base-sysid": base_sysid,
+                "--signing-key-file": signing_key_file, "--port-per-vehicle": port_per_vehicle or None,
+            }  # fmt: skip
+            clash = [name for name, value in given.items() if value is not None]
+            if clash:
+                raise _fail(
+                    f"--config names the vehicles, their ports and the time scale; drop {', '.join(clash)}"
+                )
+            fleet = _mock_from_fleet_file(config_path, common)
+        else:
+            if scenario_name is None and scenario_file is None:
+                scenario_name, n = "baseline", n or (count or 1)
+            scenario = _resolve_scenario(scenario_name, n, seed, scenario_file)
+            fleet = _mock_from_scenario(
+                scenario, common, count=count, gcs=gcs or "udp://127.0.0.1:14550", speedup=speedup or 1.0,
+                base_sysid=base_sysid or 1, signing_key_file=signing_key_file,
+                port_per_vehicle=port_per_vehicle,
+            )  # fmt: skip
     except (TransportError, ValueError, OSError) as e:
         raise _fail(str(e)) from e
+    _run_mock_fleet(fleet)
+
+
+@dataclass(frozen=True)
+class _MockCommon:
+    """The options of `mock` that apply however the vehicles are chosen."""
+
+    seed: int
+    stream_mode: StreamMode
+    faults_file: Path | None
+
+    def faults(self) -> FaultConfig | dict[int, FaultConfig] | None:
+        return _load_faults(self.faults_file) if self.faults_file is not None else None
+
+    def on_event(self, name: str, text: str) -> None:
+        out.print(f"{name}: {escape(text)}", highlight=False)
+
+
+def _mock_from_fleet_file(config_path: Path, common: _MockCommon) -> MockFleet:
+    from mock_vehicle.px4.fleet import MockFleet
+    from scheduler.config import ConfigError, load_config
+    from scheduler.mock_fleet_file import fleet_from_config
+
+    try:
+        planned = fleet_from_config(load_config(config_path))
+    except ConfigError as e:
+        raise _fail(str(e)) from e
+    return MockFleet(
+        planned.scenario,
+        planned.links[0].gcs,
+        speedup=planned.speedup,
+        seed=common.seed,
+        faults=common.faults(),
+        on_event=common.on_event,
+        stream_mode=common.stream_mode,
+        links=planned.links,
+    )
+
+
+def _mock_from_scenario(
+    scenario: Scenario,
+    common: _MockCommon,
+    *,
+    count: int | None,
+    gcs: str,
+    speedup: float,
+    base_sysid: int,
+    signing_key_file: Path | None,
+    port_per_vehicle: bool,
+) -> MockFleet:
+    from mavlink_bridge.transport import UdpAddress
+    from mock_vehicle.px4.fleet import MockFleet, load_signing_key
+
+    return MockFleet(
+        scenario,
+        UdpAddress.parse(gcs).pair,
+        count=count,
+        speedup=speedup,
+        base_sysid=base_sysid,
+        seed=common.seed,
+        signing_key=load_signing_key(signing_key_file) if signing_key_file is not None else None,
+        faults=common.faults(),
+        on_event=common.on_event,
+        port_per_vehicle=port_per_vehicle,
+        stream_mode=common.stream_mode,
+    )
+
+
+def _run_mock_fleet(fleet: MockFleet) -> None:
+    """Fly `fleet` until SIGINT/SIGTERM, one line per vehicle once it is up."""
+    import asyncio
+    import signal
 
     async def run() -> None:
         stop = asyncio.Event()
@@ -469,6 +572,8 @@ def submit(
         from mock_vehicle.scenarios.io import format_validation_error
 
         raise _fail(format_validation_error(e)) from e
+    # The bus logs each failed connection attempt; the one error line below says it all.
+    logging.getLogger("scheduler.bus").setLevel(logging.ERROR)
     try:
         status = asyncio.run(submit_with(mq, fleet, task, timeout_s=timeout_s))
     except BusError as e:
@@ -580,15 +685,28 @@ def _load_faults(path: Path) -> FaultConfig | dict[int, FaultConfig]:
 
 
 # train / evaluate (and experiments) live in their own modules (torch is imported only when run).
+from scheduler.cli_broker import register as _register_broker  # noqa: E402
 from scheduler.cli_experiments import register as _register_experiments  # noqa: E402
 from scheduler.cli_learn import register as _register_learning  # noqa: E402
 
 _register_learning(app, _fail)
 _register_experiments(app, _fail)
+_register_broker(app, _fail)
 
 
 def main() -> None:
-    app()
+    """The `uavsched` command: the app, with a missing extra (`pip install 'uavsched[demo]'`)
+    told in one line instead of a traceback."""
+    from policies.extras import as_missing_extra
+
+    try:
+        app()
+    except ModuleNotFoundError as e:
+        missing = as_missing_extra(e)
+        if missing is None:
+            raise
+        err.print(f"[bold red]error:[/] {escape(str(missing))}", highlight=False)
+        raise SystemExit(1) from e
 
 
 if __name__ == "__main__":

@@ -19,8 +19,23 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+# How long `submit` waits for a first connection before saying that no broker is there: a broker
+# on loopback or a LAN answers in milliseconds; a few seconds cover a slow link's TLS handshake.
+CONNECT_TIMEOUT_S = 3.0
+
+START_A_BROKER = (
+    "start one: `uavsched broker` (for trying, on this machine), or mosquitto "
+    "(`mosquitto -c examples/mosquitto/dev.conf` for development; docs/operations.md for a fleet)"
+)
+
+
 class SubmitTimeout(BusTimeout):
     """No status came back for the task in time (or the broker could not be reached)."""
+
+
+class NoBrokerError(SubmitTimeout):
+    """No MQTT broker answered at the address within the connect timeout; the message says how to
+    start one."""
 
 
 async def submit_task(
@@ -33,6 +48,7 @@ async def submit_task(
     password: str | None = None,
     timeout_s: float = 10.0,
     retry_every_s: float = 2.0,
+    connect_timeout_s: float = CONNECT_TIMEOUT_S,
     tls: bool = False,
     tls_ca_file: str | os.PathLike[str] | None = None,
     tls_cert_file: str | os.PathLike[str] | None = None,
@@ -43,11 +59,13 @@ async def submit_task(
 
     The status topic is subscribed before the first submit; the submit is sent again every
     `retry_every_s` seconds of connected time until an answer comes (the daemon answers a
-    repeated id with the task's current status). `SubmitTimeout` (a `TimeoutError` and a
-    `BusError`) after `timeout_s` without one; `BusAuthError` at once for refused credentials.
+    repeated id with the task's current status). `NoBrokerError` when no broker accepted the
+    connection within `connect_timeout_s` (capped by `timeout_s`); `SubmitTimeout` (a
+    `TimeoutError` and a `BusError`) after `timeout_s` without an answer; `BusAuthError` at
+    once for refused credentials.
     """
-    if timeout_s <= 0 or retry_every_s <= 0:
-        raise ValueError("timeout_s and retry_every_s must be > 0")
+    if timeout_s <= 0 or retry_every_s <= 0 or connect_timeout_s <= 0:
+        raise ValueError("timeout_s, retry_every_s and connect_timeout_s must be > 0")
     topics = Topics(fleet_id)
     status_topic = topics.status(task.id)
     answer: asyncio.Future[TaskStatusMsg] = asyncio.get_running_loop().create_future()
@@ -92,8 +110,18 @@ async def submit_task(
             f"(submitted {sent} time{'s' if sent != 1 else ''}); is the daemon of fleet {fleet_id!r} running?"
         )
 
+    def no_broker() -> NoBrokerError:
+        why = f" ({bus.last_error})" if bus.last_error else ""
+        return NoBrokerError(
+            f"could not reach the MQTT broker at {host}:{port} within {first_wait_s:g} s{why}: no broker "
+            f"answered there; {START_A_BROKER}"
+        )
+
+    first_wait_s = min(connect_timeout_s, timeout_s)
     bus.subscribe(status_topic, on_status)
     async with bus, time_limit(timeout_s, timed_out):
+        async with time_limit(first_wait_s, no_broker):
+            await bus.wait_connected(None)
         while True:
             await bus.wait_connected(None)
             await bus.publish(topics.submit, task, qos=1)
@@ -104,7 +132,12 @@ async def submit_task(
 
 
 async def submit_with(
-    mq: MqttConfig, fleet_id: str, task: TaskSubmit, *, timeout_s: float = 10.0
+    mq: MqttConfig,
+    fleet_id: str,
+    task: TaskSubmit,
+    *,
+    timeout_s: float = 10.0,
+    connect_timeout_s: float = CONNECT_TIMEOUT_S,
 ) -> TaskStatusMsg:
     """`submit_task` with the broker, login and TLS settings of `mq` (a config's `mqtt`)."""
     return await submit_task(
@@ -115,6 +148,7 @@ async def submit_with(
         username=mq.username,
         password=mq.password_value(),
         timeout_s=timeout_s,
+        connect_timeout_s=connect_timeout_s,
         tls=mq.tls,
         tls_ca_file=mq.ca_file,
         tls_cert_file=mq.cert_file,

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from mavlink_bridge.codec import SigningConfig
@@ -35,13 +36,27 @@ def load_signing_key(path: str | Path) -> bytes:
     return hashlib.sha256(text.encode()).digest()
 
 
+@dataclass(frozen=True)
+class VehicleLink:
+    """How one vehicle of a `MockFleet` is reached, when a fleet file says it (`links=`): its
+    system id, where it sends first, and its MAVLink 2 signing key (None: unsigned)."""
+
+    system_id: int
+    gcs: Address
+    signing_key: bytes | None = None
+
+
 class MockFleet:
     """`count` vehicles (system ids base_sysid…), vehicle i placed like the scenario's i-th
     (wrapping around when there are more vehicles than the scenario has).
 
     All vehicles send to `gcs`, or with `port_per_vehicle` vehicle i to gcs port + i, as PX4
     SITL instance i talks to 14540 + i (one client per vehicle, e.g. one mavsdk_server each).
-    `stream_mode` is the PX4 MAVLink mode of every vehicle's link (streams.py)."""
+    `stream_mode` is the PX4 MAVLink mode of every vehicle's link (streams.py).
+
+    `links` (one per scenario vehicle, in order) gives each vehicle its own system id, address
+    and signing key instead, as a daemon's fleet file names them (`uavsched mock --config`);
+    `count`, `base_sysid`, `port_per_vehicle` and `signing_key` are then not used."""
 
     def __init__(
         self,
@@ -59,13 +74,16 @@ class MockFleet:
         local_host: str = "127.0.0.1",
         port_per_vehicle: bool = False,
         stream_mode: StreamMode = StreamMode.NORMAL,
+        links: Sequence[VehicleLink] | None = None,
     ) -> None:
-        n = scenario.n_vehicles if count is None else count
+        if links is not None and len(links) != scenario.n_vehicles:
+            raise ValueError(f"{len(links)} links for the scenario's {scenario.n_vehicles} vehicles")
+        n = scenario.n_vehicles if count is None or links is not None else count
         if n < 1:
             raise ValueError("a fleet needs at least one vehicle")
         if port_per_vehicle and gcs[1] + n - 1 > 65535:
             raise ValueError(f"--port-per-vehicle: ports {gcs[1]}…{gcs[1] + n - 1} do not fit below 65536")
-        if not (base_sysid >= 1 and base_sysid + n - 1 <= 254):
+        if links is None and not (base_sysid >= 1 and base_sysid + n - 1 <= 254):
             raise ValueError(f"system ids {base_sysid}…{base_sysid + n - 1} do not fit in 1–254")
         self.scenario = scenario
         self.stations = StationRegistry(scenario.stations)
@@ -74,7 +92,8 @@ class MockFleet:
         self.vehicles: list[MockVehicle] = []
         for i in range(n):
             cfg = scenario.fleet.vehicles[i % scenario.n_vehicles]
-            sysid = base_sysid + i
+            link = links[i] if links is not None else None
+            sysid = link.system_id if link is not None else base_sysid + i
             fault = (
                 faults.get(sysid, FaultConfig()) if isinstance(faults, Mapping) else (faults or FaultConfig())
             )
@@ -92,8 +111,8 @@ class MockFleet:
                 physics_dt_s=physics_dt_s,
                 seed=seed,
                 faults=fault,
-                signing=signing,
-                gcs=(gcs[0], gcs[1] + i) if port_per_vehicle else gcs,
+                signing=_signing(link, signing),
+                gcs=link.gcs if link is not None else (gcs[0], gcs[1] + i) if port_per_vehicle else gcs,
                 local=(local_host, 0),
                 stream_mode=stream_mode,
             )
@@ -127,3 +146,9 @@ class MockFleet:
             if v.sysid == sysid:
                 return v
         raise KeyError(sysid)
+
+
+def _signing(link: VehicleLink | None, shared: SigningConfig | None) -> SigningConfig | None:
+    if link is None:
+        return shared
+    return SigningConfig(link.signing_key) if link.signing_key is not None else None
