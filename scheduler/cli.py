@@ -293,8 +293,10 @@ def mock(
         str, typer.Option("--mavlink-mode", help="PX4 link mode, its streams and rates: normal or onboard.")
     ] = "normal",
 ) -> None:
-    """Run PX4-like mock vehicles on MAVLink until Ctrl-C (SITL without SITL): a fleet file's
-    vehicles (--config, what `uavsched run` expects), or a scenario's sent to --gcs."""
+    """Run PX4-like mock vehicles on MAVLink until Ctrl-C: a fleet file's (--config) or a scenario's.
+
+    With --config they are exactly the vehicles `uavsched run --config` with the same file expects
+    (SITL without SITL)."""
     from mavlink_bridge.transport import TransportError
     from mock_vehicle.px4.streams import StreamMode
 
@@ -419,7 +421,13 @@ def _run_mock_fleet(fleet: MockFleet) -> None:
     asyncio.run(run())
 
 
-@app.command()
+@app.command(
+    help="Run the daemon beside a fleet: MQTT intake, durable store, dispatch over MAVLink.\n\n"
+    f"It flies the config's `policy`: by default {DEFAULT_POLICY}, the distilled allocator (who serves "
+    "which task, when to charge) with the shipped AH-SMDP checkpoint's micro level flying each leg; "
+    "the policy it loaded is logged at start (docs/daemon.md, \"The policy\"). It needs an MQTT broker "
+    "(`uavsched broker` for trying it) and vehicles (`uavsched mock --config` the same file)."
+)
 def run(
     config_path: Annotated[
         Path,
@@ -430,7 +438,6 @@ def run(
         ),
     ],
 ) -> None:
-    """Run the daemon beside a fleet: MQTT intake, durable store, dispatch over MAVLink."""
     import asyncio
     import signal
 
