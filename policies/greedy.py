@@ -15,44 +15,25 @@ chase one task and the vehicle that gets there first takes it. A vehicle left
 without a task goes to charge when energy is what stops it (some task would
 be on time but is out of its reach), tops up when it sits at a station with
 a free pad, lands at the best station when airborne with nothing to do, and
-otherwise holds. "Best station" minimises arrival time plus the expected wait
-for a pad, among stations it can reach.
+otherwise holds (`policies.planning.idle`, the rule the solvers and the
+distilled allocator share). "Best station" minimises arrival time plus the
+expected wait for a pad, among stations it can reach.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from mock_vehicle.physics.charging import charge_time_s
 from mock_vehicle.physics.leg import J_PER_WH
-from policies.estimates import SpecCosts, exit_energy_j, leg_durations_s, spec_costs
-from policies.interface import (
-    Charge,
-    FleetSnapshot,
-    Hold,
-    MacroAction,
-    Serve,
-    StationView,
-    VehicleView,
-)
+from policies.estimates import exit_energy_j, leg_durations_s, spec_costs
+from policies.interface import BoolArray, Charge, FleetSnapshot, MacroAction, Serve
+from policies.planning.idle import idle_action
+from policies.planning.margins import GreedyConfig
 
-FloatArray = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class GreedyConfig:
-    reserve_soc: float = 0.08
-    energy_margin: float = 1.2
-    time_margin: float = 1.08
-    # Just past the CC–CV knee (0.8): the slow tail above it would hold a pad
-    # far longer than the charge it adds is worth when pads are scarce.
-    charge_target_soc: float = 0.85
-    top_up_below_soc: float = 0.75
+__all__ = ["GreedyConfig", "GreedyPolicy"]  # GreedyConfig lives with the planning pieces it configures
 
 
 class GreedyPolicy:
@@ -113,7 +94,7 @@ class GreedyPolicy:
             ) * cfg.energy_margin
             reachable = need_j <= avail_j[:, None]
             feasible = on_time & reachable & np.isfinite(leg_s)
-            energy_limited: NDArray[np.bool_] = np.asarray((on_time & ~reachable).any(axis=1))
+            energy_limited: BoolArray = np.asarray((on_time & ~reachable).any(axis=1))
             # Earliest arrival first; priority and deadline break ties.
             score = np.where(feasible, arrival - 1e-3 * priority[None, :] + 1e-9 * deadline[None, :], np.inf)
             for _ in range(len(free_ids)):
@@ -132,93 +113,8 @@ class GreedyPolicy:
             if vid in actions:
                 continue
             v = fleet.view(int(free_idx[i]))
-            action = self._idle_action(snapshot, v, bool(energy_limited[i]), c, claims)
+            action = idle_action(snapshot, v, bool(energy_limited[i]), claims, cfg, c)
             actions[v.id] = action
             if isinstance(action, Charge):
                 claims[action.station_id] = claims.get(action.station_id, 0) + 1
         return actions
-
-    def _idle_action(
-        self,
-        snap: FleetSnapshot,
-        v: VehicleView,
-        energy_limited: bool,
-        c: SpecCosts,
-        claims: dict[str, int],
-    ) -> MacroAction:
-        cfg = self.config
-        here = snap.station(v.station_id) if (v.station_id is not None and not v.airborne) else None
-        if here is not None:
-            pad_free_now = here.pads_busy + here.queue_length + claims.get(here.id, 0) < here.pads
-            if v.soc < cfg.charge_target_soc - 0.01 and (
-                energy_limited or (v.soc < cfg.top_up_below_soc and pad_free_now)
-            ):
-                return Charge(here.id, self._target(here))
-            if not energy_limited:
-                return Hold()
-        if not (energy_limited or v.airborne) or (here is not None and v.soc >= cfg.charge_target_soc - 0.01):
-            return Hold()  # nothing to do, or energy-limited with a full pack: charging won't help
-        station = self._best_station(snap, v, c, claims)
-        return Charge(station.id, self._target(station))
-
-    def idle_action(
-        self, snap: FleetSnapshot, v: VehicleView, energy_limited: bool, claims: dict[str, int]
-    ) -> MacroAction:
-        """Greedy's rule for a free vehicle without a task (charge, top up, land or hold);
-        `claims` counts the charges already sent to each station at this epoch. The solver
-        baselines use it as their charging rule."""
-        return self._idle_action(snap, v, energy_limited, spec_costs(snap.spec), claims)
-
-    def _target(self, station: StationView) -> float:
-        return 1.0 if station.swap_time_s is not None else self.config.charge_target_soc
-
-    def _best_station(
-        self, snap: FleetSnapshot, v: VehicleView, c: SpecCosts, claims: dict[str, int]
-    ) -> StationView:
-        stations = snap.stations
-        st_e = np.array([s.east_m for s in stations])
-        st_n = np.array([s.north_m for s in stations])
-        leg_s, _ = leg_durations_s(
-            np.array(v.east_m),
-            np.array(v.north_m),
-            st_e,
-            st_n,
-            c.cruise_airspeed_m_s,
-            snap.wind_east_m_s,
-            snap.wind_north_m_s,
-        )
-        climb_s = max(0.0, c.cruise_alt_m - v.alt_m) / c.climb_rate_m_s
-        land_s = c.cruise_alt_m / c.descent_rate_m_s
-        arrive = snap.time_s + climb_s + leg_s + land_s
-        need_j = climb_s * c.climb_w + leg_s * c.cruise_w + c.landing_j
-        have_j = v.soc * v.usable_capacity_wh * J_PER_WH
-        reachable = need_j * self.config.energy_margin <= have_j
-        waits = np.array(
-            [
-                self._expected_wait(
-                    s,
-                    float(arrive[k]),
-                    claims.get(s.id, 0),
-                    charge_time_s(0.3, self._target(s), v.usable_capacity_wh, s.charger),
-                )
-                for k, s in enumerate(stations)
-            ]
-        )
-        cost = np.where(reachable, arrive + waits, np.inf)
-        if not np.isfinite(cost).any():
-            cost = arrive  # nothing is safely reachable: make for the nearest
-        return stations[int(np.argmin(cost))]
-
-    @staticmethod
-    def _expected_wait(s: StationView, arrive_s: float, extra_claims: int, charge_s: float) -> float:
-        ahead = s.queue_length + extra_claims
-        free_now = s.pads - s.pads_busy
-        if ahead < free_now:
-            return 0.0
-        frees = sorted(s.pad_free_at_s)
-        k = ahead - free_now
-        if k < len(frees):
-            return max(0.0, frees[k] - arrive_s)
-        rounds = (k - len(frees)) // max(s.pads, 1) + 1
-        last = frees[-1] if frees else arrive_s
-        return max(0.0, last + rounds * charge_s - arrive_s)

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from mock_vehicle.physics.leg import eco_airspeed_m_s, track_ground_speed_m_s
 from mock_vehicle.scenarios.model import VehicleSpec
-from policies.interface import SpeedLevel
+from policies.interface import FleetSnapshot, MacroAction, Serve, SpeedLevel
 
 FloatArray = NDArray[np.float32]
 
@@ -219,3 +219,35 @@ class CountingMicro:
 
     def leg_ended(self, vehicle: int, time_s: float, outcome: LegOutcome) -> None:
         self.inner.leg_ended(vehicle, time_s, outcome)
+
+
+def with_micro_speed(
+    micro: MicroHook, snap: FleetSnapshot, vehicle_id: str, action: MacroAction
+) -> MacroAction:
+    """A Serve with the micro level's choice at the start of its leg as its speed (any other
+    action as it is). The simulators fly a leg under a micro policy checkpoint by checkpoint;
+    the daemon flies it at the Serve's speed, so this is what a policy that carries a micro
+    level (`ahsmdp`, `greedy+micro`, `distilled:micro=CKPT`) hands it."""
+    if not isinstance(action, Serve):
+        return action
+    v = snap.vehicle(vehicle_id)
+    task = snap.task(action.task_id)
+    ctx = micro_context(
+        vehicle=0,
+        time_s=snap.time_s,
+        east_m=v.east_m,
+        north_m=v.north_m,
+        target_east_m=task.east_m,
+        target_north_m=task.north_m,
+        soc=v.soc,
+        wind_east_m_s=snap.wind_east_m_s,
+        wind_north_m_s=snap.wind_north_m_s,
+        spec=snap.spec,
+        on_charge_leg=False,
+        release_s=task.release_s,
+        deadline_s=task.deadline_s,
+        service_s=task.service_s,
+    )
+    if ctx is None or ctx.remaining_m < 1.0:
+        return action
+    return Serve(action.task_id, speed_level(micro.choose(ctx)))

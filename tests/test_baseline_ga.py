@@ -12,8 +12,8 @@ import pytest
 from mock_vehicle.scenarios import Scenario, generate, import_evrptw, parse_evrptw
 from policies.baselines.ga import GaConfig, GaPolicy, decode, evolve, make_policy, plan_keys
 from policies.baselines.oracle import scenario_snapshot
-from policies.baselines.routing import build_instance, schedule_route
 from policies.interface import FleetSnapshot, MacroAction, Serve
+from policies.planning.routing import build_instance, schedule_route
 from policies.registry import load
 from policies.sim.event_sim import EventSimulator
 

@@ -10,9 +10,9 @@ from mock_vehicle.scenarios import generate
 from mock_vehicle.scenarios.model import Scenario
 from policies.baselines.oracle import make_policy, repair_route, scenario_snapshot
 from policies.baselines.ortools_policy import RoutingModel
-from policies.baselines.routing import build_instance, schedule_route
 from policies.greedy import GreedyPolicy
 from policies.interface import ClairvoyantPolicy, FleetSnapshot, MacroAction
+from policies.planning.routing import build_instance, schedule_route
 from policies.sim.event_sim import EventSimulator
 from policies.sim.tick_sim import TickSimulator
 

@@ -11,8 +11,8 @@ from experiments.evrptw_bench import DATA_DIR
 from mock_vehicle.scenarios import builtin_scenario_names, generate
 from mock_vehicle.scenarios.evrptw import import_evrptw
 from policies.baselines.ortools_policy import OrtoolsPolicy, make_policy, solve_instance
-from policies.baselines.routing import build_instance, schedule_route
 from policies.interface import FleetSnapshot, MacroAction, Serve, SpeedLevel
+from policies.planning.routing import build_instance, schedule_route
 from policies.sim.event_sim import EventSimulator
 
 

@@ -18,9 +18,9 @@ from policies.baselines.pyvrp_policy import (
     make_policy,
     solve_pyvrp,
 )
-from policies.baselines.routing import build_instance, schedule_route
 from policies.greedy import GreedyPolicy
 from policies.interface import FleetSnapshot, MacroAction
+from policies.planning.routing import build_instance, schedule_route
 from policies.registry import PolicyOptionError, load
 from policies.sim import EventSimulator
 

@@ -9,13 +9,6 @@ import pytest
 from mock_vehicle.physics.charging import charge_time_s
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.scenarios.model import VehicleSpec
-from policies.baselines.routing import (
-    Commitment,
-    RoutingConfig,
-    build_instance,
-    first_action,
-    schedule_route,
-)
 from policies.estimates import spec_costs
 from policies.interface import (
     Charge,
@@ -29,6 +22,9 @@ from policies.interface import (
     VehicleStatus,
     VehicleView,
 )
+from policies.planning.margins import RoutingConfig
+from policies.planning.routing import build_instance, first_action, schedule_route
+from policies.planning.starts import Commitment
 
 SPEC = VehicleSpec(battery_capacity_wh=60.0)
 CAP_WH = 60.0

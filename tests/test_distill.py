@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from mock_vehicle.scenarios.model import VehicleSpec
-from policies.baselines.routing import RoutingConfig, build_instance
 from policies.distill.dagger import DaggerConfig, Sample, fit, teacher_sample
 from policies.distill.epoch import epoch_of
 from policies.distill.features import (
@@ -37,6 +36,8 @@ from policies.interface import (
     VehicleStatus,
     VehicleView,
 )
+from policies.planning.margins import RoutingConfig
+from policies.planning.routing import build_instance
 
 SPEC = VehicleSpec(battery_capacity_wh=60.0)
 FAST = RoutingConfig(speed=SpeedLevel.FAST)

@@ -17,7 +17,6 @@ from numpy.typing import NDArray
 
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.scenarios import generate
-from policies.baselines.routing import Commitment, build_instance
 from policies.distill.epoch import Epoch, epoch_of, lean_epoch
 from policies.distill.features import (
     CLIP,
@@ -31,6 +30,8 @@ from policies.distill.features import (
 )
 from policies.distill.policy import DistilledPolicy, make_policy
 from policies.interface import FleetSnapshot, MacroAction
+from policies.planning.routing import build_instance
+from policies.planning.starts import Commitment
 from policies.sim import EventSimulator
 
 FloatArray = NDArray[np.float64]

@@ -402,8 +402,8 @@ def test_the_solver_instance_costs_a_landed_service() -> None:
     """The baselines' routing instance: a landed task's stay holds the landing, the leg out of it
     climbs, the way home takes off; a hovering one is as before."""
     from policies.baselines.oracle import scenario_snapshot
-    from policies.baselines.routing import build_instance
     from policies.estimates import spec_costs
+    from policies.planning.routing import build_instance
 
     landed = build_instance(scenario_snapshot(_one_task("landed", 120.0)), tasks=None)
     hover = build_instance(scenario_snapshot(_one_task("hover", 120.0)), tasks=None)

@@ -19,9 +19,9 @@ from numpy.typing import NDArray
 from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
 from policies.decode import select_slots, slots_to_actions
 from policies.features import FeatureConfig, featurize
-from policies.interface import FleetSnapshot, MacroAction, Serve
+from policies.interface import FleetSnapshot, MacroAction
 from policies.masking import MaskingConfig, micro_mask
-from policies.micro import LegOutcome, MicroAction, MicroContext, micro_context, micro_features, speed_level
+from policies.micro import LegOutcome, MicroAction, MicroContext, micro_features, with_micro_speed
 from policies.reward import RewardConfig
 
 F32 = NDArray[np.float32]
@@ -84,33 +84,7 @@ class AhSmdpPolicy:
         self._hidden_ids = ids
         slots = select_slots(q, obs, self.features)
         actions = slots_to_actions(slots, obs, ids, snapshot.time_s, self.features)
-        if self.micro is None:
+        micro = self.micro
+        if micro is None:
             return actions
-        return {vid: self._with_speed(snapshot, vid, a) for vid, a in actions.items()}
-
-    def _with_speed(self, snap: FleetSnapshot, vid: str, action: MacroAction) -> MacroAction:
-        """The micro level's choice at the start of the leg, as the macro action's speed."""
-        if self.micro is None or not isinstance(action, Serve):
-            return action
-        v = snap.vehicle(vid)
-        task = snap.task(action.task_id)
-        ctx = micro_context(
-            vehicle=0,
-            time_s=snap.time_s,
-            east_m=v.east_m,
-            north_m=v.north_m,
-            target_east_m=task.east_m,
-            target_north_m=task.north_m,
-            soc=v.soc,
-            wind_east_m_s=snap.wind_east_m_s,
-            wind_north_m_s=snap.wind_north_m_s,
-            spec=snap.spec,
-            on_charge_leg=False,
-            release_s=task.release_s,
-            deadline_s=task.deadline_s,
-            service_s=task.service_s,
-        )
-        if ctx is None or ctx.remaining_m < 1.0:
-            return action
-        choice = self.micro.choose(ctx)
-        return Serve(action.task_id, speed_level(choice))
+        return {vid: with_micro_speed(micro, snapshot, vid, a) for vid, a in actions.items()}

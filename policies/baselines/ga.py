@@ -3,7 +3,7 @@
 The plan covers the tasks known at the start: those open at the first decision epoch
 that has any (t = 0 for a static scenario, e.g. an E-VRPTW instance imported with
 `--release zero`). It is built on the shared routing instance
-(`policies.baselines.routing`: every vehicle at its expected free time, place and
+(`policies.planning.routing`: every vehicle at its expected free time, place and
 charge; legs in the mean wind at cruise; greedy's margins, reserve and way home), so
 its times and energies are the project's estimates (`policies.estimates`).
 
@@ -45,15 +45,11 @@ import numpy as np
 from deap import base, tools  # type: ignore[import-untyped]
 
 from policies.baselines.options import check_known, get_bool, get_int
-from policies.baselines.routing import (
-    Commitment,
-    RoutingConfig,
-    RoutingInstance,
-    build_instance,
-    commitment_for,
-)
-from policies.greedy import GreedyPolicy
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel
+from policies.planning.idle import idle_action
+from policies.planning.margins import RoutingConfig
+from policies.planning.routing import RoutingInstance, build_instance, commitment_for
+from policies.planning.starts import Commitment
 
 TOURNAMENT = 3
 ELITE = 2
@@ -236,7 +232,7 @@ def plan_keys(inst: RoutingInstance, routes: Mapping[int, Sequence[str]]) -> lis
     first = inst.task_nodes.start
     keys: list[float | None] = [None] * len(inst.tasks)
     for k, items in routes.items():
-        tasks = [inst.node_of_task(t) for t in items if t in inst._task_node]
+        tasks = [inst.node_of_task(t) for t in items if t in inst.task_node_of]
         for i, node in enumerate(tasks):
             keys[node - first] = k + (i + 1.0) / (len(tasks) + 1.0)
     return keys
@@ -334,7 +330,7 @@ class GaPolicy:
     def __init__(self, config: GaConfig | None = None) -> None:
         self.config = config or GaConfig()
         self.name = "ga-replan" if self.config.replan else "ga"
-        self.greedy = GreedyPolicy(self.config.routing.greedy_config())
+        self.idle_config = self.config.routing.greedy_config()  # the idle (charging) rule's margins
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -364,7 +360,7 @@ class GaPolicy:
             view = snapshot.fleet.view(int(i))
             action = self._next(snapshot, view.id, open_ids, claims)
             if action is None:
-                action = self.greedy.idle_action(snapshot, view, False, claims)
+                action = idle_action(snapshot, view, False, claims, self.idle_config)
             if isinstance(action, Charge):
                 claims[action.station_id] = claims.get(action.station_id, 0) + 1
             if isinstance(action, Serve):
@@ -414,7 +410,7 @@ class GaPolicy:
 
     def _commit(self, snap: FleetSnapshot, vid: str, action: Serve) -> None:
         inst = self._inst
-        if inst is None or action.task_id not in inst._task_node:
+        if inst is None or action.task_id not in inst.task_node_of:
             return
         k = inst.start_index(vid)
         if k is not None and inst.starts[k].free and math.isclose(inst.time_s, snap.time_s):

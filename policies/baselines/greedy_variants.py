@@ -16,13 +16,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import fields, replace
-from pathlib import Path
 
 from mock_vehicle.scenarios.model import VehicleSpec
 from policies.baselines.options import check_known, get_float
 from policies.greedy import GreedyConfig, GreedyPolicy
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel
-from policies.micro import MicroHook
+from policies.micro import MicroHook, with_micro_speed
 
 
 def greedy_config(options: Mapping[str, str], policy: str) -> GreedyConfig:
@@ -78,39 +77,26 @@ def make_greedy_fast(options: Mapping[str, str]) -> GreedyFastPolicy:
 class GreedyMicroPolicy:
     """Greedy's allocation; the legs' speeds (and diverts) from a checkpoint's micro level."""
 
-    def __init__(self, source: object, micro: MicroHook, checkpoint: str) -> None:
+    def __init__(self, micro: MicroHook, checkpoint: str) -> None:
         self.name = "greedy+micro"
         self.checkpoint = checkpoint
         self.greedy = GreedyPolicy()
         # The simulators look for `micro` on the policy and fly legs with it.
         self.micro = micro
-        self._source = source
 
     def reset(self, seed: int) -> None:
         self.greedy.reset(seed)
 
     def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
-        from policies.ahsmdp.policy import AhSmdpPolicy
-
         actions = self.greedy.decide(snapshot)
-        source = self._source
-        if not isinstance(source, AhSmdpPolicy):  # pragma: no cover - checked in make_greedy_micro
-            return actions
-        # The speed at the start of each leg, computed as the AH-SMDP policy does for the daemon.
-        return {vid: source._with_speed(snapshot, vid, a) for vid, a in actions.items()}
+        # The speed at the start of each leg, as the AH-SMDP policy gives the daemon.
+        return {vid: with_micro_speed(self.micro, snapshot, vid, a) for vid, a in actions.items()}
 
 
 def make_greedy_micro(options: Mapping[str, str]) -> GreedyMicroPolicy:
-    from policies.ahsmdp.checkpoint import is_checkpoint, load_policy
-    from policies.ahsmdp.policy import AhSmdpPolicy
-    from policies.registry import PRETRAINED_POLICY
+    # Imported here: the checkpoint reader is not on plain greedy's path.
+    from policies.ahsmdp.micro_level import load_micro_level
 
     check_known(options, ["checkpoint"], "greedy+micro")
     ckpt = options.get("checkpoint", "pretrained")
-    path = PRETRAINED_POLICY if ckpt == "pretrained" else Path(ckpt)
-    if not is_checkpoint(path):
-        raise ValueError(f"checkpoint={ckpt!r}: no manifest.json there (use 'pretrained' or a checkpoint)")
-    source = load_policy(path)
-    if not isinstance(source, AhSmdpPolicy) or source.micro is None:
-        raise ValueError(f"checkpoint={ckpt!r} has no micro level (trained with --no-micro?)")
-    return GreedyMicroPolicy(source, source.micro, ckpt)
+    return GreedyMicroPolicy(load_micro_level(ckpt, f"checkpoint={ckpt!r}"), ckpt)

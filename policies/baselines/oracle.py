@@ -2,7 +2,7 @@
 
 The simulator calls `plan_episode(scenario)` once before the first decision (the
 `ClairvoyantPolicy` protocol of `policies.interface`; no online policy has it). The
-oracle builds the shared routing instance (`policies.baselines.routing`) over *all* the
+oracle builds the shared routing instance (`policies.planning.routing`) over *all* the
 episode's tasks, with every vehicle at its initial place and charge, and solves it once
 with OR-Tools (`policies.baselines.ortools_policy.RoutingModel`) for `limit` seconds
 (60 s by default): time windows, the energy dimension with the way home, dropped tasks
@@ -49,16 +49,7 @@ from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.scenarios.model import Scenario
 from policies.baselines.options import check_known, get_choice, get_float, get_int
 from policies.baselines.ortools_policy import OrtoolsConfig, OrtoolsPolicy, RoutingModel, SolvedPlan
-from policies.baselines.routing import (
-    RoutingConfig,
-    RoutingInstance,
-    VehicleStart,
-    build_instance,
-    expected_start,
-    schedule_route,
-)
 from policies.estimates import spec_costs
-from policies.greedy import GreedyPolicy
 from policies.interface import (
     Charge,
     FleetArrays,
@@ -72,6 +63,10 @@ from policies.interface import (
     VehicleStatus,
     VehicleView,
 )
+from policies.planning.idle import idle_action
+from policies.planning.margins import RoutingConfig
+from policies.planning.routing import RoutingInstance, build_instance, schedule_route
+from policies.planning.starts import VehicleStart, expected_start
 
 log = logging.getLogger(__name__)
 
@@ -177,7 +172,7 @@ class OraclePolicy:
 
     def __init__(self, config: OracleConfig | None = None) -> None:
         self.config = config or OracleConfig()
-        self.greedy = GreedyPolicy(self.config.routing.greedy_config())
+        self.idle_config = self.config.routing.greedy_config()  # the idle (charging) rule's margins
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -389,10 +384,10 @@ class OraclePolicy:
                 route.popleft()
                 continue
             if verdict == "energy":
-                return self.greedy.idle_action(snap, view, True, claims)
+                return idle_action(snap, view, True, claims, self.idle_config)
             route.popleft()
             return Serve(task.id, SpeedLevel.CRUISE)
-        return self.greedy.idle_action(snap, view, False, claims)
+        return idle_action(snap, view, False, claims, self.idle_config)
 
     def _released(self, snap: FleetSnapshot, task_id: str) -> bool:
         """Released before now. A task released at this very instant may not be in the
@@ -422,7 +417,7 @@ class OraclePolicy:
             hover_j = (release - snap.time_s) * c.hover_w * self.config.routing.energy_margin
             spare_j = (view.soc - self.config.routing.reserve_soc) * view.usable_capacity_wh * J_PER_WH
             if not math.isfinite(hover_j) or hover_j > 0.5 * spare_j:
-                return self.greedy.idle_action(snap, view, True, claims)  # land (and charge) meanwhile
+                return idle_action(snap, view, True, claims, self.idle_config)  # land (and charge) meanwhile
         return Hold(until_s=release)
 
 

@@ -1,6 +1,6 @@
 """`ortools`: a rolling-horizon vehicle-routing plan with OR-Tools, re-solved at decision epochs.
 
-At an epoch the policy builds the shared routing instance (`policies.baselines.routing`:
+At an epoch the policy builds the shared routing instance (`policies.planning.routing`:
 every vehicle enters at its expected free time and place, open unassigned tasks with
 their windows, legs in the mean wind at the planned airspeed, the way home with
 greedy's reserve and margins) and solves a VRPTW with OR-Tools' routing library:
@@ -48,9 +48,11 @@ from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
 from mock_vehicle.scenarios.model import VehicleSpec
 from policies.baselines.options import check_known, get_choice, get_float, get_int
-from policies.baselines.routing import (
-    Commitment,
-    RoutingConfig,
+from policies.estimates import leg_durations_s, spec_costs
+from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel, TaskView
+from policies.planning.idle import idle_action
+from policies.planning.margins import RoutingConfig
+from policies.planning.routing import (
     RoutingInstance,
     build_instance,
     commitment_for,
@@ -58,9 +60,8 @@ from policies.baselines.routing import (
     first_action,
     schedule_route,
 )
-from policies.estimates import leg_durations_s, spec_costs
-from policies.greedy import GreedyPolicy
-from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel, TaskView
+from policies.planning.slack import cruise_delay_s, flies_fast
+from policies.planning.starts import Commitment
 
 # Integer units of the OR-Tools dimensions.
 TIME_UNIT_S = 1.0
@@ -322,7 +323,7 @@ class OrtoolsPolicy:
         self.config = config or OrtoolsConfig()
         plan_speed = SpeedLevel.CRUISE if self.config.speed == "cruise" else SpeedLevel.FAST
         self.routing_config = replace(self.config.routing, speed=plan_speed)
-        self.greedy = GreedyPolicy(self.routing_config.greedy_config())
+        self.idle_config = self.routing_config.greedy_config()  # the idle (charging) rule's margins
         self._spec: VehicleSpec | None = None
         self._wind = (0.0, 0.0)
         self.reset(0)
@@ -349,7 +350,7 @@ class OrtoolsPolicy:
             action = first_action(inst, routes[k], self._speed(inst, k, routes[k]), k)
             if action is None:
                 view = snapshot.vehicle(start.vehicle_id)
-                action = self.greedy.idle_action(snapshot, view, energy_limited(inst, k), claims)
+                action = idle_action(snapshot, view, energy_limited(inst, k), claims, self.idle_config)
                 if isinstance(action, Charge):
                     claims[action.station_id] = claims.get(action.station_id, 0) + 1
             actions[start.vehicle_id] = action
@@ -430,24 +431,23 @@ class OrtoolsPolicy:
         if self.config.speed == "cruise" or not route or not inst.is_task(route[0]):
             return SpeedLevel.CRUISE
         # Planned at fast; flying this leg at cruise instead delays every later visit by the
-        # difference, so the route's tightest slack, less that delay, decides.
+        # difference, so the route's tightest slack, less that delay, decides (the slack rule).
         sched = schedule_route(inst, k, route)
         slack = min(
             float(inst.window_close_s[node]) - arrive
             for node, arrive in zip(route, sched.arrival_s, strict=False)
         )
-        return (
-            SpeedLevel.FAST
-            if slack - self._cruise_delay_s(inst, k, route[0]) < self.config.fast_slack_s
-            else SpeedLevel.CRUISE
-        )
+        fast = flies_fast(slack, self._cruise_delay_s(inst, k, route[0]), self.config.fast_slack_s)
+        return SpeedLevel.FAST if fast else SpeedLevel.CRUISE
 
     def _cruise_delay_s(self, inst: RoutingInstance, k: int, node: int) -> float:
         start, task = inst.starts[k], inst.task_of(node)
         spec = spec_costs(self._spec) if self._spec is not None else None
         if spec is None:
             return 0.0
-        legs = [
+        # numpy's legs, as the instance's matrices are computed (`leg_time_s`, the scalar
+        # form the allocator uses, can differ from it in the last bit).
+        cruise_s, fast_s = (
             float(
                 leg_durations_s(
                     np.array(start.east_m),
@@ -460,8 +460,8 @@ class OrtoolsPolicy:
                 )[0]
             )
             for airspeed in (spec.cruise_airspeed_m_s, spec.max_airspeed_m_s)
-        ]
-        return (legs[0] - legs[1]) * self.routing_config.time_margin
+        )
+        return cruise_delay_s(cruise_s, fast_s, self.routing_config.time_margin)
 
 
 OPTIONS = (

@@ -1,7 +1,7 @@
 """`pyvrp`: the `ortools` rolling horizon, each epoch's instance solved with PyVRP instead.
 
 PyVRP (an open VRPTW solver: hybrid genetic search / iterated local search) gets the
-same shared instance (`policies.baselines.routing`) as OR-Tools, written as a
+same shared instance (`policies.planning.routing`) as OR-Tools, written as a
 prize-collecting VRPTW:
 
 - **clients** are the open unassigned tasks, optional (`required=False`) with a prize
@@ -58,7 +58,8 @@ from pyvrp.stop import MaxIterations, MaxRuntime, StoppingCriterion
 
 from policies.baselines.options import check_known, get_choice, get_float, get_int
 from policies.baselines.ortools_policy import OrtoolsConfig, OrtoolsPolicy, SolvedPlan
-from policies.baselines.routing import RoutingConfig, RoutingInstance, schedule_route
+from policies.planning.margins import RoutingConfig
+from policies.planning.routing import RoutingInstance, schedule_route
 
 ENERGY_UNIT_J = 10.0
 # A task's prize: above any one task's detour cost (a vehicle's whole budget, < 30 000 energy

@@ -33,16 +33,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mock_vehicle.scenarios import generate
-from policies.baselines.routing import (
-    RoutingConfig,
-    RoutingInstance,
-    build_instance,
-)
 from policies.distill.epoch import epoch_of
 from policies.distill.features import N_FEATURES, Candidates, candidates, flatten
 from policies.distill.model import AllocatorNet, feature_names, from_torch, mask_inputs, save, torch_mlp
 from policies.distill.policy import PER_VEHICLE, DistilledPolicy, expert_label
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel
+from policies.planning.margins import RoutingConfig
+from policies.planning.routing import RoutingInstance, build_instance
 from policies.sim.event_sim import EventSimulator
 from policies.sim.metrics import EpisodeMetrics
 

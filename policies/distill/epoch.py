@@ -1,7 +1,7 @@
 """What the distilled allocator reads off a decision epoch, as flat arrays: `Epoch`.
 
 The student sees what its teacher sees: the rolling-horizon `RoutingInstance` of
-`policies/baselines/routing.py` (every vehicle at its expected free time and place, the
+`policies/planning/routing.py` (every vehicle at its expected free time and place, the
 open unassigned tasks, legs at the planned airspeed with their margins, windows on
 arrival, the energy budget and the way home). It reads only part of it: the legs from
 each start to each task, between tasks and from each task home. `epoch_of(inst)` slices
@@ -22,12 +22,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mock_vehicle.physics.leg import J_PER_WH, MIN_GROUND_SPEED_M_S
-from policies.baselines.routing import (
-    Commitment,
-    RoutingConfig,
-    RoutingInstance,
-    expected_start,
-)
 from policies.distill.kernels import (
     FREE,
     OTHER,
@@ -49,6 +43,9 @@ from policies.interface import (
     TaskView,
     VehicleStatus,
 )
+from policies.planning.margins import RoutingConfig
+from policies.planning.routing import RoutingInstance
+from policies.planning.starts import Commitment, expected_start
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -2,7 +2,7 @@
 one "no task" row per free vehicle.
 
 Everything is read off the rolling-horizon `RoutingInstance` the solver baselines plan on
-(`policies/baselines/routing.py`, read through `epoch.Epoch`), so the student sees exactly
+(`policies/planning/routing.py`, read through `epoch.Epoch`), so the student sees exactly
 what its teacher sees: every vehicle, busy ones at their expected free time and place, the
 open unassigned tasks, the legs at the planned airspeed, time windows on arrival, the energy budget above the
 reserve and the way home. The features are relative (slack, arrival against the other vehicles',

@@ -6,13 +6,14 @@ every candidate (`features.py`, `model.py`) — each free vehicle's soonest-arri
 tasks, and a "no task" entry per vehicle — and picks the top (vehicle, task) entry,
 removes that vehicle and that task, and picks again, until the "no task" entries together
 outweigh the pairs left (`DistilledPolicy.choose`). A vehicle
-without a task follows the charging rule `ortools` uses (greedy's idle rule), so the
-student and its teacher differ only in what is learned: which task, and how fast.
+without a task follows the charging rule `ortools` uses (greedy's idle rule,
+`policies.planning.idle`), so the student and its teacher differ only in what is learned:
+which task, and how fast. The instance, the expected starts, the idle rule and the slack rule
+come from `policies.planning`, the package the solver baselines plan with.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -20,21 +21,19 @@ from pathlib import Path
 import numpy as np
 
 from policies.baselines.options import check_known, get_choice, get_float
-from policies.baselines.routing import (
-    Commitment,
-    RoutingConfig,
-    RoutingInstance,
-    build_instance,
-    leg_time_s,
-)
 from policies.distill.epoch import Epoch, epoch_of, lean_epoch
 from policies.distill.features import Candidates, FlatCandidates, candidates, flatten
 from policies.distill.kernels import pick_order, warm_up
 from policies.distill.model import AllocatorNet, load
 from policies.estimates import spec_costs
-from policies.greedy import GreedyPolicy
 from policies.interface import BoolArray, Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel
-from policies.micro import MicroHook
+from policies.micro import MicroHook, with_micro_speed
+from policies.planning.idle import idle_action
+from policies.planning.legs import leg_time_s
+from policies.planning.margins import RoutingConfig
+from policies.planning.routing import RoutingInstance, build_instance
+from policies.planning.slack import cruise_delay_s, flies_fast
+from policies.planning.starts import Commitment
 
 PER_VEHICLE = 8  # tasks offered to each free vehicle: its soonest-arriving offered ones
 # A last call is due within this much of its moment: the epoch a hold's wake-up brings comes
@@ -58,7 +57,6 @@ class DistilledPolicy:
         speed: str = "learned",
         fast_slack_s: float = 60.0,
         micro: MicroHook | None = None,
-        speed_source: object | None = None,
         lean: bool = True,
         defer_s: float | None = None,
         defer_task_s: float | None = None,
@@ -77,12 +75,11 @@ class DistilledPolicy:
         self.stop_margin = stop_margin
         # Legs planned at maximum airspeed, as the teacher plans them (ortools speed=slack).
         self.routing_config = replace(routing or RoutingConfig(), speed=SpeedLevel.FAST)
-        self.greedy = GreedyPolicy(self.routing_config.greedy_config())
-        # A checkpoint's learned micro level (`micro=CKPT`): the simulators and the daemon fly
-        # each task leg with it, checkpoint by checkpoint, and its choice at the leg's start
-        # is the Serve's speed (`speed_source._with_speed`, as `greedy+micro` does).
+        self.idle_config = self.routing_config.greedy_config()  # the idle (charging) rule's margins
+        # A checkpoint's learned micro level (`micro=CKPT`): the simulators fly each task leg
+        # with it, checkpoint by checkpoint, and its choice at the leg's start is the Serve's
+        # speed (`micro.with_micro_speed`, as `greedy+micro` does), which the daemon flies.
         self.micro = micro
-        self._speed_source = speed_source
         # False: read the epoch off the whole built instance, as DAgger does (the reference
         # the lean path is held equal to; `distilled:path=instance` in the benchmark).
         self.lean = lean
@@ -226,11 +223,12 @@ class DistilledPolicy:
                 col, fast = picks[row]
                 fast = self._fast(snapshot, epoch, k, col, fast)
                 action = Serve(epoch.tasks[col].id, SpeedLevel.FAST if fast else SpeedLevel.CRUISE)
-                action = self._micro_speed(snapshot, vid, action)
+                if self.micro is not None:
+                    action = with_micro_speed(self.micro, snapshot, vid, action)
                 self.commitments[vid] = epoch.commitment(k, col, action)
             else:
                 view = snapshot.vehicle(vid)
-                action = self.greedy.idle_action(snapshot, view, epoch.energy_limited(k), claims)
+                action = idle_action(snapshot, view, epoch.energy_limited(k), claims, self.idle_config)
                 if isinstance(action, Hold) and wake_s is not None:
                     action = Hold(until_s=wake_s)
                 if isinstance(action, Charge):
@@ -239,18 +237,10 @@ class DistilledPolicy:
             actions[vid] = action
         return actions
 
-    def _micro_speed(self, snap: FleetSnapshot, vehicle_id: str, action: Serve) -> MacroAction:
-        from policies.ahsmdp.policy import AhSmdpPolicy
-
-        source = self._speed_source
-        if self.micro is None or not isinstance(source, AhSmdpPolicy):
-            return action
-        return source._with_speed(snap, vehicle_id, action)
-
     def _fast(self, snap: FleetSnapshot, epoch: Epoch, k: int, col: int, learned: bool) -> bool:
         """The leg's speed: the speed head's (`learned`), the teacher's slack rule on this one
-        task (`slack`: fast when the slack left after flying it at cruise is under
-        `fast_slack_s`), or fast only when both say so (`both`)."""
+        task (`slack`: `planning.slack`, the slack that flying it fast leaves), or fast only
+        when both say so (`both`)."""
         if self.speed == "learned":
             return learned
         arrive_fast = float(epoch.start_time_s[k] + epoch.leg_s[k, col])
@@ -259,12 +249,12 @@ class DistilledPolicy:
         task = epoch.tasks[col]
         we, wn = snap.wind_east_m_s, snap.wind_north_m_s
         e0, n0 = float(epoch.start_east_m[k]), float(epoch.start_north_m[k])
-        legs = [
+        cruise_s, fast_s = (
             leg_time_s(c, e0, n0, task.east_m, task.north_m, v, we, wn)
             for v in (c.cruise_airspeed_m_s, c.max_airspeed_m_s)
-        ]
-        delay = (legs[0] - legs[1]) * self.routing_config.time_margin
-        rule = not math.isfinite(delay) or slack - delay < self.fast_slack_s
+        )
+        delay = cruise_delay_s(cruise_s, fast_s, self.routing_config.time_margin)
+        rule = flies_fast(slack, delay, self.fast_slack_s)
         return rule if self.speed == "slack" else (rule and learned)
 
 
@@ -301,7 +291,7 @@ def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> t
     and whether it flies fast (1) or not (0); None for an action outside the candidates."""
     nt = len(inst.tasks)
     if isinstance(action, Serve):
-        node = inst._task_node.get(action.task_id)
+        node = inst.task_node_of.get(action.task_id)
         if node is None:
             return None
         return node - inst.task_nodes.start, int(action.speed is SpeedLevel.FAST)
@@ -343,7 +333,7 @@ def make_policy(options: Mapping[str, str]) -> DistilledPolicy:
         last_call_s=_seconds(options, manifest, "last_call"),
     )
     if "micro" in options:
-        policy.micro, policy._speed_source = _micro_level(options["micro"])
+        policy.micro = _micro_level(options["micro"])
     return policy
 
 
@@ -358,18 +348,9 @@ def _seconds(options: Mapping[str, str], manifest: Mapping[str, object], key: st
     return float(tuned) if isinstance(tuned, int | float) else None
 
 
-def _micro_level(ckpt: str) -> tuple[MicroHook, object]:
+def _micro_level(ckpt: str) -> MicroHook:
     """The micro level of an AH-SMDP checkpoint (`pretrained`: the shipped one)."""
-    from policies.ahsmdp.checkpoint import is_checkpoint, load_policy
-    from policies.ahsmdp.policy import AhSmdpPolicy
-    from policies.registry import PRETRAINED_POLICY
+    # Imported here: the checkpoint reader is not on the default policy's path.
+    from policies.ahsmdp.micro_level import load_micro_level
 
-    path = PRETRAINED_POLICY if ckpt == "pretrained" else Path(ckpt)
-    if not is_checkpoint(path):
-        raise ValueError(
-            f"distilled: micro={ckpt!r}: no manifest.json there (use 'pretrained' or a checkpoint)"
-        )
-    source = load_policy(path)
-    if not isinstance(source, AhSmdpPolicy) or source.micro is None:
-        raise ValueError(f"distilled: micro={ckpt!r} has no micro level (trained with --no-micro?)")
-    return source.micro, source
+    return load_micro_level(ckpt, f"distilled: micro={ckpt!r}")

@@ -1,4 +1,5 @@
-"""The routing instance every solver baseline shares, built from a `FleetSnapshot`.
+"""The routing instance the solver baselines and the distilled allocator share, built from a
+`FleetSnapshot`.
 
 A rolling-horizon solver sees, at a decision epoch, a vehicle-routing problem with
 time windows and an energy budget. This module builds it once, solver-independent
@@ -7,11 +8,8 @@ time windows and an energy budget. This module builds it once, solver-independen
 
 Nodes, in this order (`RoutingInstance` has the index ranges):
 
-- one **start** per vehicle that is not lost: where and when it is expected free.
-  A free vehicle starts now where it is; a busy one enters the plan when it frees
-  up (`expected_start`): at its task once the service ends, or landed at a station
-  once its charge ends. A policy's own record of what it told each vehicle
-  (`Commitment`) sharpens the estimate for a vehicle in the middle of a service;
+- one **start** per vehicle that is not lost: where and when it is expected free
+  (`policies.planning.starts.expected_start`);
 - every open, unassigned **task** (or any task list the caller passes: the clairvoyant
   plan passes all of the episode's);
 - every **station** (optional recharging visits; a solver may ignore them);
@@ -52,86 +50,24 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
 from mock_vehicle.physics.charging import charge_time_s
-from mock_vehicle.physics.leg import J_PER_WH, MIN_GROUND_SPEED_M_S
-from policies.estimates import SpecCosts, exit_energy_j, leg_durations_s, spec_costs
-from policies.greedy import GreedyConfig
+from mock_vehicle.physics.leg import J_PER_WH
+from policies.estimates import exit_energy_j, leg_durations_s, spec_costs
 from policies.interface import (
     Charge,
     FleetSnapshot,
+    FloatArray,
     Hold,
     MacroAction,
     Serve,
     SpeedLevel,
     StationView,
     TaskView,
-    VehicleStatus,
 )
-
-FloatArray = NDArray[np.float64]
-
-_GREEDY = GreedyConfig()
-
-
-@dataclass(frozen=True)
-class RoutingConfig:
-    """Margins, reserve and the planned airspeed (greedy's values by default)."""
-
-    reserve_soc: float = _GREEDY.reserve_soc
-    energy_margin: float = _GREEDY.energy_margin
-    time_margin: float = _GREEDY.time_margin
-    charge_target_soc: float = _GREEDY.charge_target_soc
-    speed: SpeedLevel = SpeedLevel.CRUISE
-
-    def __post_init__(self) -> None:
-        if self.speed is SpeedLevel.ECO:
-            raise ValueError("RoutingConfig.speed: plan legs at cruise or fast (eco depends on the track)")
-        if not 0.0 <= self.reserve_soc < 1.0:
-            raise ValueError(f"RoutingConfig.reserve_soc must be in [0, 1), got {self.reserve_soc}")
-        if self.energy_margin < 1.0 or self.time_margin < 1.0:
-            raise ValueError("RoutingConfig margins must be ≥ 1")
-        if not self.reserve_soc < self.charge_target_soc <= 1.0:
-            raise ValueError("RoutingConfig.charge_target_soc must be in (reserve_soc, 1]")
-
-    def greedy_config(self) -> GreedyConfig:
-        """Greedy's rule with these margins: the charging and idle fallback every solver uses."""
-        return GreedyConfig(
-            reserve_soc=self.reserve_soc,
-            energy_margin=self.energy_margin,
-            time_margin=self.time_margin,
-            charge_target_soc=self.charge_target_soc,
-        )
-
-
-@dataclass(frozen=True)
-class Commitment:
-    """What a policy last told a vehicle, at what time, and when it expects it free again."""
-
-    action: MacroAction
-    issued_s: float
-    free_at_s: float
-
-
-@dataclass(frozen=True)
-class VehicleStart:
-    """Where, when and with what charge a vehicle enters the plan."""
-
-    vehicle_id: str
-    fleet_index: int
-    free: bool  # free now (the plan's first step is started now)
-    time_s: float
-    east_m: float
-    north_m: float
-    alt_m: float
-    soc: float
-    capacity_wh: float
-    station_id: str | None = None  # landed at this station
-
-    @property
-    def on_ground(self) -> bool:
-        return self.alt_m <= 0.0
+from policies.planning.legs import airspeed_power
+from policies.planning.margins import RoutingConfig
+from policies.planning.starts import Commitment, VehicleStart, expected_start
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,7 +87,7 @@ class RoutingInstance:
     energy_budget_j: FloatArray  # (vehicles,)
     charge_budget_j: FloatArray  # (vehicles,)
     station_target_soc: FloatArray  # (stations,) the soc a station visit charges to
-    _task_node: dict[str, int] = field(default_factory=dict)
+    task_node_of: Mapping[str, int] = field(default_factory=dict)  # task id -> node
 
     @property
     def n_vehicles(self) -> int:
@@ -188,175 +124,13 @@ class RoutingInstance:
         return self.stations[node - len(self.starts) - len(self.tasks)]
 
     def node_of_task(self, task_id: str) -> int:
-        return self._task_node[task_id]
+        return self.task_node_of[task_id]
 
     def start_index(self, vehicle_id: str) -> int | None:
         for k, s in enumerate(self.starts):
             if s.vehicle_id == vehicle_id:
                 return k
         return None
-
-
-# ---------------------------------------------------------------- busy vehicles
-
-
-def leg_time_s(
-    c: SpecCosts, e0: float, n0: float, e1: float, n1: float, airspeed: float, we: float, wn: float
-) -> float:
-    """One leg's duration (s; inf if unflyable): `leg_durations_s` for scalars, without numpy's
-    per-call cost (it runs once per busy vehicle per epoch)."""
-    de, dn = e1 - e0, n1 - n0
-    dist = math.hypot(de, dn)
-    if dist <= 0.0:
-        return 0.0
-    ue, un = de / dist, dn / dist
-    cross = ue * wn - un * we
-    disc = airspeed * airspeed - cross * cross
-    if disc <= 0.0:
-        return math.inf
-    vg = ue * we + un * wn + math.sqrt(disc)
-    return dist / vg if vg > MIN_GROUND_SPEED_M_S else math.inf
-
-
-def _speed_of(action: MacroAction | None) -> SpeedLevel:
-    return action.speed if isinstance(action, Serve | Charge) else SpeedLevel.CRUISE
-
-
-def _airspeed_power(c: SpecCosts, level: SpeedLevel) -> tuple[float, float]:
-    if level is SpeedLevel.FAST:
-        return c.max_airspeed_m_s, c.max_w
-    return c.cruise_airspeed_m_s, c.cruise_w  # eco is close to cruise in time; cruise is the estimate
-
-
-def _heading_station(snap: FleetSnapshot, i: int) -> StationView:
-    """The station a vehicle without a task is making for: the one its velocity points at,
-    else (hovering, climbing, landing) the nearest."""
-    f = snap.fleet
-    e, n = float(f.east_m[i]), float(f.north_m[i])
-    ve, vn = float(f.vel_east_m_s[i]), float(f.vel_north_m_s[i])
-    speed = math.hypot(ve, vn)
-
-    def score(s: StationView) -> float:
-        de, dn = s.east_m - e, s.north_m - n
-        dist = math.hypot(de, dn)
-        if speed < 0.5 or dist < 1.0:
-            return dist
-        return -(de * ve + dn * vn) / (dist * speed)  # most aligned first
-
-    return min(snap.stations, key=score)
-
-
-def _pad_wait_s(st: StationView, arrive_s: float) -> float:
-    """Expected wait for a pad at `arrive_s`: none when one is free, else until the
-    pad that frees after the queue ahead (a coarse estimate)."""
-    if st.pads_busy + st.queue_length < st.pads:
-        return 0.0
-    frees = sorted(st.pad_free_at_s)
-    if not frees:
-        return 0.0
-    k = min(st.queue_length, len(frees) - 1)
-    return max(0.0, frees[k] - arrive_s)
-
-
-def expected_start(
-    snap: FleetSnapshot,
-    i: int,
-    config: RoutingConfig,
-    hint: Commitment | None = None,
-) -> VehicleStart | None:
-    """When, where and with what charge vehicle `i` of the snapshot frees up; None if lost."""
-    f = snap.fleet
-    status = f.status[i]
-    if status is VehicleStatus.LOST:
-        return None
-    c = spec_costs(snap.spec)
-    now = snap.time_s
-    vid, cap = f.ids[i], float(f.usable_capacity_wh[i])
-    e, n, alt, soc = float(f.east_m[i]), float(f.north_m[i]), float(f.alt_m[i]), float(f.soc[i])
-    here = f.station_id[i] if alt <= 0.0 else None
-    if bool(f.free[i]):
-        return VehicleStart(vid, i, True, now, e, n, alt, soc, cap, here)
-    we, wn = snap.wind_east_m_s, snap.wind_north_m_s
-    action = hint.action if hint is not None else None
-    cap_j = cap * J_PER_WH
-    task_id = f.task_id[i]
-    if task_id is not None:
-        task = snap.find_task(task_id)
-        if task is not None:
-            return _start_after_task(snap, i, task, c, config, hint)
-    # Not on a task: on the way to a station, landing, queued or charging.
-    if f.station_id[i] is not None:
-        st = snap.station(f.station_id[i])  # type: ignore[arg-type]
-    elif isinstance(action, Charge):
-        st = snap.station(action.station_id)
-    else:
-        st = _heading_station(snap, i)
-    target = (
-        action.target_soc
-        if isinstance(action, Charge)
-        else (1.0 if st.swap_time_s is not None else config.charge_target_soc)
-    )
-    t, used_j = now, 0.0
-    if status is VehicleStatus.LANDING:
-        t += alt / c.descent_rate_m_s
-        used_j += c.land_w * alt / c.descent_rate_m_s
-    elif alt > 0.0:
-        climb_s = max(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
-        airspeed, power_w = _airspeed_power(c, _speed_of(action))
-        leg = leg_time_s(c, e, n, st.east_m, st.north_m, airspeed, we, wn)
-        if not math.isfinite(leg):
-            leg = leg_time_s(c, e, n, st.east_m, st.north_m, c.max_airspeed_m_s, we, wn)
-        t += climb_s + leg + c.landing_s
-        used_j += climb_s * c.climb_w + leg * power_w + c.landing_j
-    soc_at = max(0.0, soc - used_j / cap_j)
-    if status is not VehicleStatus.CHARGING:
-        t += _pad_wait_s(st, t)
-    if soc_at < target:
-        t += charge_time_s(soc_at, min(target, 0.99) if st.swap_time_s is None else target, cap, st.charger)
-        soc_at = target
-    return VehicleStart(vid, i, False, t, st.east_m, st.north_m, 0.0, soc_at, cap, st.id)
-
-
-def _start_after_task(
-    snap: FleetSnapshot,
-    i: int,
-    task: TaskView,
-    c: SpecCosts,
-    config: RoutingConfig,
-    hint: Commitment | None,
-) -> VehicleStart:
-    f = snap.fleet
-    now = snap.time_s
-    e, n, alt, soc = float(f.east_m[i]), float(f.north_m[i]), float(f.alt_m[i]), float(f.soc[i])
-    cap = float(f.usable_capacity_wh[i])
-    if f.status[i] is VehicleStatus.SERVING:
-        if hint is not None and isinstance(hint.action, Serve) and hint.action.task_id == task.id:
-            # It may have arrived late (gusts): then a tenth of the service is left at least.
-            rest_s = max(hint.free_at_s - now, 0.1 * task.service_s)
-        else:
-            rest_s = task.service_s  # when the service began is unknown: the whole of it
-        t = now + min(rest_s, task.service_s)
-        used_j = 0.0 if task.service_landed else (t - now) * c.hover_w
-    else:
-        airspeed, power_w = _airspeed_power(c, _speed_of(hint.action if hint is not None else None))
-        climb_s = max(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
-        leg = leg_time_s(
-            c, e, n, task.east_m, task.north_m, airspeed, snap.wind_east_m_s, snap.wind_north_m_s
-        )
-        if not math.isfinite(leg):
-            leg = math.hypot(task.east_m - e, task.north_m - n) / max(
-                1.0, math.hypot(float(f.vel_east_m_s[i]), float(f.vel_north_m_s[i]))
-            )
-        stay_s, stay_j = (
-            (c.landing_s + task.service_s, c.landing_j)
-            if task.service_landed
-            else (task.service_s, task.service_s * c.hover_w)
-        )
-        t = now + climb_s + leg + stay_s
-        used_j = climb_s * c.climb_w + leg * power_w + stay_j
-    soc_at = max(0.0, soc - used_j / (cap * J_PER_WH))
-    alt_after = 0.0 if task.service_landed else c.cruise_alt_m  # a landed service ends on the ground
-    return VehicleStart(f.ids[i], i, False, t, task.east_m, task.north_m, alt_after, soc_at, cap)
 
 
 # ---------------------------------------------------------------- the instance
@@ -393,7 +167,7 @@ def _assemble(
     we, wn = snap.wind_east_m_s, snap.wind_north_m_s
     pe = np.array([s.east_m for s in starts] + [t.east_m for t in tasks] + [s.east_m for s in stations])
     pn = np.array([s.north_m for s in starts] + [t.north_m for t in tasks] + [s.north_m for s in stations])
-    airspeed, power_w = _airspeed_power(c, cfg.speed)
+    airspeed, power_w = airspeed_power(c, cfg.speed)
     leg_s, _ = leg_durations_s(pe[:, None], pn[:, None], pe[None, :], pn[None, :], airspeed, we, wn)
     climb_s = np.zeros(n_real)
     climb_s[:nv] = [max(0.0, c.cruise_alt_m - s.alt_m) / c.climb_rate_m_s for s in starts]
@@ -460,7 +234,7 @@ def _assemble(
         energy_budget_j=budget,
         charge_budget_j=charged,
         station_target_soc=target,
-        _task_node={t.id: nv + j for j, t in enumerate(tasks)},
+        task_node_of={t.id: nv + j for j, t in enumerate(tasks)},
     )
 
 
@@ -565,7 +339,7 @@ def commitment_for(inst: RoutingInstance, k: int, route: Sequence[int], action: 
     """The record a policy keeps of `action`, sent to start k now: when it expects it free
     (for a Serve: the planned arrival plus the service; otherwise now, unknown)."""
     free_at = inst.time_s
-    node = inst._task_node.get(action.task_id) if isinstance(action, Serve) else None
+    node = inst.task_node_of.get(action.task_id) if isinstance(action, Serve) else None
     if node is not None:
         sched = schedule_route(inst, k, [node])
         free_at = sched.arrival_s[0] + float(inst.service_s[node])
