@@ -24,6 +24,12 @@ tests/test_features_equivalence.py (same forward), for a before/after in one run
 `--clock cpu` times with the thread's CPU clock instead of the wall clock, which
 a machine shared with other work disturbs less.
 
+`--blas-threads` times the AH-SMDP forward pass and `decide()` twice per snapshot,
+interleaved: with the BLAS library's default thread count (what a process got before
+`policies.threads.limit_blas_threads`) and with the one thread the inference entry points
+now set; a before/after in one run, reported as medians and their ratio
+(docs/operations.md, "One BLAS thread at inference").
+
 `--baselines SPEC …` (or `--baselines all`: every registered policy that loads) also
 times each named policy's `decide()` on the same snapshots, in episode order, one
 policy after another (`--baseline-repeats` passes; a stateful planner keeps its plan
@@ -32,7 +38,7 @@ changed shows it); the clairvoyant oracle's one-off `plan_episode` is timed apar
 
 Run:  .venv/bin/python benchmarks/bench_decision.py [--n 50] [--seed 0] [--repeats 5]
           [--scenario multi_constraint] [--reference] [--clock wall|cpu]
-          [--baselines all | SPEC ...] [--baseline-repeats 1]
+          [--baselines all | SPEC ...] [--baseline-repeats 1] [--blas-threads]
 """
 
 from __future__ import annotations
@@ -253,8 +259,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         print(f"  featurize speed-up over the frozen reference (median): {speedup:.2f}x")
     specs = getattr(args, "baselines", None) or []
     baselines = time_baselines(args, snapshots, specs, clock) if specs else {}
+    blas = time_blas_threads(args, snapshots, clock) if getattr(args, "blas_threads", False) else {}
     return {
         **({"baselines": baselines} if baselines else {}),
+        **({"blas": blas} if blas else {}),
         "bench": "decision",
         "scenario": args.scenario,
         "n": args.n,
@@ -266,6 +274,60 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         **{f"{key}_{m}": round(v, 4) for key, s in table.items() for m, v in s.items()},
         **{k: round(v, 3) for k, v in ratios.items()},
     }
+
+
+def time_blas_threads(
+    args: argparse.Namespace, snapshots: list[FleetSnapshot], clock: Callable[[], float]
+) -> dict[str, float]:
+    """The forward pass and `decide()` with the default BLAS threads and with one, interleaved
+    snapshot by snapshot (each setting its own policy, so each carries its own GRU state)."""
+    from threadpoolctl import ThreadpoolController
+
+    from policies.threads import INFERENCE_BLAS_THREADS, blas_threads
+
+    controller = ThreadpoolController()
+    default = blas_threads() or 1
+    settings = {"default": default, "one": INFERENCE_BLAS_THREADS}
+    with tempfile.TemporaryDirectory() as tmp:
+        policies = {k: load_ahsmdp(args.scenario, args.n, args.seed, Path(tmp))[0] for k in settings}
+    fcfg = policies["default"].features
+    stats = Stats()
+    for snap in snapshots[: min(20, len(snapshots))]:  # warm-up, as above
+        for key, threads in settings.items():
+            with controller.limit(limits=threads, user_api="blas"):
+                policies[key].decide(snap)
+    gc.collect()
+    for _ in range(args.repeats):
+        hidden = {k: np.zeros((args.n, p.agent.hidden_dim), dtype=np.float32) for k, p in policies.items()}
+        for p in policies.values():
+            p.reset(args.seed)
+        for snap in snapshots:
+            obs = featurize(snap, fcfg)
+            for key, threads in settings.items():
+                with controller.limit(limits=threads, user_api="blas"):
+                    t0 = clock()
+                    _, hidden[key] = policies[key].agent.forward(obs.obs, hidden[key])
+                    t1 = clock()
+                    policies[key].decide(snap)
+                    t2 = clock()
+                stats.add(f"forward_{key}", t1 - t0)
+                stats.add(f"decide_{key}", t2 - t1)
+    out: dict[str, float] = {"blas_threads_default": default, "blas_threads_one": settings["one"]}
+    print(f"\n  BLAS threads: default {default} vs {settings['one']} (interleaved, {args.clock} clock)")
+    print(f"  {'per decision':<26} {'median ms':>10} {'p99 ms':>10} {'mean ms':>10}")
+    for stage in ("forward", "decide"):
+        for key, threads in settings.items():
+            summary = stats.summary(f"{stage}_{key}")
+            out.update({f"{stage}_{key}_{m}": round(v, 4) for m, v in summary.items()})
+            label = f"AH-SMDP  {stage}, {threads} thread{'s' if threads > 1 else ''}"
+            print(
+                f"  {label:<26} {summary['median_ms']:>10.3f} {summary['p99_ms']:>10.3f} "
+                f"{summary['mean_ms']:>10.3f}"
+            )
+        ratio = out[f"{stage}_default_median_ms"] / out[f"{stage}_one_median_ms"]
+        out[f"{stage}_default_over_one_median"] = round(ratio, 2)
+        print(f"  {stage}: default / one thread, median: {ratio:.2f}x")
+    return out
 
 
 def baseline_specs(names: list[str]) -> list[str]:
@@ -323,6 +385,11 @@ def main() -> None:
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     parser.add_argument("--baselines", nargs="*", default=[], help="policy specs to time, or 'all'")
     parser.add_argument("--baseline-repeats", type=int, default=1, help="passes for --baselines")
+    parser.add_argument(
+        "--blas-threads",
+        action="store_true",
+        help="also time forward and decide() with the default BLAS threads and with one, interleaved",
+    )
     args = parser.parse_args()
     print(json.dumps(run(args)))
 

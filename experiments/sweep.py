@@ -52,6 +52,7 @@ from experiments.evrptw_bench import EvrptwJob
 from experiments.jobs import EPISODES, Job, grid
 from experiments.train_jobs import TrainJob
 from policies.sim.paired import play
+from policies.threads import limit_blas_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 FAILED = "failed"
@@ -167,7 +168,9 @@ def _pool(version: str, out: Path, workers: int) -> Runner:
             for job in jobs:
                 on_done(run_job(job, version, out))
             return
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=get_context("spawn"), initializer=limit_blas_threads
+        ) as pool:
             futures = [pool.submit(run_job, job, version, out) for job in jobs]
             for future in as_completed(futures):
                 on_done(future.result())

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import cast
 
 from policies.errors import PolicyLoadError
+from policies.extras import as_missing_extra
 from policies.interface import Policy
 
 # The checkpoint that ships in the repository (trained on multi_constraint; docs/training.md).
@@ -241,7 +242,7 @@ def is_available(name: str) -> bool:
 
 
 def _load_checkpoint(path: Path) -> Policy:
-    from policies.ahsmdp.checkpoint import load_policy  # heavy (torch): only for checkpoints
+    from policies.ahsmdp.checkpoint import load_policy  # pydantic models and numpy: only for checkpoints
 
     return load_policy(path)
 
@@ -251,6 +252,9 @@ def _factory(entry: PolicyEntry) -> Callable[[Mapping[str, str]], Policy]:
     try:
         module = importlib.import_module(entry.module)
     except ModuleNotFoundError as err:
+        extra = as_missing_extra(err)
+        if extra is not None:  # e.g. ortools without the `baselines` extra: say what to install
+            raise PolicyUnavailableError(entry.name, f"{entry.module} {extra}") from err
         missing = err.name or "?"
         what = "not built yet" if entry.module.startswith(missing) else f"needs the package {missing!r}"
         raise PolicyUnavailableError(entry.name, f"{entry.module} {what} ({err})") from err

@@ -15,6 +15,10 @@ checkpoint; `load_policy` dispatches on it (`ahsmdp`, `mappo`, `ippo`, `smdp`).
 `load_policy(path)` refuses an unknown algorithm, a manifest of another format or observation-spec
 version, a weights file whose hash differs from the manifest's (changed after
 training), or missing tensors, each with a `PolicyLoadError` naming the reason.
+
+Loading reads the tensors as numpy arrays and runs them in numpy (`numpy_agent`): an
+operator's install, without torch (the `train` extra), loads every shipped checkpoint.
+Only `save_checkpoint`, which training calls, imports torch.
 """
 
 from __future__ import annotations
@@ -23,13 +27,11 @@ import hashlib
 import json
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
-import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from safetensors.numpy import load_file as load_numpy
-from safetensors.torch import save_file
 
 from policies.ahsmdp.config import TrainConfig
 from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
@@ -39,6 +41,9 @@ from policies.features import OBS_SPEC_VERSION
 from policies.interface import Policy
 from policies.ppo.config import PpoConfig
 from policies.smdp_flat.config import FlatSmdpConfig
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["Manifest", "PolicyLoadError", "load_manifest", "load_policy", "save_checkpoint"]
 
@@ -96,6 +101,9 @@ def save_checkpoint(
     command: str,
 ) -> Path:
     """Write the checkpoint into `out_dir` (files replaced atomically) and return it."""
+    import torch  # training's: loading a checkpoint needs none
+    from safetensors.torch import save_file
+
     out_dir.mkdir(parents=True, exist_ok=True)
     hashes: dict[str, str] = {}
     for filename, modules in ((WEIGHTS, execution), (TRAIN_STATE, train_state)):

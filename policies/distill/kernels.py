@@ -370,9 +370,12 @@ def warm_up() -> None:
     costs = Costs(*[1.0] * len(Costs._fields))
     one_f, one_b, one_i = np.zeros(1), np.ones(1, dtype=np.bool_), np.zeros(1, dtype=np.int64)
     grid = np.zeros((1, 1))
-    feats, mask = np.zeros((1, 2, 8)), np.zeros((1, 2), dtype=np.bool_)
+    # The real width: `candidate_features` writes its 16 task columns and 8 context columns
+    # whatever it is given, and compiled code checks no bounds (a narrower array is overrun).
+    n_task, n_context = 16, 8
+    feats, mask = np.zeros((1, 2, 1 + n_task + n_context)), np.zeros((1, 2), dtype=np.bool_)
     candidate_features(one_i, one_b, one_f, grid, grid, one_f, one_f, one_f + 1.0, one_f, one_b, one_f,
-                       one_f, one_f, grid, one_f, 0.0, 600.0, 4.0, 0.0, 0, feats, mask)  # fmt: skip
+                       one_f, one_f, grid, one_f, 0.0, 600.0, 4.0, 0.0, n_task, feats, mask)  # fmt: skip
     g = np.zeros((1, 11))
     expected_starts(0.0, one_i + SERVING, g, np.ones((7, 1)), np.zeros((1, 6)), 0.9, 0.0, 0.0, costs,
                     np.zeros((5, 1)))  # fmt: skip

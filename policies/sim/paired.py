@@ -28,6 +28,7 @@ from mock_vehicle.scenarios import generate
 from policies.registry import load
 from policies.sim.event_sim import EventSimulator
 from policies.sim.metrics import EpisodeMetrics
+from policies.threads import limit_blas_threads
 
 CONFIDENCE = 0.95
 
@@ -62,7 +63,9 @@ def play_many(
         for i, job in enumerate(jobs):
             done(i, _play_job(job))
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=get_context("spawn"), initializer=limit_blas_threads
+        ) as pool:
             futures = {pool.submit(_play_job, job): i for i, job in enumerate(jobs)}
             for future in as_completed(futures):
                 done(futures[future], future.result())
