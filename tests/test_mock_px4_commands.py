@@ -138,3 +138,59 @@ def _wait(vt: VehicleThread, cond: object, timeout_s: float = 20.0) -> None:
     while not vt.call(cond):
         assert time.monotonic() < deadline, "condition not reached"
         time.sleep(0.05)
+
+
+# ---- MAV_CMD_PREFLIGHT_CALIBRATION, as PX4's commander answers it ----
+
+
+def _calibrate(v: MockVehicle, *params: float) -> int:
+    p = [*params, *([0.0] * 6)][:6]
+    return v.run_command(M.MAV_CMD_PREFLIGHT_CALIBRATION, p[:4], lat_deg=p[4], lon_deg=p[5], z_m=0.0)
+
+
+def test_a_gyro_calibration_reports_started_progress_and_done_in_the_cal_protocol() -> None:
+    v, capture = make_vehicle()
+    assert _calibrate(v, 1) == M.MAV_RESULT_ACCEPTED
+    assert capture.statustexts() == ["[cal] calibration started: 2 gyro"]
+    assert _calibrate(v, 1) == M.MAV_RESULT_TEMPORARILY_REJECTED  # PX4's worker is busy
+    run_until(v, lambda: v.calibration is None, max_s=5.0)
+    texts = capture.statustexts()
+    assert texts[1:] == [f"[cal] progress <{p}>" for p in range(0, 101, 10)] + [
+        "[cal] calibration done: gyro"
+    ]
+    assert _calibrate(v, 1) == M.MAV_RESULT_ACCEPTED  # and again, once it is done
+
+
+def test_all_zero_parameters_cancel_a_calibration_under_way() -> None:
+    v, capture = make_vehicle()
+    assert _calibrate(v) == M.MAV_RESULT_ACCEPTED  # nothing under way: nothing to end
+    assert _calibrate(v, 1) == M.MAV_RESULT_ACCEPTED
+    v.step(DT)
+    assert _calibrate(v) == M.MAV_RESULT_ACCEPTED
+    assert v.calibration is None
+    assert capture.statustexts()[-1] == "[cal] calibration cancelled"
+
+
+def test_calibration_is_refused_when_armed_and_other_sensors_are_not_run() -> None:
+    v, _ = make_vehicle()
+    assert _calibrate(v, 0, 1) == M.MAV_RESULT_UNSUPPORTED  # magnetometer: needs turning by hand
+    assert _calibrate(v, 0, 0, 0, 0, 1) == M.MAV_RESULT_UNSUPPORTED  # accelerometer: the same
+    assert v.run_command(M.MAV_CMD_COMPONENT_ARM_DISARM, [1]) == M.MAV_RESULT_ACCEPTED
+    assert _calibrate(v, 1) == M.MAV_RESULT_TEMPORARILY_REJECTED
+    assert v.calibration is None
+
+
+def test_the_ack_goes_out_before_the_started_statustext() -> None:
+    with (
+        gcs() as g,
+        VehicleThread(VehicleSetup(1, "v1", VehicleSpec(), ORIGIN, speedup=20.0, gcs=("127.0.0.1", g.port))),
+    ):
+        g.recv("HEARTBEAT")
+        g.mav.command_long_send(1, 1, M.MAV_CMD_PREFLIGHT_CALIBRATION, 0, 1, 0, 0, 0, 0, 0, 0)
+        first = g.recv(
+            ["COMMAND_ACK", "STATUSTEXT"], lambda m: m.get_type() == "COMMAND_ACK" or "[cal]" in m.text
+        )
+        assert (first.get_type(), first.result) == ("COMMAND_ACK", M.MAV_RESULT_ACCEPTED)
+        assert g.recv("STATUSTEXT", lambda m: "[cal]" in m.text).text == "[cal] calibration started: 2 gyro"
+        done = g.recv("STATUSTEXT", lambda m: "calibration done" in m.text, timeout_s=5.0)
+        assert done.text == "[cal] calibration done: gyro"

@@ -13,12 +13,16 @@ pytest.importorskip("mavsdk.asyncio", reason="mavsdk 4.x is in the test extras")
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, System  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
+from mavsdk.asyncio.plugins.calibration import CalibrationAsync, CalibrationResult  # noqa: E402
+from mavsdk.asyncio.plugins.info import InfoAsync, InfoError  # noqa: E402
+from mavsdk.asyncio.plugins.param import ParamAsync, ParamError  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
 from px4_support import consecutive_ports, free_udp_port  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from mock_vehicle.px4.fleet import MockFleet  # noqa: E402
-from mock_vehicle.px4.streams import StreamMode  # noqa: E402
+from mock_vehicle.px4.params import px4_param_specs  # noqa: E402
+from mock_vehicle.px4.streams import StreamMode, hardware_uid  # noqa: E402
 from mock_vehicle.scenarios import generate  # noqa: E402
 
 T = TypeVar("T")
@@ -110,6 +114,65 @@ async def test_the_parameters_sitl_scripts_set_are_there_with_their_px4_types() 
         assert await asyncio.wait_for(param.get_param_float("MIS_TAKEOFF_ALT"), TIMEOUT_S) == pytest.approx(
             10.0
         )
+
+
+async def test_get_all_params_returns_pxs_full_set_with_the_profiles_values() -> None:
+    """MAVSDK-Python's all_params.py: `param.get_all_params()` lists every parameter."""
+    specs = {s.name: s for s in px4_param_specs()}
+    async with Session(StreamMode.NORMAL) as system:
+        everything = await asyncio.wait_for(ParamAsync(system).get_all_params(), TIMEOUT_S)
+    floats = {p.name: p.value for p in everything.float_params}
+    ints = {p.name: p.value for p in everything.int_params}
+    assert set(floats) | set(ints) == set(specs)
+    assert all(specs[n].param_type == mavlink2.MAV_PARAM_TYPE_INT32 for n in ints)
+    assert floats["MPC_XY_CRUISE"] == pytest.approx(15.0)  # the baseline vehicle's cruise speed
+    assert floats["MPC_XY_ERR_MAX"] == pytest.approx(specs["MPC_XY_ERR_MAX"].default)  # PX4's own
+    assert ints["COM_RC_IN_MODE"] == specs["COM_RC_IN_MODE"].default
+
+
+async def test_an_unknown_parameter_is_an_error_at_once_not_a_timeout() -> None:
+    async with Session(StreamMode.NORMAL) as system:
+        param = ParamAsync(system)
+        loop = asyncio.get_running_loop()
+        started = loop.time()
+        with pytest.raises(ParamError, match="DOES_NOT_EXIST"):
+            await asyncio.wait_for(param.get_param_float("NO_SUCH_PARAM"), TIMEOUT_S)
+        assert loop.time() - started < 2.0
+
+
+async def test_calibration_py_gyro_step_runs_to_success_with_progress() -> None:
+    """MAVSDK-Python's examples/calibration.py, its gyro step: NEXT with progress, then SUCCESS."""
+    async with Session(StreamMode.NORMAL) as system:
+        progress: list[float] = []
+
+        async def calibrate() -> CalibrationResult:
+            async for result, data in CalibrationAsync(system).calibrate_gyro():
+                if data.has_progress:
+                    progress.append(data.progress)
+                if result == CalibrationResult.SUCCESS:
+                    return result
+            raise AssertionError("the calibration ended without SUCCESS")
+
+        assert await asyncio.wait_for(calibrate(), TIMEOUT_S) == CalibrationResult.SUCCESS
+    assert progress[0] == 0.0  # "[cal] calibration started"
+    assert progress == sorted(progress)
+    assert progress[-1] == pytest.approx(1.0)  # "[cal] progress <100>", as a fraction
+
+
+async def test_hardware_uid_is_the_vehicles_own_and_not_zero() -> None:
+    async with Session(StreamMode.NORMAL) as system:
+        info = InfoAsync(system)
+
+        async def identification() -> str:
+            while True:  # MAVSDK answers once AUTOPILOT_VERSION has arrived
+                try:
+                    return str((await info.get_identification()).hardware_uid)
+                except InfoError:
+                    await asyncio.sleep(0.1)
+
+        uid = await asyncio.wait_for(identification(), TIMEOUT_S)
+    assert uid.strip("0") != ""
+    assert uid == bytes(hardware_uid(1)).hex()  # uid2, as MAVSDK prints it
 
 
 async def test_one_mavsdk_per_vehicle_drives_each_with_port_per_vehicle() -> None:

@@ -191,6 +191,26 @@ def test_param_request_list_returns_every_param_once_with_count_and_index(
     assert gcs.silent("PARAM_VALUE", 0.3)  # each once, nothing after the last
 
 
+def test_pymavlinks_own_parameter_download_completes_with_the_full_count(
+    link: tuple[VehicleThread, Gcs],
+) -> None:
+    """mavutil's param_fetch_all and its per-vehicle `params` dict, as a pymavlink script
+    downloads PX4's parameters: every name the table has arrives."""
+    vt, gcs = link
+    count = vt.call(lambda: len(vt.vehicle.params))
+    names = set(vt.call(lambda: [p.name for p in vt.vehicle.params]))
+    assert count >= 1000
+    gcs.recv("HEARTBEAT")  # mavutil learns the vehicle's system id from it
+    gcs.conn.target_system, gcs.conn.target_component = SYSID, AUTOPILOT
+    gcs.conn.param_fetch_all()
+    deadline = time.monotonic() + 5.0
+    while len(gcs.conn.params) < count:
+        assert time.monotonic() < deadline, f"{len(gcs.conn.params)} of {count} after 5 s"
+        gcs.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+    assert set(gcs.conn.params) == names
+    assert gcs.conn.param("MPC_XY_CRUISE") == pytest.approx(VehicleSpec().cruise_airspeed_m_s)
+
+
 def test_param_set_echoes_param_value_and_read_by_name_and_index(link: tuple[VehicleThread, Gcs]) -> None:
     vt, gcs = link
     count = vt.call(lambda: len(vt.vehicle.params))

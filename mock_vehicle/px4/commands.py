@@ -241,6 +241,26 @@ def _message_interval(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> in
     return M.MAV_RESULT_ACCEPTED
 
 
+def _preflight_calibration(v: MockVehicle, a: CommandArgs, follow_up: list[MavMessage]) -> int:
+    """As PX4's commander: refused while armed or calibrating (all parameters 0 then cancels),
+    a gyro calibration (p1 = 1) run; of the others the mock runs none."""
+    # COMMAND_LONG's p5 and p6 (accelerometer/level, airspeed) arrive decoded as a position.
+    p = [as_int(x) for x in (*a.params, a.lat_deg, a.lon_deg)]
+    if v.calibration is not None:
+        if not any(p):
+            v.cancel_calibration()
+            return M.MAV_RESULT_ACCEPTED
+        return M.MAV_RESULT_TEMPORARILY_REJECTED
+    if v.armed:
+        return M.MAV_RESULT_TEMPORARILY_REJECTED
+    if p[0] == 1:
+        follow_up.append(v.start_gyro_calibration())
+        return M.MAV_RESULT_ACCEPTED
+    if not any(p):
+        return M.MAV_RESULT_ACCEPTED  # PX4: "RC calibration ended", nothing to end
+    return M.MAV_RESULT_UNSUPPORTED
+
+
 _HANDLERS: Final[dict[int, Handler]] = {
     M.MAV_CMD_COMPONENT_ARM_DISARM: _arm,
     M.MAV_CMD_DO_SET_MODE: _set_mode,
@@ -256,4 +276,5 @@ _HANDLERS: Final[dict[int, Handler]] = {
     M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _capabilities,
     M.MAV_CMD_GET_HOME_POSITION: _home,
     M.MAV_CMD_SET_MESSAGE_INTERVAL: _message_interval,
+    M.MAV_CMD_PREFLIGHT_CALIBRATION: _preflight_calibration,
 }

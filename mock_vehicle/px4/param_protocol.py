@@ -3,8 +3,11 @@
 PARAM_REQUEST_LIST sends the whole table, PARAM_LIST_BURST at a time (PX4 paces it on a UDP
 link; all at once would overflow a client's socket buffer). PARAM_REQUEST_READ by name or index
 and PARAM_SET answer with PARAM_VALUE of the parameter's type; an unknown name or index gets
-PARAM_ERROR DOES_NOT_EXIST, as current PX4 answers; a PARAM_SET of the wrong type is ignored, as
-PX4 does; a NaN or infinite value is refused and the value kept is echoed.
+PARAM_ERROR DOES_NOT_EXIST, as current PX4 answers; a PARAM_SET of a type other than INT32 and
+REAL32 gets PARAM_ERROR TYPE_UNSUPPORTED and one of the other of the two TYPE_MISMATCH, as PX4's
+`mavlink_parameters.cpp` answers. Like PX4, the mock does not hold a value to the metadata's
+min/max. Unlike PX4, which stores whatever float arrives, a NaN or infinite value is refused and
+the value kept is echoed: the mock's physics reads these values.
 """
 
 from __future__ import annotations
@@ -27,6 +30,9 @@ log = logging.getLogger(__name__)
 M = mavlink2
 PARAM_LIST_BURST: Final = 20  # PARAM_VALUEs per burst of a list download (PX4: 20 per loop on UDP)
 PARAM_LIST_PAUSE_S: Final = 0.01
+# MAVLink's MAV_PARAM_ERROR values newer than pymavlink 2.4's dialect (common.xml: 6 and 7).
+PARAM_ERROR_TYPE_UNSUPPORTED: Final = 6
+PARAM_ERROR_TYPE_MISMATCH: Final = 7
 
 
 class ParamServer:
@@ -96,10 +102,11 @@ class ParamServer:
         if known is None:
             self._error(msg, name, -1)
             return
+        if msg.param_type not in (M.MAV_PARAM_TYPE_INT32, M.MAV_PARAM_TYPE_REAL32):
+            self._error(msg, name, -1, PARAM_ERROR_TYPE_UNSUPPORTED)
+            return
         if msg.param_type != known.param_type:
-            # PX4 logs a type mismatch and answers nothing (MAVSDK checks the type it read itself).
-            log.warning("%s: PARAM_SET %s with type %d, not %d", self._name, name, msg.param_type,
-                        known.param_type)  # fmt: skip
+            self._error(msg, name, -1, PARAM_ERROR_TYPE_MISMATCH)
             return
         value = decode_param_value(msg.param_value, known.param_type)
         if math.isfinite(value):
@@ -109,14 +116,16 @@ class ParamServer:
         if reply is not None:
             self._send(reply)
 
-    def _error(self, msg: MavMessage, name: str, index: int) -> None:
-        log.info("%s: unknown parameter %r (index %d)", self._name, name, index)
+    def _error(
+        self, msg: MavMessage, name: str, index: int, error: int = M.MAV_PARAM_ERROR_DOES_NOT_EXIST
+    ) -> None:
+        log.info("%s: PARAM_ERROR %d for %r (index %d)", self._name, error, name, index)
         self._send(
             self._mav.param_error_encode(
                 msg.get_srcSystem(),
                 msg.get_srcComponent(),
                 name.encode()[:MAX_NAME_LEN],
                 index,
-                M.MAV_PARAM_ERROR_DOES_NOT_EXIST,
+                error,
             )
         )

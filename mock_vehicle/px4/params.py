@@ -1,10 +1,13 @@
-"""PX4's common parameters, served through PARAM_REQUEST_LIST / READ / SET.
+"""PX4's parameters, served through PARAM_REQUEST_LIST / READ / SET.
 
-The table is `data/px4_params.csv`: name, MAVLink type, PX4's default and range,
-from PX4's published parameter metadata. The mock's airframe then overrides a
-few defaults, as a PX4 airframe file does: the speeds come from the scenario's
-`VehicleSpec`, and the take-off, return and battery-failsafe settings keep the
-values the mock has always flown with (`AIRFRAME_DEFAULTS`).
+The table is `data/px4_params.csv`: name, MAVLink type, default, range and unit of
+every parameter a multicopter uses in PX4's SITL build, generated from
+PX4-Autopilot's own definitions by `scripts/generate_px4_params.py` (the PX4
+commit is in the file's header). At start the mock applies its airframe profile
+over those defaults, as a PX4 airframe file does (`airframe_profile`): the speeds
+come from the scenario's `VehicleSpec`, the battery from its pack, and the
+take-off, return and battery-failsafe settings are the ones the mock flies with.
+docs/mock-vehicle.md lists each difference and why.
 
 PX4 does not enforce the metadata ranges on a PARAM_SET (they guide the ground
 station); neither does the mock. The wire format (INT32 carried bytewise) is
@@ -23,19 +26,37 @@ from typing import Final
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mock_vehicle.physics.battery import BatteryParams
+
 REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 INT32 = mavlink2.MAV_PARAM_TYPE_INT32
 _TYPES: Final = {"REAL32": REAL32, "INT32": INT32}
 MAX_NAME_LEN: Final = 16  # PARAM_VALUE.param_id
 
-# The mock airframe's own defaults (PX4's in brackets): a 10 m take-off [2.5], a 30 m
-# return altitude [60], return at critical and land at emergency battery [0: warn only],
-# the generic quadrotor airframe [0].
-AIRFRAME_DEFAULTS: Final[Mapping[str, float]] = {
-    "MIS_TAKEOFF_ALT": 10.0,
-    "RTL_RETURN_ALT": 30.0,
-    "COM_LOW_BAT_ACT": 3,
-    "SYS_AUTOSTART": 4001,
+
+@dataclass(frozen=True)
+class ProfileValue:
+    """One airframe setting over PX4's default, and why the mock's vehicle differs."""
+
+    value: float
+    why: str
+
+
+# The settings of the mock's airframe that do not depend on the scenario's vehicle.
+AIRFRAME_FIXED: Final[Mapping[str, ProfileValue]] = {
+    "MIS_TAKEOFF_ALT": ProfileValue(
+        10.0, "the take-off height the mock's flights and their tests were written for"
+    ),
+    "RTL_RETURN_ALT": ProfileValue(
+        30.0, "return at the fleet's cruise altitude (VehicleSpec.cruise_alt_m, 30 m)"
+    ),
+    "COM_LOW_BAT_ACT": ProfileValue(
+        3,
+        "return at critical, land at emergency battery: the scheduler plans around it (PX4: warn only)",
+    ),
+    "SYS_AUTOSTART": ProfileValue(
+        4001, "PX4's generic quadcopter airframe, as SITL's x500 reports (PX4: none)"
+    ),
 }
 
 
@@ -49,6 +70,7 @@ class ParamSpec:
     min: float | None = None
     max: float | None = None
     group: str = ""
+    unit: str = ""
 
 
 @dataclass
@@ -81,38 +103,49 @@ def _number(text: str, param_type: int, where: str, field: str) -> float:
     return value
 
 
+_COLUMNS: Final = ("name", "type", "default", "min", "max", "unit", "group")
+
+
+def _spec(cells: Mapping[str, str], where: str) -> ParamSpec:
+    name, type_name = cells["name"], cells["type"]
+    if not name or len(name) > MAX_NAME_LEN:
+        raise ParamDataError(f"{where}: name {name!r} must be 1–{MAX_NAME_LEN} characters")
+    if type_name not in _TYPES:
+        raise ParamDataError(f"{where}: type {type_name!r} must be REAL32 or INT32")
+    param_type = _TYPES[type_name]
+    low, high = cells["min"], cells["max"]
+    return ParamSpec(
+        name,
+        param_type,
+        _number(cells["default"], param_type, where, "default"),
+        _number(low, param_type, where, "min") if low else None,
+        _number(high, param_type, where, "max") if high else None,
+        cells["group"],
+        cells["unit"],
+    )
+
+
 def parse_param_specs(lines: Iterable[str], source: str = "params") -> list[ParamSpec]:
-    """Specs from CSV lines (`#` comments, a header row `name,type,default,min,max,group`)."""
+    """Specs from CSV lines (`#` comments; a header row naming the columns: name, type and
+    default first, then any of min, max, unit, group)."""
     rows = csv.reader(line for line in lines if line.strip() and not line.lstrip().startswith("#"))
-    header = next(rows, None)
-    if header is None or [h.strip() for h in header[:3]] != ["name", "type", "default"]:
-        raise ParamDataError(f"{source}: the first row must be the header name,type,default,min,max,group")
+    header = [h.strip() for h in next(rows, [])]
+    if header[:3] != ["name", "type", "default"] or not set(header) <= set(_COLUMNS):
+        raise ParamDataError(
+            f"{source}: the first row must be the header name,type,default[,min,max,unit,group]"
+        )
     specs: list[ParamSpec] = []
     seen: set[str] = set()
     for i, row in enumerate(rows, start=2):
         where = f"{source} row {i}"
         if len(row) < 3:
             raise ParamDataError(f"{where}: needs at least name, type and default")
-        name, type_name, default = (c.strip() for c in row[:3])
-        low, high, group = ([*row[3:], "", "", ""])[:3]
-        if not name or len(name) > MAX_NAME_LEN:
-            raise ParamDataError(f"{where}: name {name!r} must be 1–{MAX_NAME_LEN} characters")
-        if name in seen:
-            raise ParamDataError(f"{where}: {name} is listed twice")
-        if type_name not in _TYPES:
-            raise ParamDataError(f"{where}: type {type_name!r} must be REAL32 or INT32")
-        param_type = _TYPES[type_name]
-        specs.append(
-            ParamSpec(
-                name,
-                param_type,
-                _number(default, param_type, where, "default"),
-                _number(low, param_type, where, "min") if low.strip() else None,
-                _number(high, param_type, where, "max") if high.strip() else None,
-                group.strip(),
-            )
-        )
-        seen.add(name)
+        cells = dict.fromkeys(_COLUMNS, "") | {h: c.strip() for h, c in zip(header, row, strict=False)}
+        spec = _spec(cells, where)
+        if spec.name in seen:
+            raise ParamDataError(f"{where}: {spec.name} is listed twice")
+        specs.append(spec)
+        seen.add(spec.name)
     return specs
 
 
@@ -123,22 +156,40 @@ def px4_param_specs() -> tuple[ParamSpec, ...]:
     return tuple(parse_param_specs(text.splitlines(), "px4_params.csv"))
 
 
-def default_params(cruise_m_s: float, max_m_s: float, climb_m_s: float, land_m_s: float) -> list[Param]:
-    """PX4's table with the mock airframe's defaults: the speeds of its `VehicleSpec`."""
-    overrides: dict[str, float] = {
-        **AIRFRAME_DEFAULTS,
-        "MPC_XY_CRUISE": cruise_m_s,
-        "MPC_XY_VEL_MAX": max_m_s,
-        "MPC_TKO_SPEED": climb_m_s,
-        "MPC_Z_VEL_MAX_UP": climb_m_s,
-        "MPC_LAND_SPEED": land_m_s,
-        "MPC_Z_VEL_MAX_DN": land_m_s,
+def airframe_profile(
+    cruise_m_s: float, max_m_s: float, climb_m_s: float, land_m_s: float, battery: BatteryParams | None = None
+) -> dict[str, ProfileValue]:
+    """The mock airframe's settings over PX4's defaults: `AIRFRAME_FIXED`, the speeds of
+    the scenario's `VehicleSpec` and, given, its battery pack."""
+    profile: dict[str, ProfileValue] = {
+        **AIRFRAME_FIXED,
+        "MPC_XY_CRUISE": ProfileValue(cruise_m_s, "the vehicle's cruise airspeed (VehicleSpec)"),
+        "MPC_XY_VEL_MAX": ProfileValue(max_m_s, "the vehicle's top airspeed (VehicleSpec)"),
+        "MPC_TKO_SPEED": ProfileValue(climb_m_s, "take-off at the vehicle's climb rate (VehicleSpec)"),
+        "MPC_Z_VEL_MAX_UP": ProfileValue(climb_m_s, "the vehicle's climb rate (VehicleSpec)"),
+        "MPC_LAND_SPEED": ProfileValue(land_m_s, "land at the vehicle's descent rate (VehicleSpec)"),
+        "MPC_Z_VEL_MAX_DN": ProfileValue(land_m_s, "the vehicle's descent rate (VehicleSpec)"),
     }
+    if battery is not None:
+        capacity_mah = battery.capacity_wh / battery.nominal_voltage_v * 1000.0
+        profile["BAT1_N_CELLS"] = ProfileValue(battery.cells_in_series, "the pack's cells in series")
+        profile["BAT1_CAPACITY"] = ProfileValue(
+            round(capacity_mah), "the pack's capacity at its nominal voltage"
+        )
+    return profile
+
+
+def default_params(
+    cruise_m_s: float, max_m_s: float, climb_m_s: float, land_m_s: float, battery: BatteryParams | None = None
+) -> list[Param]:
+    """PX4's table with the mock airframe's profile applied over its defaults."""
+    profile = airframe_profile(cruise_m_s, max_m_s, climb_m_s, land_m_s, battery)
     specs = px4_param_specs()
-    missing = set(overrides) - {s.name for s in specs}
+    missing = set(profile) - {s.name for s in specs}
     if missing:
         raise ParamDataError(f"px4_params.csv lacks parameters the mock uses: {sorted(missing)}")
-    return [Param(s, float(overrides.get(s.name, s.default))) for s in specs]
+    by_name = {name: setting.value for name, setting in profile.items()}
+    return [Param(s, float(by_name.get(s.name, s.default))) for s in specs]
 
 
 class ParamTable:

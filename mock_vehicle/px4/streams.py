@@ -19,6 +19,7 @@ Beyond PX4's tables: HEARTBEAT (1 Hz, its own timer in PX4), MISSION_CURRENT
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Callable, Mapping
 from enum import StrEnum
@@ -395,6 +396,13 @@ def _mission_current(v: MockVehicle) -> MavMessage:
     )
 
 
+def hardware_uid(system_id: int) -> list[int]:
+    """AUTOPILOT_VERSION.uid2, the 18-byte hardware id MAVSDK reports as `hardware_uid` (PX4 puts
+    the board's GUID there): derived from the system id, so each vehicle has its own and keeps
+    it from run to run."""
+    return list(hashlib.blake2b(f"uavsched-mock-px4-{system_id}".encode(), digest_size=18).digest())
+
+
 def autopilot_version(v: MockVehicle) -> MavMessage:
     return v.mav.autopilot_version_encode(
         CAPABILITIES,
@@ -408,6 +416,7 @@ def autopilot_version(v: MockVehicle) -> MavMessage:
         0,
         0,
         0x55AF_0000_0000_0000 | v.sysid,
+        hardware_uid(v.sysid),
     )
 
 

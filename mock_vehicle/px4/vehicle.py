@@ -41,6 +41,7 @@ from mock_vehicle.physics.leg import J_PER_WH, track_ground_speed_m_s
 from mock_vehicle.physics.power import forward_power_w, vertical_power_w
 from mock_vehicle.physics.wind import ou_stationary_sample, ou_step
 from mock_vehicle.px4 import commands, streams
+from mock_vehicle.px4.calibration import CANCELLED_TEXT, STARTED_TEXT, GyroCalibration
 from mock_vehicle.px4.faults import FaultConfig, FaultState
 from mock_vehicle.px4.flight_record import (
     TRACK_INTERVAL_S,
@@ -140,7 +141,11 @@ class MockVehicle:
         spec = setup.spec
         self.params = ParamTable(
             default_params(
-                spec.cruise_airspeed_m_s, spec.max_airspeed_m_s, spec.climb_rate_m_s, spec.descent_rate_m_s
+                spec.cruise_airspeed_m_s,
+                spec.max_airspeed_m_s,
+                spec.climb_rate_m_s,
+                spec.descent_rate_m_s,
+                spec.battery,
             )
         )
         self.rotor = spec.rotorcraft
@@ -170,6 +175,7 @@ class MockVehicle:
         self._item_timer_s: float | None = None
         self._landed_at_s: float | None = None
         self.battery_level = 0  # 0 ok, 1 low, 2 critical, 3 emergency
+        self.calibration: GyroCalibration | None = None  # a gyro calibration under way
         self._pad: PadStation | None = None
         self._charging = False
         self._gust = ou_stationary_sample(setup.wind.params, self.rng)
@@ -361,6 +367,24 @@ class MockVehicle:
             self._send(m)
         return result
 
+    # ---- gyro calibration (the protocol: calibration.py) ----
+
+    def start_gyro_calibration(self) -> MavMessage:
+        """Start one; the "started" STATUSTEXT to send after the ACK, as PX4's worker does."""
+        self.calibration = GyroCalibration(self.sim_time_s)
+        return self.mav.statustext_encode(M.MAV_SEVERITY_INFO, STARTED_TEXT.encode())
+
+    def cancel_calibration(self) -> None:
+        self.calibration = None
+        self.statustext(M.MAV_SEVERITY_CRITICAL, CANCELLED_TEXT)
+
+    def _calibrate(self, calibration: GyroCalibration) -> None:
+        texts, done = calibration.advance(self.sim_time_s)
+        for text in texts:
+            self.statustext(M.MAV_SEVERITY_INFO, text)
+        if done:
+            self.calibration = None
+
     def set_message_interval(self, msg_id: int, interval_us: float) -> None:
         self.streams.set_interval(msg_id, interval_us, asyncio.get_running_loop().time())
 
@@ -534,6 +558,8 @@ class MockVehicle:
             return
         landed_before = self.landed_state
         self._step(dt_s)
+        if self.calibration is not None:
+            self._calibrate(self.calibration)
         if self.landed_state != landed_before and not self.crashed:
             # Report take-off and touch-down at once, not at the next 1 Hz report, so
             # clients see them in the order they happened (before an auto-disarm).
