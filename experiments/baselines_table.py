@@ -5,9 +5,12 @@
 
 Plays each policy on each setting (scenario, N) over the seeds (default: the fresh
 test seeds 2000-2029), one episode per (policy, scenario, N, seed), and caches each
-episode's metrics as JSON under --cache, so a rerun plays only what is missing: run
-it again as baselines land. A policy that does not load yet (a module not built, a
-checkpoint not trained) is skipped, and the output says so. `--fresh NAME` drops a
+episode in the cache --cache names (one compressed file, `experiments.episode_cache`:
+keyed on the policy resolved to its parameters and files, so a changed checkpoint is
+played again), so a rerun plays only what is missing: run it again as baselines land.
+Episodes of another code version are refused unless `--allow-stale`. A policy that
+does not load yet (a module not built, a checkpoint not trained) is skipped, and the
+output says so. `--fresh NAME` drops a
 policy's cached episodes (after its code changed).
 
 The table: completion (mean ± std over seeds), energy Wh, vehicles lost, invalid
@@ -20,17 +23,25 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import re
 import shlex
-import shutil
 import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from experiments.episode_cache import (
+    CODE_VERSION,
+    EpisodeCache,
+    StaleCacheError,
+    require_fresh,
+    stamp,
+    version_text,
+)
+from experiments.jobs import Job
+from experiments.slugs import slug
 from policies.registry import PolicyUnavailableError, UnknownPolicyError, load
 from policies.sim.evaluate import parse_seeds
 from policies.sim.metrics import EpisodeMetrics
@@ -54,35 +65,15 @@ DEFAULT_POLICIES = (
 DEFAULT_SETTINGS = ("multi_constraint:10", "temporal:10", "baseline:10", "multi_constraint:50")
 
 
-def slug(spec: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.+-]", "_", spec)
+def cached_metrics(cache: EpisodeCache, spec: str, scenario: str, n: int, seed: int) -> EpisodeMetrics | None:
+    """The cached episode of exactly this policy (resolved: a changed checkpoint is another one)."""
+    return cache.metrics(Job(spec, scenario, n, seed))
 
 
-def cache_path(cache: Path, spec: str, scenario: str, n: int, seed: int) -> Path:
-    return cache / slug(spec) / f"{scenario}-n{n}-s{seed}.json"
-
-
-def read_cached(path: Path) -> EpisodeMetrics | None:
-    try:
-        raw = json.loads(path.read_text())
-        return EpisodeMetrics(**raw["metrics"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-
-
-def write_cached(path: Path, spec: str, scenario: str, n: int, seed: int, m: EpisodeMetrics) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {
-        "policy": spec,
-        "scenario": scenario,
-        "n": n,
-        "seed": seed,
-        "commit": _commit(),
-        "metrics": m.as_dict(),
-    }
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(payload) + "\n")
-    os.replace(tmp, path)
+def write_cached(cache: EpisodeCache, spec: str, scenario: str, n: int, seed: int, m: EpisodeMetrics) -> None:
+    job = Job(spec, scenario, n, seed)
+    payload = {"policy": spec, "scenario": scenario, "n": n, "seed": seed, "commit": _commit()}
+    cache.put(stamp(job, {**payload, "metrics": m.as_dict(), "command": job.command}))
 
 
 _COMMIT: list[str] = []
@@ -124,7 +115,7 @@ def parse_settings(items: list[str]) -> list[tuple[str, int]]:
 
 
 def run_missing(
-    specs: list[str], settings: list[tuple[str, int]], seeds: list[int], cache: Path, jobs: int
+    specs: list[str], settings: list[tuple[str, int]], seeds: list[int], cache: EpisodeCache, jobs: int
 ) -> tuple[int, dict[str, str]]:
     """Play what the cache lacks, setting by setting (the cheap settings first, so a partial
     run has whole rows); a policy that raises is reported and dropped, the run goes on."""
@@ -134,7 +125,7 @@ def run_missing(
         for spec in specs:
             if spec in failed:
                 continue
-            todo = [s for s in seeds if read_cached(cache_path(cache, spec, scenario, n, s)) is None]
+            todo = [s for s in seeds if cached_metrics(cache, spec, scenario, n, s) is None]
             if not todo:
                 continue
             print(f"{spec} {scenario} N={n}: {len(todo)} episodes ({jobs} worker(s))", flush=True)
@@ -148,7 +139,7 @@ def run_missing(
                 todo: list[int] = todo,
             ) -> None:
                 seed = todo[i]
-                write_cached(cache_path(cache, spec, scenario, n, seed), spec, scenario, n, seed, m)
+                write_cached(cache, spec, scenario, n, seed, m)
                 print(
                     f"  [{time.perf_counter() - started:7.0f} s] {spec} {scenario} N={n} seed {seed}: "
                     f"completion {m.completion_rate:.3f}, {m.energy_wh:.0f} Wh, {m.wall_s:.1f} s",
@@ -160,6 +151,7 @@ def run_missing(
             except Exception as err:  # one broken policy must not stop the others' rows
                 failed[spec] = f"{type(err).__name__}: {err}"
                 print(f"  {spec} failed: {failed[spec]}", flush=True)
+            cache.flush()
             played += len(todo)
     return played, failed
 
@@ -171,7 +163,7 @@ def _fmt_ci(c: PairedComparison) -> tuple[str, str]:
 
 
 def table(
-    specs: list[str], settings: list[tuple[str, int]], seeds: list[int], cache: Path, reference: str
+    specs: list[str], settings: list[tuple[str, int]], seeds: list[int], cache: EpisodeCache, reference: str
 ) -> tuple[str, list[dict[str, Any]]]:
     lines = [
         "| setting | policy | completion | energy Wh | lost | invalid | s / episode "
@@ -180,7 +172,7 @@ def table(
     ]
     rows: list[dict[str, Any]] = []
     for scenario, n in settings:
-        runs = {spec: [read_cached(cache_path(cache, spec, scenario, n, s)) for s in seeds] for spec in specs}
+        runs = {spec: [cached_metrics(cache, spec, scenario, n, s) for s in seeds] for spec in specs}
         ref = runs.get(reference)
         for spec in specs:
             got = runs[spec]
@@ -215,30 +207,58 @@ def table(
     return "\n".join(lines), rows
 
 
-def main() -> None:
+def _parse(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policies", nargs="+", default=list(DEFAULT_POLICIES))
     ap.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS), help="SCENARIO:N ...")
     ap.add_argument("--seeds", default="2000-2029")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--reference", default="pretrained")
-    ap.add_argument("--cache", type=Path, default=ROOT / "experiments" / "results" / "baselines" / "episodes")
+    ap.add_argument(
+        "--cache",
+        type=Path,
+        default=ROOT / "experiments" / "results" / "baselines" / "episodes",
+        help="the episode cache DIR/NAME, stored as DIR/NAME.jsonl.gz (experiments.episode_cache)",
+    )
     ap.add_argument("--fresh", nargs="*", default=[], help="drop these policies' cached episodes first")
+    ap.add_argument(
+        "--allow-stale",
+        action="store_true",
+        help="use cached episodes of another code version (the table says which versions it holds)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="write the Markdown table (and a .json) here")
     ap.add_argument("--table-only", action="store_true", help="play nothing; tabulate what is cached")
-    a = ap.parse_args()
+    return ap.parse_args(argv)
+
+
+def versions_note(versions: Mapping[str, int]) -> str:
+    """The line a table starts with when its episodes are not all of this code version."""
+    if set(versions) <= {CODE_VERSION}:
+        return ""
+    return f"Episodes of code versions {version_text(versions)}; this code is {CODE_VERSION}.\n\n"
+
+
+def main() -> None:
+    a = _parse()
     seeds = parse_seeds(a.seeds)
     settings = parse_settings(a.settings)
+    cache = EpisodeCache(a.cache)
     for spec in a.fresh:
-        shutil.rmtree(a.cache / slug(spec), ignore_errors=True)
+        cache.drop([name for name in cache.records if name.startswith(f"{slug(spec)}/")])
     specs, skipped = available(a.policies)
     for spec, why in skipped.items():
         print(f"skipped {spec}: {why}", flush=True)
+    wanted = [Job(spec, scenario, n, s) for spec in specs for scenario, n in settings for s in seeds]
+    try:
+        require_fresh(cache, wanted, a.allow_stale)
+    except StaleCacheError as err:
+        raise SystemExit(str(err)) from err
     started = time.perf_counter()
-    played, failed = (0, {}) if a.table_only else run_missing(specs, settings, seeds, a.cache, a.jobs)
+    played, failed = (0, {}) if a.table_only else run_missing(specs, settings, seeds, cache, a.jobs)
     skipped.update({spec: f"failed while playing: {why}" for spec, why in failed.items()})
     wall = time.perf_counter() - started
-    text, rows = table(specs, settings, seeds, a.cache, a.reference)
+    text, rows = table(specs, settings, seeds, cache, a.reference)
+    text = versions_note(cache.versions(wanted)) + text
     command = "python " + " ".join(shlex.quote(x) for x in sys.argv)
     footer = (
         f"\nSeeds {a.seeds} ({len(seeds)} per setting); played {played} episodes in {wall:.0f} s "

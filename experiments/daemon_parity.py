@@ -2,10 +2,10 @@
 
     uavsched experiments --profile daemon --out reports/daemon --jobs 1        # the whole grid
     uavsched experiments --profile daemon-smoke --out /tmp/daemon-smoke        # one pair
-    python -m experiments.daemon_parity --seeds 1000-1004 --settings temporal:5 --out /tmp/d
+    python -m experiments.daemon_parity_cli --seeds 1000-1004 --settings temporal:5 --out /tmp/d
 
 For each (scenario, N, seed) one episode of the same policy by each engine: the event engine
-(`experiments.jobs.Job`, filed where every profile files it) and the daemon engine
+(`experiments.jobs.Job`, in the sweep's episode cache as every profile's) and the daemon engine
 (`DaemonJob`, `scheduler.daemon_engine`: broker, daemon, mock fleet, MQTT feeder), same
 seed for the scenario and the gusts. The report pairs them per setting
 (`policies.sim.paired.PairedComparison`, daemon − event, 95 % Student-t interval), with the
@@ -15,30 +15,25 @@ is tuned to them; the table says what the code does.
 
 The grid of `--profile daemon`: the shipped default policy (`policies.registry.DEFAULT_POLICY`)
 on the validation seeds 1000–1019 × {multi_constraint, temporal, baseline} × N ∈ {5, 10} at
-100×. This module's command line makes a smaller or another grid (the report's header then
+100×. `experiments.daemon_parity_cli` makes a smaller or another grid (the report's header then
 carries that command).
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
 import math
 import platform
 import shlex
 import statistics
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final, cast
 
-from rich.console import Console
-
-from experiments.baselines_table import slug
+from experiments.episode_cache import EpisodeCache, metrics_of, resolve_policy
 from experiments.jobs import EPISODES, Job
+from experiments.slugs import slug
 from experiments.sweep import AnyJob
 from policies.sim.metrics import EpisodeMetrics
 from policies.sim.paired import Interval, PairedComparison
@@ -79,10 +74,16 @@ class DaemonJob:
     def key(self) -> str:
         return f"{self._folder}/{slug(self.policy)}/{self.scenario}-n{self.n}-s{self.seed}"
 
-    def result_path(self, out: Path) -> Path:
-        return (
-            out / EPISODES / self._folder / slug(self.policy) / f"{self.scenario}-n{self.n}-s{self.seed}.json"
-        )
+    def identity(self) -> dict[str, Any]:
+        """What the episode flies (its cache key hashes this)."""
+        return {
+            "engine": "daemon",
+            "speedup": self.speedup,
+            "policy": resolve_policy(self.policy),
+            "scenario": self.scenario,
+            "n": self.n,
+            "seed": self.seed,
+        }
 
     @property
     def command(self) -> str:
@@ -144,7 +145,7 @@ class DaemonParityTable:
         jobs: list[AnyJob] = []
         for scenario, n in self.settings:
             for seed in self.seeds:
-                # A sweep runs any job with key, result_path, command and run() (as its E-VRPTW
+                # A sweep runs any job with key, identity, command and run() (as its E-VRPTW
                 # and training jobs); its AnyJob union does not name this one.
                 jobs += [self.event_job(scenario, n, seed), cast(AnyJob, self.daemon_job(scenario, n, seed))]
         return jobs
@@ -173,26 +174,25 @@ class Pair:
         return self.daemon.energy_wh / self.event.energy_wh - 1.0 if self.event.energy_wh > 0 else math.nan
 
 
-def _read_payload(path: Path) -> tuple[EpisodeMetrics, dict[str, Any]] | None:
-    """The metrics of a result file (fields this code does not know are dropped) and the rest."""
-    try:
-        payload = json.loads(path.read_text(encoding="utf-8"))
-        known = {f.name for f in dataclasses.fields(EpisodeMetrics)}
-        metrics = EpisodeMetrics(**{k: v for k, v in payload["metrics"].items() if k in known})
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+def _read_payload(cache: EpisodeCache, job: Job | DaemonJob) -> tuple[EpisodeMetrics, dict[str, Any]] | None:
+    """The metrics of a job's cached record (fields this code does not know are dropped) and the rest."""
+    record = cache.find(job)
+    metrics = None if record is None else metrics_of(record)
+    if record is None or metrics is None:
         return None
-    extras = payload.get("daemon", {})
+    extras = record.get("daemon", {})
     return metrics, extras if isinstance(extras, dict) else {}
 
 
 def read_pairs(table: DaemonParityTable, out: Path) -> dict[tuple[str, int], list[Pair]]:
     """The pairs played, per setting, in seed order (a seed with either episode missing is left out)."""
+    cache = EpisodeCache(out / EPISODES)
     pairs: dict[tuple[str, int], list[Pair]] = {}
     for scenario, n in table.settings:
         got = pairs.setdefault((scenario, n), [])
         for seed in table.seeds:
-            daemon = _read_payload(table.daemon_job(scenario, n, seed).result_path(out))
-            event = _read_payload(table.event_job(scenario, n, seed).result_path(out))
+            daemon = _read_payload(cache, table.daemon_job(scenario, n, seed))
+            event = _read_payload(cache, table.event_job(scenario, n, seed))
             if daemon is not None and event is not None:
                 got.append(Pair(scenario, n, seed, daemon[0], event[0], daemon[1]))
     return pairs
@@ -336,50 +336,3 @@ def seed_text(seeds: Sequence[int]) -> str:
     """1000–1019 for a range, 1000, 1003 otherwise."""
     s = sorted(seeds)
     return f"{s[0]}–{s[-1]}" if s == list(range(s[0], s[-1] + 1)) and len(s) > 1 else ", ".join(map(str, s))
-
-
-# ---- the command line --------------------------------------------------------------------------------
-
-
-def _setting(text: str) -> tuple[str, int]:
-    scenario, sep, n = text.partition(":")
-    if not sep or not n.isdigit():
-        raise argparse.ArgumentTypeError(f"expected SCENARIO:N, got {text!r}")
-    return scenario, int(n)
-
-
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    from policies.registry import DEFAULT_POLICY
-
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, required=True, help="results folder (README.md, episodes/)")
-    ap.add_argument("--seeds", default="1000-1019", help="seeds: 1000-1019, or 1000,1003")
-    ap.add_argument("--settings", type=_setting, nargs="+", default=list(SETTINGS), help="SCENARIO:N …")
-    ap.add_argument("--policy", default=DEFAULT_POLICY, help="a policy spec (default: the shipped one)")
-    ap.add_argument("--speedup", type=float, default=DEFAULT_SPEEDUP, help="the daemon's mission s / wall s")
-    ap.add_argument("--jobs", type=int, default=1, help="worker processes (1: one episode at a time)")
-    ap.add_argument("--ray-address", default=None, help="run on Ray: local, auto or HOST:PORT")
-    return ap.parse_args(argv)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the parity profile on the grid the arguments give; 1 when a job failed."""
-    from experiments.profiles import daemon_profile, run_profile
-    from policies.sim.evaluate import parse_seeds
-
-    args = parse_args(argv)
-    seeds = tuple(parse_seeds(args.seeds))
-    cli = ["python", "-m", "experiments.daemon_parity", "--seeds", args.seeds, "--settings"]
-    cli += [f"{s}:{n}" for s, n in args.settings]
-    cli += ["--policy", args.policy, "--speedup", f"{args.speedup:g}"]
-    profile = daemon_profile(args.policy, tuple(args.settings), seeds, args.speedup, cli=tuple(cli))
-    report = run_profile(profile, args.out, args.jobs, args.ray_address)
-    Console().print(
-        f"{args.out}: {report.played} played, {report.skipped} already done, {len(report.failed)} failed "
-        f"of {report.total} jobs in {report.wall_s:.0f} s"
-    )
-    return 1 if report.failed else 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

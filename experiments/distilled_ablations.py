@@ -7,8 +7,8 @@ with three training seeds on the test seeds.
     python -m experiments.distilled_ablations --jobs 2 \
         --out experiments/results/distilled/ablations/table.md
 
-Episodes are cached with `experiments/baselines_table.py`'s cache (one JSON per policy,
-scenario, N and seed), so the base configuration's and the solver's episodes are shared with
+Episodes are cached with `experiments/baselines_table.py`'s cache (one compressed file,
+`experiments.episode_cache`), so the base configuration's and the solver's episodes are shared with
 the tables of docs/experiments.md and a rerun plays only what is missing. The variants'
 checkpoints are trained by the commands in `VARIANTS` (docs/experiments.md has their wall
 times). Nothing here is tuned: the test seeds only report.
@@ -32,7 +32,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from experiments.baselines_table import ROOT, cache_path, parse_settings, read_cached, run_missing
+from experiments.baselines_table import ROOT, cached_metrics, parse_settings, run_missing, versions_note
+from experiments.episode_cache import EpisodeCache, StaleCacheError, require_fresh
+from experiments.jobs import Job
 from policies.sim.evaluate import parse_seeds
 from policies.sim.paired import mean_interval
 
@@ -140,14 +142,14 @@ def _over_training(runs: list[list[float]]) -> list[float]:
 
 
 def setting_rows(
-    scenario: str, n: int, seeds: list[int], training_seeds: list[int], cache: Path
+    scenario: str, n: int, seeds: list[int], training_seeds: list[int], cache: EpisodeCache
 ) -> list[dict[str, Any]]:
     """One row per variant of one setting (None where episodes are missing)."""
 
     def per_test_seed(v: Variant, key: str) -> list[list[float]] | None:
         out = []
         for spec in specs_of(v, training_seeds):
-            ms = [read_cached(cache_path(cache, spec, scenario, n, s)) for s in seeds]
+            ms = [cached_metrics(cache, spec, scenario, n, s) for s in seeds]
             if any(m is None for m in ms):
                 return None
             out.append([float(getattr(m, key)) for m in ms if m is not None])
@@ -221,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--training-seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--cache", type=Path, default=ROOT / "experiments" / "results" / "baselines" / "episodes")
+    ap.add_argument("--allow-stale", action="store_true", help="use episodes of another code version")
     ap.add_argument("--out", type=Path, default=None, help="write the Markdown table (and a .json) here")
     ap.add_argument("--table-only", action="store_true", help="play nothing; tabulate what is cached")
     a = ap.parse_args(argv)
@@ -234,13 +237,17 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(
             "checkpoints not trained yet: " + ", ".join(missing) + " (VARIANTS gives each one's command)"
         )
+    cache = EpisodeCache(a.cache)
+    wanted = [Job(spec, scenario, n, s) for spec in specs for scenario, n in settings for s in seeds]
+    try:
+        require_fresh(cache, wanted, a.allow_stale)
+    except StaleCacheError as err:
+        ap.error(str(err))
     started = time.perf_counter()
-    played, failed = (0, {}) if a.table_only else run_missing(specs, settings, seeds, a.cache, a.jobs)
+    played, failed = (0, {}) if a.table_only else run_missing(specs, settings, seeds, cache, a.jobs)
     if failed:
         print("failed: " + "; ".join(f"{k}: {why}" for k, why in failed.items()), file=sys.stderr)
-    rows = [
-        r for scenario, n in settings for r in setting_rows(scenario, n, seeds, a.training_seeds, a.cache)
-    ]
+    rows = [r for scenario, n in settings for r in setting_rows(scenario, n, seeds, a.training_seeds, cache)]
     command = "python -m experiments.distilled_ablations " + " ".join(
         shlex.quote(x) for x in (argv or sys.argv[1:])
     )
@@ -252,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         f"\n\nTest seeds {a.seeds}, training seeds {a.training_seeds}; played {played} episodes in "
         f"{time.perf_counter() - started:.0f} s.\nCommand: `{command}`\n\nVariants:\n{variants}\n"
     )
-    text = markdown(rows) + footer
+    text = versions_note(cache.versions(wanted)) + markdown(rows) + footer
     print(text)
     if a.out is not None:
         a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -9,11 +9,11 @@ known at t = 0 ("zero", static), and the fleet of the best-known solution (its v
 count: enough vehicles to serve every customer, as that solution shows), then plays one
 episode of one policy. The wind is calm, so the seed matters only to a stochastic policy.
 
-Its result file holds the episode's metrics like any episode job, and what the
-benchmark compares: the distance in the instance's units (the simulator's ground track
-`distance_m`, plus each vehicle's straight way home to the depot from where the episode
-left it, as a best-known route ends there; over the import's metres per unit), the
-vehicles that flew at all, and the best-known figures.
+Its result (a record of the sweep's episode cache) holds the episode's metrics like any
+episode job's, and what the benchmark compares: the distance in the instance's units (the
+simulator's ground track `distance_m`, plus each vehicle's straight way home to the depot
+from where the episode left it, as a best-known route ends there; over the import's metres
+per unit), the vehicles that flew at all, and the best-known figures.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from experiments.baselines_table import slug
-from experiments.jobs import EPISODES
+from experiments.episode_cache import file_sha256, resolve_policy
+from experiments.slugs import slug
 from mock_vehicle.scenarios import evrptw_scaling, import_evrptw, read_evrptw
 from mock_vehicle.scenarios.evrptw import EvrptwInstance
 from mock_vehicle.scenarios.model import VehicleSpec
@@ -140,8 +140,17 @@ class EvrptwJob:
     def _stem(self) -> str:
         return f"evrptw-{self.instance}-{self.release}-s{self.seed}"
 
-    def result_path(self, out: Path) -> Path:
-        return out / EPISODES / slug(self.policy) / f"{self._stem}.json"
+    def identity(self) -> dict[str, Any]:
+        """What the episode plays: the policy resolved, the instance file's contents, release, fleet, seed."""
+        return {
+            "engine": "event-evrptw-landed",
+            "policy": resolve_policy(self.policy),
+            "instance": self.instance,
+            "instance_sha256": file_sha256(instance_path(self.instance)),
+            "release": self.release,
+            "n": self.n,
+            "seed": self.seed,
+        }
 
     @property
     def command(self) -> str:

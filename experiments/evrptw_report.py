@@ -8,16 +8,16 @@ customers is shorter for it, so a ratio there would flatter it.
 
 from __future__ import annotations
 
-import json
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import matplotlib.pyplot as plt
 
+from experiments.episode_cache import EpisodeCache
 from experiments.evrptw_bench import RELEASES, EvrptwJob, EvrptwTable, best_known, size_class
+from experiments.jobs import EPISODES
 
 RELEASE_WORDS = {"zero": "static (all known at t = 0)", "ready": "dynamic (released at ReadyTime)"}
 
@@ -46,10 +46,13 @@ class Result:
 
 def read_results(table: EvrptwTable, out: Path) -> dict[tuple[str, str, str], Result]:
     """The played jobs' results by (policy, instance, release); missing ones are absent."""
+    cache = EpisodeCache(out / EPISODES)
     results: dict[tuple[str, str, str], Result] = {}
     for job in table.jobs(out):
+        payload = cache.find(job)
         try:
-            payload: dict[str, Any] = json.loads(job.result_path(out).read_text(encoding="utf-8"))
+            if payload is None:
+                continue
             m = payload["metrics"]
             results[(job.policy, job.instance, job.release)] = Result(
                 job.policy,
@@ -63,7 +66,7 @@ def read_results(table: EvrptwTable, out: Path) -> dict[tuple[str, str, str], Re
                 float(m["energy_wh"]),
                 1000 * float(m["decide_cpu_s"]) / max(1, int(m["decision_epochs"])),
             )
-        except (OSError, ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError):
             continue
     return results
 

@@ -1,13 +1,17 @@
-"""Episode jobs: one episode of one policy on one (scenario, N, seed), the unit of a sweep."""
+"""Episode jobs: one episode of one policy on one (scenario, N, seed), the unit of a sweep.
+
+A job's result is a record of the sweep's episode cache (`experiments.episode_cache`, the
+file `OUT/episodes.jsonl.gz`), found by the job's `key` and `identity`."""
 
 from __future__ import annotations
 
 import shlex
 from collections.abc import Iterable
 from dataclasses import dataclass
-from pathlib import Path
+from typing import Any
 
-from experiments.baselines_table import cache_path, slug
+from experiments.episode_cache import resolve_policy
+from experiments.slugs import slug
 
 EPISODES = "episodes"
 
@@ -48,8 +52,15 @@ class Job:
             ]
         )
 
-    def result_path(self, out: Path) -> Path:
-        return cache_path(out / EPISODES, self.label or self.policy, self.scenario, self.n, self.seed)
+    def identity(self) -> dict[str, Any]:
+        """What the episode plays (its cache key hashes this; the label is only its name)."""
+        return {
+            "engine": "event",
+            "policy": resolve_policy(self.policy),
+            "scenario": self.scenario,
+            "n": self.n,
+            "seed": self.seed,
+        }
 
 
 def grid(policies: Iterable[str], settings: Iterable[tuple[str, int]], seeds: Iterable[int]) -> list[Job]:

@@ -12,12 +12,11 @@ import itertools
 import statistics
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from experiments.report import Row
+from experiments.rows import Row
+from policies.sim.paired import PairedComparison
 
-Rows = Mapping[str, Sequence["Row"]]
+Rows = Mapping[str, Sequence[Row]]
 
 
 @dataclass(frozen=True)
@@ -221,8 +220,6 @@ def _behind(rows: Rows) -> list[str]:
             ref = _get(rows, table, row.scenario, row.n, "pretrained")
             if row.policy == "pretrained" or ref is None or not row.complete or row.seeds != ref.seeds:
                 continue
-            from policies.sim.paired import PairedComparison
-
             d = PairedComparison(
                 row.policy, "pretrained", row.scenario, row.n, row.seeds, row.episodes, ref.episodes
             ).completion_diff

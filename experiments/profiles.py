@@ -1,11 +1,13 @@
-"""Named sweeps: the tables a profile fills, each a set of jobs, and the report they make.
+"""Named sweeps: the tables a profile fills, each a set of jobs (what `experiments.runner`
+runs and `experiments.report` writes up).
 
 A profile is a list of tables. A `Table` plays policies × settings × seeds (episode
 jobs) and pairs every policy with a reference on the same seeds; a `TrainedTable`
 first trains AH-SMDP variants (`experiments.train_jobs`, one job per variant and
 training seed), then plays each checkpoint on its settings and seeds. Every job is
-independent and skipped when its result file is in OUT, so a profile interrupted (or
-run in parts) is finished by running the same command again.
+independent and skipped when its result is in OUT (its episode cache, or a training's
+job.json), so a profile interrupted (or run in parts) is finished by running the same
+command again.
 
 - `quick` is the whole pipeline on a tiny budget (a few short episodes on validation
   seeds, two 3-episode trainings): it exists so that jobs, workers, result files and
@@ -22,22 +24,16 @@ run in parts) is finished by running the same command again.
 
 from __future__ import annotations
 
-import json
-import shlex
-import shutil
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from rich.console import Console
-
 from experiments.daemon_parity import SETTINGS as DAEMON_SETTINGS
 from experiments.daemon_parity import VALIDATION_SEEDS, DaemonParityTable, seed_text
 from experiments.evrptw_bench import EvrptwTable, small_instances
 from experiments.jobs import Job, grid
-from experiments.sweep import AnyJob, SweepReport, is_done, run_sweep
+from experiments.sweep import AnyJob, is_done
 from experiments.train_jobs import TrainJob
 
 Figure = Literal["none", "bars", "scale"]
@@ -345,76 +341,3 @@ def _daemon_smoke() -> Profile:
 PROFILES: dict[str, Profile] = {
     p.name: p for p in (_quick(), _paper(), _evrptw(), _daemon(), _daemon_smoke())
 }
-
-
-def reuse_episodes(jobs: list[AnyJob], out: Path, cache: Path) -> int:
-    """Copy into OUT the episode results `cache` (a `baselines_table.py` cache, or another
-    sweep's `episodes/`) already holds for these jobs; each file keeps the commit it was
-    played at. Trained checkpoints are never reused. Returns how many were copied."""
-    copied = 0
-    for job in jobs:
-        if not isinstance(job, Job) or job.label:
-            continue
-        target = job.result_path(out)
-        source = cache / target.relative_to(out / "episodes")
-        if target.exists() or not source.is_file():
-            continue
-        try:
-            json.loads(source.read_text(encoding="utf-8"))["metrics"]
-        except (OSError, ValueError, KeyError, TypeError):
-            continue
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(source, target)
-        copied += 1
-    return copied
-
-
-def profile_command(
-    profile: Profile,
-    out: Path,
-    workers: int | None,
-    ray_address: str | None,
-    reuse: Path | None,
-    only: Sequence[str] | None,
-    train: bool = True,
-) -> str:
-    """The command line that runs (and resumes) this sweep, for the report's header."""
-    args = list(profile.cli or ("uavsched", "experiments", "--profile", profile.name))
-    args += ["--out", str(out)]
-    if workers is not None:
-        args += ["--jobs", str(workers)]
-    if ray_address is not None:
-        args += ["--ray-address", ray_address]
-    if reuse is not None:
-        args += ["--reuse", str(reuse)]
-    for name in only or ():
-        args += ["--only", name]
-    if not train:
-        args.append("--no-train")
-    return shlex.join(args)
-
-
-def run_profile(
-    profile: Profile,
-    out: Path,
-    workers: int | None = None,
-    ray_address: str | None = None,
-    console: Console | None = None,
-    reuse: Path | None = None,
-    only: Sequence[str] | None = None,
-    train: bool = True,
-) -> SweepReport:
-    """Run the profile's sweep into `out` (only the tables named in `only`, when given) and
-    write the report of every table (`experiments.report`)."""
-    from experiments.report import write_report
-
-    started = time.time()
-    command = profile_command(profile, out, workers, ray_address, reuse, only, train)
-    if ray_address is not None:
-        out = out.resolve()  # a Ray worker's working directory is not ours: checkpoints by absolute path
-    jobs = profile.jobs(out, only, train)
-    reused = reuse_episodes(jobs, out, reuse) if reuse is not None else 0
-    report = run_sweep(jobs, out, workers, ray_address, console)
-    full = profile_command(profile, out, workers, ray_address, reuse, None)
-    write_report(profile, out, report, started, command, reused, reuse, ray_address, full)
-    return report

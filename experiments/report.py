@@ -1,6 +1,7 @@
 """The report of a profile: OUT/README.md with every table, its figures (PNG) and sweep.json.
 
-Each table is read from the result files in OUT (nothing is recomputed), so the report
+Each table is read from OUT's episode cache and training results (`experiments.rows`;
+nothing is recomputed), so the report
 can be rewritten at any time and shows what is there: a row whose episodes are not all
 played says how many are missing instead of a number. Statistics: mean ± std over the
 evaluation seeds (policies) or over the training seeds (trained variants: each training
@@ -12,11 +13,13 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import platform
 import statistics
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,103 +28,20 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from experiments.baselines_table import read_cached
 from experiments.daemon_parity import DaemonParityTable, daemon_parity_section
+from experiments.episode_cache import CODE_VERSION, EpisodeCache, version_text
 from experiments.evrptw_bench import EvrptwTable
 from experiments.evrptw_report import evrptw_section
-from experiments.jobs import Job
+from experiments.jobs import EPISODES
 from experiments.paper_claims import claims_section
 from experiments.profiles import AnyTable, Profile, Table, TrainedTable
-from experiments.sweep import SweepReport, code_version
-from policies.sim.metrics import EpisodeMetrics
+from experiments.rows import Row, table_rows
+from experiments.sweep import AnyJob, SweepReport, TrainJob, code_version
 from policies.sim.paired import PairedComparison
 
 # The paper's variance column: the spread of the per-episode training return once training
 # has converged, taken here as its last 30 % of episodes.
 CONVERGED_FRACTION = 0.3
-
-
-@dataclass(frozen=True)
-class Row:
-    """One policy (or trained variant) on one setting, aggregated over its episodes."""
-
-    table: str
-    policy: str
-    scenario: str
-    n: int
-    episodes: tuple[EpisodeMetrics, ...]
-    seeds: tuple[int, ...]
-    expected: int  # episodes the profile plays for this row
-    # per training seed, the mean completion and energy (trained variants only)
-    per_train_seed: tuple[tuple[float, float, float], ...] = ()
-    train_seeds_played: tuple[int, ...] = ()  # the training seeds in per_train_seed, in order
-
-    @property
-    def complete(self) -> bool:
-        return len(self.episodes) == self.expected and self.expected > 0
-
-    def mean(self, field: str) -> float:
-        return statistics.fmean(float(getattr(m, field)) for m in self.episodes)
-
-    def std(self, field: str) -> float:
-        values = [float(getattr(m, field)) for m in self.episodes]
-        return statistics.stdev(values) if len(values) > 1 else 0.0
-
-    @property
-    def decision_ms(self) -> float | None:
-        """Median over the episodes of the policy's CPU time per decision epoch (`decide_cpu_s`);
-        None when an episode predates that measurement (copied in from an older cache)."""
-        if not self.episodes or any(m.decide_cpu_s <= 0.0 for m in self.episodes):
-            return None
-        return 1000 * statistics.median(m.decide_cpu_s / max(1, m.decision_epochs) for m in self.episodes)
-
-
-def _read(paths: Sequence[tuple[int, Path]]) -> tuple[tuple[EpisodeMetrics, ...], tuple[int, ...]]:
-    got = [(seed, read_cached(p)) for seed, p in paths]
-    return tuple(m for _, m in got if m is not None), tuple(s for s, m in got if m is not None)
-
-
-def table_rows(table: AnyTable, out: Path) -> list[Row]:
-    rows: list[Row] = []
-    if isinstance(table, EvrptwTable | DaemonParityTable):
-        return rows  # per instance or per pair: `experiments.evrptw_report`, `.daemon_parity` read them
-    if isinstance(table, Table):
-        for scenario, n in table.settings:
-            for policy in table.policies:
-                paths = [(s, Job(policy, scenario, n, s).result_path(out)) for s in table.seeds]
-                played, played_seeds = _read(paths)
-                rows.append(Row(table.name, policy, scenario, n, played, played_seeds, len(paths)))
-        return rows
-    for scenario, n in table.settings:
-        for variant in table.variants:
-            eps: list[EpisodeMetrics] = []
-            seeds: list[int] = []
-            per_seed: list[tuple[float, float, float]] = []
-            played_train: list[int] = []
-            for train_seed in table.train_seeds:
-                paths = [
-                    (
-                        1000 * train_seed + s,
-                        table.episode(out, variant, train_seed, scenario, n, s).result_path(out),
-                    )
-                    for s in table.seeds
-                ]
-                got, got_seeds = _read(paths)
-                eps += got
-                seeds += got_seeds
-                if len(got) == len(table.seeds):
-                    played_train.append(train_seed)
-                    per_seed.append(
-                        (
-                            statistics.fmean(m.completion_rate for m in got),
-                            statistics.fmean(m.energy_wh for m in got),
-                            statistics.fmean(m.makespan_s for m in got),
-                        )
-                    )
-            expected = len(table.seeds) * len(table.train_seeds)
-            row = Row(table.name, variant, scenario, n, tuple(eps), tuple(seeds), expected, tuple(per_seed))
-            rows.append(replace(row, train_seeds_played=tuple(played_train)))
-    return rows
 
 
 def _ms(value: float | None) -> str:
@@ -498,82 +418,120 @@ def _seeds(seeds: Sequence[int]) -> str:
     return f"{s[0]}–{s[-1]}" if s == list(range(s[0], s[-1] + 1)) and len(s) > 1 else ", ".join(map(str, s))
 
 
-def write_report(
-    profile: Profile,
-    out: Path,
-    report: SweepReport,
-    started: float,
-    command: str,
-    reused: int,
-    reuse: Path | None,
-    ray_address: str | None,
-    full_command: str = "",
-) -> None:
-    """OUT/README.md, the figures beside it, and OUT/sweep.json. `full_command` runs every
-    table when `command` ran some (`--only`)."""
-    out.mkdir(parents=True, exist_ok=True)
-    all_rows = {t.name: table_rows(t, out) for t in profile.tables}
+@dataclass(frozen=True)
+class RunInfo:
+    """How the sweep behind a report was run, for its header."""
+
+    started: float  # UTC epoch seconds
+    command: str  # the command as typed
+    rerun: str = ""  # the command that resumes this folder, when the typed one names no --out
+    full_command: str = ""  # the command for every table, when `command` ran some (--only)
+    reused: int = 0  # episodes copied in from `reuse`
+    reuse: Path | None = None
+    ray_address: str | None = None
+
+
+def _results(profile: Profile, out: Path, cache: EpisodeCache) -> tuple[list[AnyJob], list[str], float]:
+    """The profile's jobs, the keys of those without a result, and the wall hours the results hold."""
     jobs = profile.jobs(out)
-    missing = [j.key for j in jobs if not j.result_path(out).is_file()]
-    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(started))
+    missing: list[str] = []
+    seconds = 0.0
+    for job in jobs:
+        payload = _train_payload(job.result_path(out)) if isinstance(job, TrainJob) else cache.find(job)
+        if payload is None:
+            missing.append(job.key)
+            continue
+        wall = payload.get("wall_s", payload.get("metrics", {}).get("wall_s", 0.0))
+        seconds += float(wall) if isinstance(wall, int | float) else 0.0
+    return jobs, missing, seconds / 3600
+
+
+def _train_payload(path: Path) -> dict[str, Any] | None:
+    try:
+        payload = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return payload if isinstance(payload, dict) else None
+
+
+def _versions_line(versions: Mapping[str, int]) -> list[str]:
+    if set(versions) <= {CODE_VERSION}:
+        return []
+    several = "several code versions" if len(versions) > 1 else "another code version"
+    return [
+        f"- Built from episodes of {several}: {version_text(versions)}; this code is {CODE_VERSION} "
+        '(docs/experiments.md, "Episode caches")'
+    ]
+
+
+def _header(
+    profile: Profile, report: SweepReport, run: RunInfo, done: tuple[int, int, float], versions: Counter[str]
+) -> list[str]:
+    have, total, hours = done
+    to_go = total - have
+    command = f"- Command: `{run.command}`"
+    if run.rerun and run.rerun != run.command:
+        command += f" (to resume into this folder: `{run.rerun}`)"
+    if run.full_command and run.full_command not in (run.command, run.rerun):
+        command += f" (everything: `{run.full_command}`)"
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(run.started))
     header = [
         f"# Profile `{profile.name}`",
         "",
         f"{profile.description[0].upper()}{profile.description[1:]}.",
         "",
-        f"- Command: `{command}`"
-        + (f" (everything: `{full_command}`)" if full_command and full_command != command else ""),
+        command,
         f"- Date: {when}; code {code_version()}; machine {platform.node()} ({platform.machine()}, "
-        f"{_cpus()} CPUs); backend {'ray' if ray_address else 'process pool'}",
+        f"{_cpus()} CPUs); backend {'ray' if run.ray_address else 'process pool'}",
         f"- This run: {report.played} jobs run, {report.skipped} already done, {len(report.failed)} failed, "
-        f"in {report.wall_s:.0f} s wall; {len(jobs) - len(missing)} of {len(jobs)} jobs have results"
-        + (f" ({len(missing)} to go: run the command again to finish)" if missing else ""),
-        f"- Compute in the results held: {_job_hours(jobs, out):.1f} h of job wall time (one core each)",
+        f"in {report.wall_s:.0f} s wall; {have} of {total} jobs have results"
+        + (f" ({to_go} to go: run the command again to finish)" if to_go else ""),
+        f"- Compute in the results held: {hours:.1f} h of job wall time (one core each)",
+        *_versions_line(versions),
     ]
-    if reuse is not None:
+    if run.reuse is not None:
         header.append(
-            f"- {reused} episode results copied in from `{reuse}` (played earlier by the same code paths; "
-            "each file names the commit it was played at)"
+            f"- {run.reused} episode results copied in from `{run.reuse}` (the same policy, resolved to its "
+            "parameters and files; each record names the code version and commit it was played at)"
         )
     if report.failed:
         header.append(f"- Failed (logs in `failed/`): {', '.join(report.failed)}")
+    return header
+
+
+def write_report(profile: Profile, out: Path, report: SweepReport, run: RunInfo) -> None:
+    """OUT/README.md, the figures beside it, and OUT/sweep.json."""
+    out.mkdir(parents=True, exist_ok=True)
+    cache = EpisodeCache(out / EPISODES)
+    all_rows = {t.name: table_rows(t, out, cache) for t in profile.tables}
+    jobs, missing, hours = _results(profile, out, cache)
+    versions = cache.versions(j for j in jobs if not isinstance(j, TrainJob))
+    header = _header(profile, report, run, (len(jobs) - len(missing), len(jobs), hours), versions)
     body = [_section(t, all_rows[t.name], out) for t in profile.tables]
     claims = claims_section(profile.name, all_rows)
     text = "\n".join(header) + "\n\n" + "\n\n".join(body + ([claims] if claims else [])) + "\n"
     (out / "README.md").write_text(text, encoding="utf-8")
     summary: dict[str, Any] = {
         "profile": profile.name,
-        "command": command,
+        "command": run.command,
+        "rerun": run.rerun or run.command,
         "code_version": code_version(),
-        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+        "results_code_versions": dict(sorted(versions.items())),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(run.started)),
         "host": platform.node(),
-        "backend": "ray" if ray_address is not None else "process-pool",
+        "backend": "ray" if run.ray_address is not None else "process-pool",
         "jobs": report.total,
         "played": report.played,
         "skipped": report.skipped,
-        "reused": reused,
+        "reused": run.reused,
         "failed": report.failed,
         "missing": missing,
         "wall_s": report.wall_s,
-        "results": sorted(str(j.result_path(out).relative_to(out)) for j in jobs),
+        "episode_cache": cache.path.name,
+        "results": sorted(j.key for j in jobs),
     }
     (out / "sweep.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
 
 
-def _job_hours(jobs: Sequence[Any], out: Path) -> float:
-    """The wall time the result files record, summed: training jobs' and episodes' alike."""
-    total = 0.0
-    for job in jobs:
-        try:
-            payload = json.loads(job.result_path(out).read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            continue
-        wall = payload.get("wall_s", payload.get("metrics", {}).get("wall_s", 0.0))
-        total += float(wall) if isinstance(wall, int | float) else 0.0
-    return total / 3600
-
-
 def _cpus() -> int:
-    import os
-
     return os.cpu_count() or 1

@@ -1,16 +1,18 @@
 """Sweeps: sets of independent episode jobs, run on a process pool or a Ray cluster.
 
 A job is one episode: (policy spec, scenario, N, seed), or one episode on a shipped
-E-VRPTW instance (`experiments.evrptw_bench.EvrptwJob`), or the training of one AH-SMDP
-variant (`experiments.train_jobs.TrainJob`). `run_sweep` plays the jobs
-not finished yet and writes each result where `experiments/baselines_table.py` keeps
-its episodes (`OUT/episodes/<policy>/<scenario>-n<N>-s<seed>.json`, the same
-payload: policy, scenario, n, seed, commit, metrics), adding the job's key, the
-command that replays it alone, the code version (git SHA, with "-dirty" when the
-tree had uncommitted changes), the worker's host and its wall time. A rerun skips
-every job whose result file is there and reads. A job that raises is reported with
-its traceback and the log it wrote (`OUT/failed/<key>.log`) and the sweep goes on;
-it is retried on the next run.
+E-VRPTW instance (`experiments.evrptw_bench.EvrptwJob`), or the daemon flying one
+(`experiments.daemon_parity.DaemonJob`), or the training of one AH-SMDP variant
+(`experiments.train_jobs.TrainJob`). `run_sweep` plays the jobs not finished yet and
+files each episode in the sweep's episode cache, `OUT/episodes.jsonl.gz`
+(`experiments.episode_cache`, the cache `experiments/baselines_table.py` keeps too: policy,
+scenario, n, seed, commit, metrics), with the job's key, identity and the code version
+that played it, the command that replays it alone, the git commit (with "-dirty" when the
+tree had uncommitted changes), the worker's host and its wall time. A training job writes
+its `job.json` beside its checkpoint. A rerun skips every job already there; cached
+episodes of another code version stop the sweep with an error unless `allow_stale`.
+A job that raises is reported with its traceback and the log it wrote
+(`OUT/failed/<key>.log`) and the sweep goes on; it is retried on the next run.
 
 Backends: a process pool over all cores by default (`workers`; spawned interpreters,
 so no job inherits state from the parent), or Ray with `ray_address` ("local" starts
@@ -47,7 +49,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from experiments.baselines_table import read_cached
+from experiments.episode_cache import EpisodeCache, require_fresh, stamp
 from experiments.evrptw_bench import EvrptwJob
 from experiments.jobs import EPISODES, Job, grid
 from experiments.train_jobs import TrainJob
@@ -127,13 +129,12 @@ def run_job(job: AnyJob, version: str, out: Path) -> Outcome:
     return Outcome(job, payload, None, buffer.getvalue())
 
 
-def is_done(job: AnyJob, out: Path) -> bool:
-    path = job.result_path(out)
-    if isinstance(job, Job):
-        return read_cached(path) is not None
-    if isinstance(job, EvrptwJob):  # an episode whose file also says which job it was
-        return read_cached(path) is not None and _payload_key(path) == job.key
-    return _payload_key(path) == job.key
+def is_done(job: AnyJob, out: Path, cache: EpisodeCache | None = None) -> bool:
+    """A training job: its `job.json` names it; an episode: the cache holds exactly it."""
+    if isinstance(job, TrainJob):
+        return _payload_key(job.result_path(out)) == job.key
+    cache = cache if cache is not None else EpisodeCache(out / EPISODES)
+    return cache.metrics(job) is not None
 
 
 def _payload_key(path: Path) -> object:
@@ -157,6 +158,7 @@ class SweepReport:
     played: int = 0
     failed: list[str] = field(default_factory=list)
     wall_s: float = 0.0
+    out: Path | None = None  # the folder the results went to
 
 
 Runner = Callable[[Sequence[AnyJob], Callable[[Outcome], None]], None]
@@ -221,13 +223,18 @@ def run_sweep(
     workers: int | None = None,
     ray_address: str | None = None,
     console: Console | None = None,
+    allow_stale: bool = False,
 ) -> SweepReport:
-    """Run the jobs without a result in `out`, training jobs first; see the module docstring."""
+    """Run the jobs without a result in `out`, training jobs first; see the module docstring.
+    Raises `experiments.episode_cache.StaleCacheError` when `out` holds episodes of these jobs
+    played by another code version and `allow_stale` is False (nothing is played then)."""
     console = console or Console(stderr=True)
     workers = workers or os.cpu_count() or 1
     unique = sorted(set(jobs), key=lambda j: (not isinstance(j, TrainJob), j.key))
-    todo = [j for j in unique if not is_done(j, out)]
-    report = SweepReport(total=len(unique), skipped=len(unique) - len(todo))
+    cache = EpisodeCache(out / EPISODES)
+    require_fresh(cache, [j for j in unique if not isinstance(j, TrainJob)], allow_stale)
+    todo = [j for j in unique if not is_done(j, out, cache)]
+    report = SweepReport(total=len(unique), skipped=len(unique) - len(todo), out=out)
     version = code_version()
     started = time.perf_counter()
     columns = (
@@ -244,8 +251,11 @@ def run_sweep(
 
         def on_done(outcome: Outcome) -> None:
             job = outcome.job
-            if outcome.payload is not None:
+            if outcome.payload is not None and isinstance(job, TrainJob):
                 _write_json(job.result_path(out), outcome.payload)
+            elif outcome.payload is not None:
+                cache.put(stamp(job, outcome.payload))
+            if outcome.payload is not None:
                 report.played += 1
                 last = _summary(outcome)
             else:
@@ -283,6 +293,9 @@ def run_sweep(
                 runner = _pool(version, out, workers)
             # Episodes of a trained checkpoint need it trained: the training jobs go first.
             run_phase(runner, "training", [j for j in todo if isinstance(j, TrainJob)])
-            run_phase(runner, "episodes", [j for j in todo if not isinstance(j, TrainJob)])
+            try:
+                run_phase(runner, "episodes", [j for j in todo if not isinstance(j, TrainJob)])
+            finally:  # what was played is kept even when the sweep is stopped
+                cache.flush()
     report.wall_s = time.perf_counter() - started
     return report

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
@@ -20,19 +19,22 @@ def register(app: typer.Typer, fail: Fail) -> None:
             typer.Option(
                 "--profile",
                 help=(
-                    "Sweep to run: quick (minutes), paper (hours), evrptw (the E-VRPTW benchmark, hours), "
+                    "Sweep to run: quick (minutes), paper (hours), evrptw (the E-VRPTW benchmark, "
+                    "about 35 min of one core), "
                     "daemon (the daemon flying mock vehicles beside the event engine, paired: ~40 min) "
                     "or daemon-smoke (one pair)."
                 ),
             ),
         ] = "quick",
         out: Annotated[
-            Path,
+            Path | None,
             typer.Option(
                 "--out",
-                help="Results folder (README.md and figures, episodes/, train/, failed/, sweep.json).",
+                help="Results folder (README.md and figures, episodes.jsonl.gz, train/, failed/, "
+                "sweep.json); default: a new folder experiments-out/PROFILE-TIME. A folder holding "
+                "another profile's report is refused.",
             ),
-        ] = Path("reports"),
+        ] = None,
         jobs: Annotated[
             int | None, typer.Option("--jobs", min=1, help="Worker processes (default: all cores).")
         ] = None,
@@ -41,15 +43,16 @@ def register(app: typer.Typer, fail: Fail) -> None:
             typer.Option(
                 "--ray-address",
                 help="Run the jobs on Ray: 'local' (a local instance), 'auto' or HOST:PORT "
-                "(needs the uavsched[ray] extra).",
+                "(needs the ray extra: pip install 'uavsched\\[ray]').",
             ),
         ] = None,
         reuse: Annotated[
             Path | None,
             typer.Option(
                 "--reuse",
-                help="Copy in episode results this folder already holds (a baselines_table.py cache, or "
-                "another sweep's episodes/) instead of playing them again; the report counts them.",
+                help="Copy in the episodes this cache already holds for the same jobs (a "
+                "baselines_table.py cache such as experiments/results/baselines/episodes, or another "
+                "sweep's folder) instead of playing them again; the report counts them.",
             ),
         ] = None,
         only: Annotated[
@@ -68,22 +71,31 @@ def register(app: typer.Typer, fail: Fail) -> None:
                 "(to report a sweep whose trainings are not all done).",
             ),
         ] = True,
+        allow_stale: Annotated[
+            bool,
+            typer.Option(
+                "--allow-stale",
+                help="Use cached episodes played by another code version instead of refusing them "
+                "(the report's header then lists the versions it was built from).",
+            ),
+        ] = False,
     ) -> None:
         """Run a sweep: every job not finished in OUT, on a process pool or Ray (docs/experiments.md)."""
-        from experiments.profiles import PROFILES, run_profile
+        from experiments.profiles import PROFILES
+        from experiments.runner import run_profile
 
         chosen = PROFILES.get(profile)
         if chosen is None:
             raise fail(f"unknown profile {profile!r} (profiles: {', '.join(PROFILES)})")
         try:
             report = run_profile(
-                chosen, out, jobs or os.cpu_count() or 1, ray_address, reuse=reuse, only=only, train=train
+                chosen, out, jobs, ray_address, reuse=reuse, only=only, train=train, allow_stale=allow_stale
             )
         except (RuntimeError, OSError, ValueError) as e:
             raise fail(str(e)) from e
         typer.echo(
-            f"{out}: {report.played} played, {report.skipped} already done, {len(report.failed)} failed "
-            f"of {report.total} jobs in {report.wall_s:.0f} s"
+            f"{report.out}: {report.played} played, {report.skipped} already done, "
+            f"{len(report.failed)} failed of {report.total} jobs in {report.wall_s:.0f} s"
         )
         if report.failed:
             raise typer.Exit(code=1)

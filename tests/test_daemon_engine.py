@@ -17,7 +17,9 @@ import pytest
 from typer.testing import CliRunner
 
 from experiments.daemon_parity import DaemonJob
-from experiments.profiles import daemon_profile, run_profile
+from experiments.episode_cache import EpisodeCache
+from experiments.profiles import daemon_profile
+from experiments.runner import run_profile
 from experiments.sweep import AnyJob, is_done
 from mock_vehicle.scenarios import generate
 from policies.greedy import GreedyPolicy
@@ -80,7 +82,8 @@ def test_the_parity_profile_writes_its_table_and_resumes(tmp_path: Path) -> None
     report = run_profile(profile, tmp_path, workers=1)
     assert (report.played, report.failed) == (2, [])
     daemon_job = DaemonJob("greedy", SCENARIO, N, SEED, SPEEDUP)
-    payload = json.loads(daemon_job.result_path(tmp_path).read_text())
+    payload = EpisodeCache(tmp_path / "episodes").find(daemon_job)
+    assert payload is not None
     assert payload["engine"] == "daemon"
     assert payload["daemon"]["finished_by"] in ("all tasks terminal", "horizon")
     assert is_done(cast(AnyJob, daemon_job), tmp_path)

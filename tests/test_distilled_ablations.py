@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from experiments.baselines_table import cache_path, write_cached
+from experiments.baselines_table import write_cached
 from experiments.distilled_ablations import VARIANTS, main, markdown, setting_rows, specs_of
+from experiments.episode_cache import EpisodeCache
 from policies.sim.metrics import EpisodeMetrics
 
 
@@ -37,19 +38,15 @@ def test_rows_pair_each_variant_with_the_shipped_configuration_per_test_seed(tmp
     shipped, bc = VARIANTS[0], VARIANTS[1]
     # shipped: 1.0 and 0.8 on the two test seeds (both training seeds); bc: 0.9 and 0.6.
     values = {shipped.name: ((1.0, 0.8), 100.0), bc.name: ((0.9, 0.6), 150.0)}
+    cache = EpisodeCache(tmp_path / "episodes")
     for v in (shipped, bc):
         (c0, c1), energy = values[v.name]
         for spec in specs_of(v, training):
             for seed, c in zip(seeds, (c0, c1), strict=True):
-                write_cached(
-                    cache_path(tmp_path, spec, "temporal", 10, seed),
-                    spec,
-                    "temporal",
-                    10,
-                    seed,
-                    metrics(c, energy),
-                )
-    rows = {r["variant"]: r for r in setting_rows("temporal", 10, seeds, training, tmp_path)}
+                write_cached(cache, spec, "temporal", 10, seed, metrics(c, energy))
+    cache.flush()
+    reread = EpisodeCache(tmp_path / "episodes")
+    rows = {r["variant"]: r for r in setting_rows("temporal", 10, seeds, training, reread)}
     assert rows[shipped.name]["completion_mean"] == pytest.approx(0.9)
     assert "delta" not in rows[shipped.name]
     assert rows[bc.name]["delta"] == pytest.approx(-0.15)  # (−0.1 − 0.2) / 2

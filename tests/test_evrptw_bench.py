@@ -4,13 +4,13 @@ through a sweep into a report."""
 
 from __future__ import annotations
 
-import json
 import math
 from collections import Counter
 from pathlib import Path
 
 import pytest
 
+from experiments.episode_cache import EpisodeCache
 from experiments.evrptw_bench import (
     DATA_DIR,
     EvrptwJob,
@@ -21,7 +21,8 @@ from experiments.evrptw_bench import (
     size_class,
     small_instances,
 )
-from experiments.profiles import PROFILES, Profile, run_profile
+from experiments.profiles import PROFILES, Profile
+from experiments.runner import run_profile
 from mock_vehicle.scenarios import import_evrptw, parse_evrptw, read_evrptw
 
 PARAMS = """Q Vehicle fuel tank capacity /500.0/
@@ -75,7 +76,8 @@ def test_an_evrptw_sweep_plays_each_job_once_and_reports_served_and_distance(tmp
     assert (first.played, first.failed) == (2, [])
     for release in ("zero", "ready"):
         job = EvrptwJob("greedy", "c101C5", release)
-        payload = json.loads(job.result_path(tmp_path).read_text())
+        payload = EpisodeCache(tmp_path / "episodes").find(job)
+        assert payload is not None
         assert payload["job"] == job.key
         assert payload["n"] == best_known()["c101C5"].vehicles
         assert payload["metrics"]["tasks_total"] == 5
@@ -86,7 +88,8 @@ def test_an_evrptw_sweep_plays_each_job_once_and_reports_served_and_distance(tmp
     again = run_profile(profile, tmp_path, workers=1)
     assert (again.played, again.skipped) == (0, 2)
     report = (tmp_path / "README.md").read_text()
-    static = json.loads(EvrptwJob("greedy", "c101C5", "zero").result_path(tmp_path).read_text())
+    static = EpisodeCache(tmp_path / "episodes").find(EvrptwJob("greedy", "c101C5", "zero"))
+    assert static is not None
     served = static["metrics"]["tasks_completed"]
     assert f"| c101C5 | zero | 2 / 257.75 | {served}/5" in report
     assert (tmp_path / "evrptw-test.png").is_file()
@@ -102,7 +105,7 @@ def test_the_evrptw_profile_plays_every_small_instance_static_and_dynamic() -> N
 
 def test_the_feature_shift_script_records_the_offered_candidates() -> None:
     from experiments.distilled_shift import NAMES, candidate_features
-    from policies.distill.features import N_FEATURES
+    from policies.distill.candidates import N_FEATURES
 
     job = EvrptwJob("greedy", "rc108C15", "zero")
     seen = candidate_features(import_evrptw(instance_path(job.instance), n_vehicles=job.n, release="zero"), 2)

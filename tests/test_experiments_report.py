@@ -10,10 +10,13 @@ import pytest
 from typer.testing import CliRunner
 
 from experiments.ablations import variant, variant_config
-from experiments.jobs import Job
+from experiments.episode_cache import LEGACY, EpisodeCache, StaleCacheError, stamp
+from experiments.jobs import EPISODES, Job
 from experiments.paper_claims import PAPER_CLAIMS, claims_section
-from experiments.profiles import PROFILES, Table, TrainedTable, reuse_episodes
-from experiments.report import Row, table_rows, write_report
+from experiments.profiles import PROFILES, Table, TrainedTable
+from experiments.report import RunInfo, write_report
+from experiments.rows import Row, table_rows
+from experiments.runner import reuse_episodes
 from experiments.sweep import SweepReport
 from experiments.train_jobs import TrainJob
 from policies.sim.metrics import EpisodeMetrics
@@ -68,10 +71,7 @@ def test_a_training_job_names_its_checkpoint_command_and_episodes() -> None:
     )
     episode = job.policy_job(out, "multi_constraint", 50, 2003)
     assert episode.policy == str(job.checkpoint(out))
-    assert (
-        episode.result_path(out)
-        == out / "episodes/trained-rho_threshold_0.8-s2/multi_constraint-n50-s2003.json"
-    )
+    assert episode.key == "trained-rho_threshold_0.8-s2/multi_constraint-n50-s2003"
 
 
 def test_the_paper_profile_covers_the_papers_section_4() -> None:
@@ -101,7 +101,7 @@ def test_an_unplayed_profile_reports_what_is_missing(tmp_path: Path) -> None:
     paper = PROFILES["paper"]
     total = len(paper.jobs(tmp_path))
     command = "uavsched experiments --profile paper --out x"
-    write_report(paper, tmp_path, SweepReport(total=total), 0.0, command, 0, None, None)
+    write_report(paper, tmp_path, SweepReport(total=total), RunInfo(0.0, command))
     readme = (tmp_path / "README.md").read_text(encoding="utf-8")
     assert f"- Command: `{command}`" in readme
     assert f"0 of {total} jobs have results ({total} to go" in readme
@@ -139,12 +139,18 @@ def test_a_claim_holds_or_not_by_the_numbers() -> None:
     assert claims_section("quick", rows) == ""
 
 
-def test_rows_read_the_result_files(tmp_path: Path) -> None:
+def _cache_with(folder: Path, *jobs: Job, version: str | None = None) -> EpisodeCache:
+    cache = EpisodeCache(folder)
+    for job in jobs:
+        payload = {"commit": "abc", "metrics": _metrics(0.5).as_dict()}
+        cache.put(stamp(job, payload) if version is None else stamp(job, payload, version))
+    cache.flush()
+    return cache
+
+
+def test_rows_read_the_episode_cache(tmp_path: Path) -> None:
     table = PROFILES["quick"].tables[0]
-    job = Job("greedy", "multi_constraint", 3, 100)
-    path = job.result_path(tmp_path)
-    path.parent.mkdir(parents=True)
-    path.write_text(json.dumps({"metrics": _metrics(0.5).as_dict()}))
+    _cache_with(tmp_path / EPISODES, Job("greedy", "multi_constraint", 3, 100))
     rows = {(r.policy, r.scenario): r for r in table_rows(table, tmp_path)}
     got = rows[("greedy", "multi_constraint")]
     assert (len(got.episodes), got.expected, got.complete) == (1, 2, False)
@@ -157,22 +163,41 @@ def test_rows_read_the_result_files(tmp_path: Path) -> None:
 
 
 def test_reuse_copies_only_matching_plain_episodes(tmp_path: Path) -> None:
-    cache = tmp_path / "cache"
     plain = Job("greedy", "temporal", 3, 100)
     trained = TrainJob("ahsmdp", "multi_constraint", 3, 0, 3).policy_job(tmp_path / "out", "temporal", 3, 100)
-    for job in (plain, trained):
-        source = cache / job.result_path(tmp_path / "out").relative_to(tmp_path / "out" / "episodes")
-        source.parent.mkdir(parents=True, exist_ok=True)
-        source.write_text(json.dumps({"commit": "abc", "metrics": _metrics(0.4).as_dict()}))
-    broken = Job("greedy", "temporal", 3, 101)
-    source = cache / broken.result_path(tmp_path / "out").relative_to(tmp_path / "out" / "episodes")
-    source.write_text("{not json")
+    other = Job("greedy", "temporal", 3, 101)
+    _cache_with(tmp_path / "cache" / "episodes", plain, trained, Job("ortools", "temporal", 3, 101))
     out = tmp_path / "out"
-    assert reuse_episodes([plain, trained, broken], out, cache) == 1
-    assert json.loads(plain.result_path(out).read_text())["commit"] == "abc"
-    assert not trained.result_path(out).exists()
-    assert not broken.result_path(out).exists()
-    assert reuse_episodes([plain], out, cache) == 0  # already there: never overwritten
+    assert reuse_episodes([plain, trained, other], out, tmp_path / "cache" / "episodes") == 1
+    copied = EpisodeCache(out / EPISODES).find(plain)
+    assert copied is not None
+    assert copied["commit"] == "abc"
+    assert EpisodeCache(out / EPISODES).find(trained) is None  # a trained checkpoint's: never reused
+    assert EpisodeCache(out / EPISODES).find(other) is None  # another policy's episode of that seed
+    assert reuse_episodes([plain], out, tmp_path / "cache") == 0  # a sweep's folder; already there
+
+
+def test_reuse_refuses_stale_episodes_unless_allowed(tmp_path: Path) -> None:
+    plain = Job("greedy", "temporal", 3, 100)
+    _cache_with(tmp_path / "cache", plain, version=LEGACY)
+    with pytest.raises(StaleCacheError, match="legacy"):
+        reuse_episodes([plain], tmp_path / "out", tmp_path / "cache")
+    assert EpisodeCache(tmp_path / "out" / EPISODES).find(plain) is None
+    assert reuse_episodes([plain], tmp_path / "out", tmp_path / "cache", allow_stale=True) == 1
+
+
+def test_a_report_of_stale_episodes_says_which_code_versions_it_holds(tmp_path: Path) -> None:
+    quick = PROFILES["quick"]
+    table = quick.tables[0]
+    assert isinstance(table, Table)
+    jobs = [j for j in table.jobs(tmp_path) if isinstance(j, Job)]
+    _cache_with(tmp_path / EPISODES, *jobs[:2], version=LEGACY)
+    _cache_with(tmp_path / EPISODES, *jobs[2:])
+    write_report(quick, tmp_path, SweepReport(total=len(jobs)), RunInfo(0.0, "x"))
+    readme = (tmp_path / "README.md").read_text(encoding="utf-8")
+    assert "- Built from episodes of several code versions: legacy (2 episodes), results-" in readme
+    summary = json.loads((tmp_path / "sweep.json").read_text())
+    assert summary["results_code_versions"][LEGACY] == 2
 
 
 def test_only_runs_the_named_tables(tmp_path: Path) -> None:

@@ -6,14 +6,16 @@ import io
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 from rich.console import Console
 from typer.testing import CliRunner
 
-from experiments.baselines_table import read_cached
-from experiments.profiles import PROFILES, run_profile
-from experiments.sweep import FAILED, Job, TrainJob, code_version, grid, run_sweep
+from experiments.episode_cache import CODE_VERSION, EpisodeCache
+from experiments.profiles import PROFILES
+from experiments.runner import run_profile
+from experiments.sweep import EPISODES, FAILED, Job, TrainJob, code_version, grid, run_sweep
 from policies.sim.metrics import TIMING_FIELDS
 from policies.sim.paired import play
 from scheduler.cli import app
@@ -21,8 +23,14 @@ from scheduler.cli import app
 QUIET = Console(file=io.StringIO(), width=120)
 
 
-def _metrics_sans_wall(path: Path) -> dict[str, float]:
-    raw = json.loads(path.read_text(encoding="utf-8"))["metrics"]
+def _record(out: Path, job: Job) -> dict[str, Any]:
+    record = EpisodeCache(out / EPISODES).find(job)
+    assert record is not None, job.key
+    return record
+
+
+def _metrics_sans_wall(out: Path, job: Job) -> dict[str, float]:
+    raw = _record(out, job)["metrics"]
     return {k: v for k, v in raw.items() if k not in TIMING_FIELDS}
 
 
@@ -35,32 +43,32 @@ def test_jobs_grid_key_and_command() -> None:
         job.command
         == "uavsched simulate --policy ortools:limit=0.5 --scenario temporal --n 3 --seed 7 --json"
     )
-    assert job.result_path(Path("out")) == Path("out/episodes/ortools_limit_0.5/temporal-n3-s7.json")
+    assert job.identity()["policy"] == {"name": "ortools", "options": {"limit": "0.5"}, "files": {}}
 
 
-def test_a_sweep_writes_one_result_per_job_and_a_rerun_skips(tmp_path: Path) -> None:
+def test_a_sweep_files_every_episode_in_one_cache_and_a_rerun_skips(tmp_path: Path) -> None:
     jobs = grid(["greedy"], [("temporal", 3), ("multi_constraint", 3)], [100, 101])
     report = run_sweep(jobs, tmp_path, workers=1, console=QUIET)
     assert (report.total, report.played, report.skipped, report.failed) == (4, 4, 0, [])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episodes.jsonl.gz"]  # one file, no journal
     version = code_version()
     for job in jobs:
-        path = job.result_path(tmp_path)
-        payload = json.loads(path.read_text(encoding="utf-8"))
+        payload = _record(tmp_path, job)
         assert (payload["policy"], payload["scenario"], payload["n"], payload["seed"]) == (
             job.policy,
             job.scenario,
             job.n,
             job.seed,
         )
-        assert payload["commit"] == version
+        assert (payload["commit"], payload["code_version"]) == (version, CODE_VERSION)
         assert payload["command"] == job.command
-        assert read_cached(path) is not None  # the baselines table reads it as its own
         direct = play(job.policy, job.scenario, job.n, job.seed).as_dict()
-        assert _metrics_sans_wall(path) == {k: v for k, v in direct.items() if k not in TIMING_FIELDS}
-    stamps = {j: j.result_path(tmp_path).stat().st_mtime_ns for j in jobs}
+        expected = {k: v for k, v in direct.items() if k not in TIMING_FIELDS}
+        assert _metrics_sans_wall(tmp_path, job) == expected
+    before = {j: _record(tmp_path, j) for j in jobs}
     again = run_sweep([*jobs, Job("greedy", "temporal", 3, 102)], tmp_path, workers=1, console=QUIET)
     assert (again.total, again.played, again.skipped) == (5, 1, 4)
-    assert {j: j.result_path(tmp_path).stat().st_mtime_ns for j in jobs} == stamps
+    assert {j: _record(tmp_path, j) for j in jobs} == before
 
 
 def test_a_failing_job_is_reported_with_its_log_and_the_sweep_goes_on(tmp_path: Path) -> None:
@@ -70,8 +78,9 @@ def test_a_failing_job_is_reported_with_its_log_and_the_sweep_goes_on(tmp_path: 
     report = run_sweep([bad, good, worse], tmp_path, workers=1, console=QUIET)
     assert report.played == 1
     assert sorted(report.failed) == sorted([bad.key, worse.key])
-    assert good.result_path(tmp_path).is_file()
-    assert not bad.result_path(tmp_path).exists()
+    cache = EpisodeCache(tmp_path / EPISODES)
+    assert cache.find(good) is not None
+    assert cache.find(bad) is None
     logs = sorted((tmp_path / FAILED).iterdir())
     assert len(logs) == 2
     text = (tmp_path / FAILED / f"{bad.key.replace('/', '__')}.log").read_text(encoding="utf-8")
@@ -97,8 +106,11 @@ def test_quick_profile_end_to_end_on_a_process_pool(tmp_path: Path) -> None:
     assert summary["missing"] == []
     assert summary["backend"] == "process-pool"
     for job in jobs:
-        assert job.result_path(out).is_file()
-        assert str(job.result_path(out).relative_to(out)) in summary["results"]
+        if isinstance(job, TrainJob):
+            assert job.result_path(out).is_file()
+        else:
+            assert EpisodeCache(out / EPISODES).find(job) is not None
+        assert job.key in summary["results"]
     for train in trains:
         done = json.loads(train.result_path(out).read_text(encoding="utf-8"))
         assert done["job"] == train.key
@@ -121,7 +133,7 @@ def test_quick_profile_end_to_end_on_a_process_pool(tmp_path: Path) -> None:
     run_profile(profile, serial, workers=1, console=QUIET)
     for job, twin in zip(jobs, profile.jobs(serial), strict=True):
         if isinstance(job, Job):
-            assert _metrics_sans_wall(job.result_path(out)) == _metrics_sans_wall(twin.result_path(serial))
+            assert _metrics_sans_wall(out, job) == _metrics_sans_wall(serial, twin)
     rerun = CliRunner().invoke(app, ["experiments", "--profile", "quick", "--out", str(out), "--jobs", "2"])
     assert rerun.exit_code == 0
     assert f"0 played, {len(jobs)} already done" in rerun.output
@@ -154,9 +166,7 @@ def test_ray_matches_the_pool(tmp_path: Path) -> None:
     run_profile(profile, tmp_path / "ray", workers=2, ray_address="local", console=QUIET)
     for job, twin in zip(profile.jobs(tmp_path / "ray"), profile.jobs(tmp_path / "pool"), strict=True):
         if isinstance(job, Job):
-            assert _metrics_sans_wall(job.result_path(tmp_path / "ray")) == _metrics_sans_wall(
-                twin.result_path(tmp_path / "pool")
-            )
+            assert _metrics_sans_wall(tmp_path / "ray", job) == _metrics_sans_wall(tmp_path / "pool", twin)
 
 
 def test_a_sweep_logged_to_a_file_prints_a_line_per_job(tmp_path: Path) -> None:
