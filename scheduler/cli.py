@@ -650,15 +650,20 @@ def demo(
         str | None, typer.Option("--mqtt", help="Use this broker (mqtt://HOST:PORT), not an embedded one.")
     ] = None,
     out_dir: Annotated[
-        Path, typer.Option("--out", help="Where metrics.json, events.jsonl, map.png, timeline.png go.")
-    ] = uavsched_demo.DEFAULT_OUT,
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Where metrics.json, events.jsonl, map.png, timeline.png go "
+            f"(default: a new folder {uavsched_demo.DEFAULT_OUT}/run-YYYYMMDD-HHMMSS).",
+        ),
+    ] = None,
 ) -> None:
     """The whole chain on this machine: an MQTT broker, N mock vehicles on MAVLink, the daemon and
     tasks over MQTT, shown live; then the metrics against the fast simulator, and the pictures."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     options = uavsched_demo.DemoOptions(
         scenario=scenario_name, n=n, seed=seed, speedup=speedup, policy=policy, mqtt_url=mqtt_url,
-        out_dir=out_dir,
+        out_dir=out_dir if out_dir is not None else uavsched_demo.new_out_dir(),
     )  # fmt: skip
     try:
         result = uavsched_demo.run_demo_blocking(options, out)

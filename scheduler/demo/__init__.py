@@ -24,6 +24,7 @@ from scheduler.demo.options import (
     DemoError,
     DemoInputError,
     DemoOptions,
+    new_out_dir,
 )
 
 if TYPE_CHECKING:
@@ -44,6 +45,7 @@ __all__ = [
     "DemoError",
     "DemoInputError",
     "DemoOptions",
+    "new_out_dir",
     "run_demo",
     "run_demo_blocking",
 ]

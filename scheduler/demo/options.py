@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Final
 from urllib.parse import urlsplit
@@ -21,6 +22,8 @@ DEFAULT_SEED: Final = 0
 # then meets its per-link budget of wall frames, and each report covers more mission time; at
 # 100× battery and position still come about every 2 mission seconds (docs/mock-vehicle.md).
 DEFAULT_SPEEDUP: Final = 100.0
+# Without --out, each run writes into a new folder under this one (ignored by git): a demo never
+# replaces what an earlier run, the docs' pictures or a report hold.
 DEFAULT_OUT: Final = Path("demo-out")
 MIN_SPEEDUP: Final = 1.0
 MAX_SPEEDUP: Final = 500.0
@@ -51,7 +54,8 @@ class DemoOptions:
     speedup: float = DEFAULT_SPEEDUP
     policy: str | None = None
     mqtt_url: str | None = None
-    out_dir: Path = field(default=DEFAULT_OUT)
+    out_dir: Path = field(default_factory=lambda: new_out_dir())
+    """Where the outputs go; by default a new folder under `DEFAULT_OUT` (`new_out_dir`)."""
     live: bool | None = None
     attach_timeout_s: float = 20.0
     """How long the vehicles have to show up on MAVLink (wall seconds)."""
@@ -77,6 +81,18 @@ class DemoOptions:
             mqtt_host_port(self.mqtt_url)
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise DemoInputError(f"--out {self.out_dir}: exists and is not a directory")
+
+
+def new_out_dir(parent: Path = DEFAULT_OUT, now: datetime | None = None) -> Path:
+    """A folder under `parent` that does not exist yet: `run-YYYYMMDD-HHMMSS` (local time), with
+    `-2`, `-3`, … when a run of the same second has it. Only named here; the run creates it."""
+    stamp = (now or datetime.now()).strftime("run-%Y%m%d-%H%M%S")
+    candidate = parent / stamp
+    k = 2
+    while candidate.exists():
+        candidate = parent / f"{stamp}-{k}"
+        k += 1
+    return candidate
 
 
 def mqtt_host_port(url: str) -> tuple[str, int]:

@@ -65,6 +65,7 @@ from scheduler.demo.results import (
     write_metrics,
 )
 from scheduler.embedded_broker import EmbeddedBroker, EmbeddedBrokerError
+from scheduler.micro_exec import MicroStats
 from scheduler.mqtt_api import Topics
 
 log = logging.getLogger(__name__)
@@ -268,70 +269,21 @@ async def run_episode(
 
     try:
         async with contextlib.AsyncExitStack() as stack:
-            if spec.mqtt_url is None:
-                try:
-                    broker = await stack.enter_async_context(EmbeddedBroker())
-                except EmbeddedBrokerError as err:
-                    raise DemoError(str(err)) from err
-                host, port = broker.host, broker.port
-                info = replace(info, broker=f"embedded {broker.url}")
-                # Loopback only, made for this run: the daemon's warning about a broker without
-                # credentials (right beside a fleet) says nothing here.
-                stack.enter_context(_quiet_about_credentials())
-            else:
-                host, port = mqtt_host_port(spec.mqtt_url)
-                await _probe_broker(spec.mqtt_url, host, port)
+            host, port, info = await _enter_broker(stack, spec, info)
             workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="uavsched-demo-")))
-
-            watch_bus = _client_bus(host, port, f"uavsched-{fleet_id}-watch")
-            recorder.subscribe(watch_bus)
-            await stack.enter_async_context(watch_bus)
-            await watch_bus.wait_connected(timeout_s=10.0)  # subscribed before the daemon says anything
-            feed_bus = await stack.enter_async_context(_client_bus(host, port, f"uavsched-{fleet_id}-feeder"))
+            feed_bus = await _enter_clients(stack, recorder, host, port, fleet_id)
 
             def config_for(udp_port: int) -> DaemonConfig:
                 return _daemon_config(
                     scenario, fleet_id, udp_port, host, port, spec.policy_name, spec.speedup, workdir
                 )
 
-            # The daemon holds its MAVLink port before any vehicle sends to it (see _open_daemon).
-            daemon, udp_port = await _open_daemon(config_for, spec.policy)
-            try:
-                gcs = ("127.0.0.1", udp_port)
-                fleet = fleet_factory(scenario, gcs, spec.speedup, spec.seed, recorder.on_report)
-                stack.push_async_callback(fleet.stop)
-                await fleet.start()
-            except BaseException:
-                await daemon.__aexit__(None, None, None)
-                raise
-            stack.push_async_exit(daemon)  # stopped before the vehicles: they fly on meanwhile
+            daemon, fleet = await _enter_daemon_and_fleet(stack, spec, config_for, fleet_factory, recorder)
             await _wait_attached(daemon, recorder, spec.attach_timeout_s, stop)
             if stop.is_set():
                 return EpisodeRun(info, recorder, None, 0.0, "interrupted", {}, 0.0)
-
-            clock.start(daemon.mission_now)
-            wall_start = time.monotonic()
-            # Time zero of the episode: what the vehicles reported before it (while the daemon
-            # attached them) is logged at 0.
-            recorder.emit(DemoEvent(0.0, "episode_started", details={"broker": info.broker}))
             feeder = TaskFeeder(feed_bus, topics, scenario, clock, spec.speedup, recorder.on_submitted)
-            feeder_task = asyncio.create_task(feeder.run(), name="demo-feeder")
-            lag = LoopLag()
-            lag_task = asyncio.create_task(lag.run(), name="demo-loop-lag")
-            view = LiveView(recorder, info, fleet.energy_wh, wall_start)
-            try:
-                finished_by = await _watch(daemon, recorder, clock, scenario, feeder_task, stop, view, show)
-            finally:
-                feeder_task.cancel()
-                lag_task.cancel()
-                await asyncio.gather(feeder_task, lag_task, return_exceptions=True)
-            end_t = clock.now()
-            wall_s = time.monotonic() - wall_start
-            # The world's ground truth at the end, before the vehicles fly on through the shutdown.
-            energy_wh, crashed, stranded = fleet.energy_wh(), fleet.crashed(), fleet.stranded()
-            micro = daemon.micro_exec.stats.snapshot() if daemon.micro_exec is not None else None
-            recorder.sample(_states(daemon))
-            recorder.finish(end_t, finished_by)
+            flown = await _fly(_Flight(scenario, daemon, fleet, recorder, clock, feeder), info, stop, show)
             # Leaving the stack stops, in reverse: the daemon, the vehicles, the MQTT clients, the
             # daemon's temporary store, the broker.
 
@@ -341,16 +293,127 @@ async def run_episode(
 
     metrics = demo_metrics(
         recorder,
-        energy_wh=energy_wh,
-        vehicles_crashed=len(crashed),
-        vehicles_stranded=len(stranded),
-        end_time_s=end_t,
-        wall_s=wall_s,
-        micro=micro,
+        energy_wh=flown.energy_wh,
+        vehicles_crashed=flown.vehicles_crashed,
+        vehicles_stranded=flown.vehicles_stranded,
+        end_time_s=flown.end_t,
+        wall_s=flown.wall_s,
+        micro=flown.micro,
     )
+    lag_s, lag_p99_s = flown.lag.summary(), flown.lag.quantile(0.99)
     return EpisodeRun(
-        info, recorder, metrics, end_t, finished_by, lag.summary(), lag.quantile(0.99), fleet.records()
+        info, recorder, metrics, flown.end_t, flown.finished_by, lag_s, lag_p99_s, fleet.records()
     )
+
+
+# ---- the episode's parts, in the order run_episode enters them ---------------------------------------
+
+
+async def _enter_broker(
+    stack: contextlib.AsyncExitStack, spec: EpisodeSpec, info: DemoInfo
+) -> tuple[str, int, DemoInfo]:
+    """The broker's host and port: an embedded one entered on `stack` (and `info` saying so), or
+    the one `spec.mqtt_url` names, probed first."""
+    if spec.mqtt_url is not None:
+        host, port = mqtt_host_port(spec.mqtt_url)
+        await _probe_broker(spec.mqtt_url, host, port)
+        return host, port, info
+    try:
+        broker = await stack.enter_async_context(EmbeddedBroker())
+    except EmbeddedBrokerError as err:
+        raise DemoError(str(err)) from err
+    # Loopback only, made for this run: the daemon's warning about a broker without
+    # credentials (right beside a fleet) says nothing here.
+    stack.enter_context(_quiet_about_credentials())
+    return broker.host, broker.port, replace(info, broker=f"embedded {broker.url}")
+
+
+async def _enter_clients(
+    stack: contextlib.AsyncExitStack, recorder: Recorder, host: str, port: int, fleet_id: str
+) -> MqttBus:
+    """The recorder's MQTT client, connected and subscribed, then the feeder's (returned)."""
+    watch_bus = _client_bus(host, port, f"uavsched-{fleet_id}-watch")
+    recorder.subscribe(watch_bus)
+    await stack.enter_async_context(watch_bus)
+    await watch_bus.wait_connected(timeout_s=10.0)  # subscribed before the daemon says anything
+    return await stack.enter_async_context(_client_bus(host, port, f"uavsched-{fleet_id}-feeder"))
+
+
+async def _enter_daemon_and_fleet(
+    stack: contextlib.AsyncExitStack,
+    spec: EpisodeSpec,
+    config_for: Callable[[int], DaemonConfig],
+    fleet_factory: FleetFactory,
+    recorder: Recorder,
+) -> tuple[Daemon, EpisodeFleet]:
+    """The daemon, then the vehicles sending to it; on `stack`, the daemon stops first."""
+    # The daemon holds its MAVLink port before any vehicle sends to it (see _open_daemon).
+    daemon, udp_port = await _open_daemon(config_for, spec.policy)
+    try:
+        gcs = ("127.0.0.1", udp_port)
+        fleet = fleet_factory(spec.scenario, gcs, spec.speedup, spec.seed, recorder.on_report)
+        stack.push_async_callback(fleet.stop)
+        await fleet.start()
+    except BaseException:
+        await daemon.__aexit__(None, None, None)
+        raise
+    stack.push_async_exit(daemon)  # stopped before the vehicles: they fly on meanwhile
+    return daemon, fleet
+
+
+@dataclass(frozen=True)
+class _Flight:
+    """What flies the episode once every vehicle is attached."""
+
+    scenario: Scenario
+    daemon: Daemon
+    fleet: EpisodeFleet
+    recorder: Recorder
+    clock: EpisodeClock
+    feeder: TaskFeeder
+
+
+@dataclass(frozen=True)
+class _Flown:
+    """How the episode ended, read before anything is stopped."""
+
+    finished_by: str
+    end_t: float
+    """Episode (mission) seconds at the end."""
+    wall_s: float
+    energy_wh: float
+    vehicles_crashed: int
+    vehicles_stranded: int
+    micro: MicroStats | None
+    lag: LoopLag
+
+
+async def _fly(flight: _Flight, info: DemoInfo, stop: asyncio.Event, show: Show | None) -> _Flown:
+    """The episode from time zero: the feeder submits, `_watch` samples until it ends; then the
+    world's ground truth at the end, before the vehicles fly on through the shutdown."""
+    daemon, recorder, clock = flight.daemon, flight.recorder, flight.clock
+    clock.start(daemon.mission_now)
+    wall_start = time.monotonic()
+    # Time zero of the episode: what the vehicles reported before it (while the daemon
+    # attached them) is logged at 0.
+    recorder.emit(DemoEvent(0.0, "episode_started", details={"broker": info.broker}))
+    feeder_task = asyncio.create_task(flight.feeder.run(), name="demo-feeder")
+    lag = LoopLag()
+    lag_task = asyncio.create_task(lag.run(), name="demo-loop-lag")
+    view = LiveView(recorder, info, flight.fleet.energy_wh, wall_start)
+    try:
+        finished_by = await _watch(daemon, recorder, clock, flight.scenario, feeder_task, stop, view, show)
+    finally:
+        feeder_task.cancel()
+        lag_task.cancel()
+        await asyncio.gather(feeder_task, lag_task, return_exceptions=True)
+    end_t = clock.now()
+    wall_s = time.monotonic() - wall_start
+    energy_wh, crashed, stranded = flight.fleet.energy_wh(), flight.fleet.crashed(), flight.fleet.stranded()
+    micro = daemon.micro_exec.stats.snapshot() if daemon.micro_exec is not None else None
+    recorder.sample(_states(daemon))
+    recorder.finish(end_t, finished_by)
+    return _Flown(finished_by, end_t, wall_s, energy_wh, len(crashed), len(stranded), micro, lag)
 
 
 # ---- setting up -----------------------------------------------------------------------------------
