@@ -217,6 +217,28 @@ def _summary(outcome: Outcome) -> str:
     return f"{outcome.job.key}: completion {m['completion_rate']:.3f}, {m['energy_wh']:.0f} Wh"
 
 
+_COLUMNS = (
+    TextColumn("[bold]sweep"),
+    BarColumn(),
+    MofNCompleteColumn(),
+    TimeElapsedColumn(),
+    TextColumn("ETA"),
+    TimeRemainingColumn(),
+    TextColumn("{task.fields[last]}"),
+)
+
+
+def _write_failure(outcome: Outcome, out: Path) -> Path:
+    """OUT/failed/<key>.log: the job, the command that replays it, the traceback and its log."""
+    job = outcome.job
+    failed = out / FAILED / f"{job.key.replace('/', '__')}.log"
+    failed.parent.mkdir(parents=True, exist_ok=True)
+    command = job.command_for(out) if isinstance(job, TrainJob) else job.command
+    text = f"job {job.key}\ncommand: {command}\n\n{outcome.error}\n"
+    failed.write_text(f"{text}--- log ---\n{outcome.log_text}", encoding="utf-8")
+    return failed
+
+
 def run_sweep(
     jobs: Sequence[AnyJob],
     out: Path,
@@ -237,33 +259,20 @@ def run_sweep(
     report = SweepReport(total=len(unique), skipped=len(unique) - len(todo), out=out)
     version = code_version()
     started = time.perf_counter()
-    columns = (
-        TextColumn("[bold]sweep"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-        TextColumn("{task.fields[last]}"),
-    )
-    with Progress(*columns, console=console, transient=False) as progress:
+    with Progress(*_COLUMNS, console=console, transient=False) as progress:
         bar = progress.add_task("jobs", total=len(todo), last="")
 
         def on_done(outcome: Outcome) -> None:
             job = outcome.job
-            if outcome.payload is not None and isinstance(job, TrainJob):
-                _write_json(job.result_path(out), outcome.payload)
-            elif outcome.payload is not None:
-                cache.put(stamp(job, outcome.payload))
             if outcome.payload is not None:
+                if isinstance(job, TrainJob):
+                    _write_json(job.result_path(out), outcome.payload)
+                else:
+                    cache.put(stamp(job, outcome.payload))
                 report.played += 1
                 last = _summary(outcome)
             else:
-                failed = out / FAILED / f"{job.key.replace('/', '__')}.log"
-                failed.parent.mkdir(parents=True, exist_ok=True)
-                command = job.command_for(out) if isinstance(job, TrainJob) else job.command
-                text = f"job {job.key}\ncommand: {command}\n\n{outcome.error}\n"
-                failed.write_text(f"{text}--- log ---\n{outcome.log_text}", encoding="utf-8")
+                failed = _write_failure(outcome, out)
                 report.failed.append(job.key)
                 tail = "\n".join((outcome.error or "").strip().splitlines()[-3:])
                 progress.console.print(f"[bold red]failed[/] {job.key} (log: {failed})\n{tail}")

@@ -133,6 +133,7 @@ def test_quick_profile_end_to_end_on_a_process_pool(tmp_path: Path) -> None:
     run_profile(profile, serial, workers=1, console=QUIET)
     for job, twin in zip(jobs, profile.jobs(serial), strict=True):
         if isinstance(job, Job):
+            assert isinstance(twin, Job)
             assert _metrics_sans_wall(out, job) == _metrics_sans_wall(serial, twin)
     rerun = CliRunner().invoke(app, ["experiments", "--profile", "quick", "--out", str(out), "--jobs", "2"])
     assert rerun.exit_code == 0
@@ -166,6 +167,7 @@ def test_ray_matches_the_pool(tmp_path: Path) -> None:
     run_profile(profile, tmp_path / "ray", workers=2, ray_address="local", console=QUIET)
     for job, twin in zip(profile.jobs(tmp_path / "ray"), profile.jobs(tmp_path / "pool"), strict=True):
         if isinstance(job, Job):
+            assert isinstance(twin, Job)
             assert _metrics_sans_wall(tmp_path / "ray", job) == _metrics_sans_wall(tmp_path / "pool", twin)
 
 
