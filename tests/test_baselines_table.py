@@ -1,5 +1,5 @@
-"""experiments/baselines_table.py: episodes cached per (policy, scenario, N, seed), a rerun plays
-only what is missing, a policy that does not load is skipped and named."""
+"""experiments/baselines_table.py: episodes cached per (policy, scenario, N, seed) in one file, a
+rerun plays only what is missing, a policy that does not load is skipped and named."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ from pathlib import Path
 from types import ModuleType
 
 import pytest
+
+from experiments.episode_cache import EpisodeCache
 
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "baselines_table.py"
 
@@ -28,15 +30,17 @@ def test_cached_resumable_and_skipping(tmp_path: Path, capsys: pytest.CaptureFix
     specs, skipped = bt.available(["greedy", "greedy-fast", "no-such-policy"])
     assert specs == ["greedy", "greedy-fast"]
     assert "no-such-policy" in skipped
-    played, failed = bt.run_missing(specs, settings, seeds, tmp_path, 1)
+    cache = EpisodeCache(tmp_path / "episodes")
+    played, failed = bt.run_missing(specs, settings, seeds, cache, 1)
     assert (played, failed) == (4, {})
-    cached = bt.cache_path(tmp_path, "greedy", "baseline", 3, 2)
-    assert bt.read_cached(cached) is not None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episodes.jsonl.gz"]  # one file
+    reread = EpisodeCache(tmp_path / "episodes")
+    assert bt.cached_metrics(reread, "greedy", "baseline", 3, 2) is not None
     # A rerun plays nothing; dropping one episode replays exactly that one.
-    assert bt.run_missing(specs, settings, seeds, tmp_path, 1) == (0, {})
-    cached.unlink()
-    assert bt.run_missing(specs, settings, seeds, tmp_path, 1) == (1, {})
-    text, rows = bt.table(specs, settings, seeds, tmp_path, "greedy")
+    assert bt.run_missing(specs, settings, seeds, reread, 1) == (0, {})
+    assert reread.drop(["greedy/baseline-n3-s2"]) == 1
+    assert bt.run_missing(specs, settings, seeds, EpisodeCache(tmp_path / "episodes"), 1) == (1, {})
+    text, rows = bt.table(specs, settings, seeds, EpisodeCache(tmp_path / "episodes"), "greedy")
     assert [r["policy"] for r in rows] == ["greedy", "greedy-fast"]
     assert "greedy-fast" in text
     assert "/" in text.splitlines()[-1]  # wins/ties/losses against the reference
