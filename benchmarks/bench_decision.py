@@ -61,9 +61,9 @@ from mock_vehicle.scenarios import generate
 from policies.ahsmdp.checkpoint import is_checkpoint, load_policy
 from policies.ahsmdp.policy import AhSmdpPolicy
 from policies.decode import select_slots, slots_to_actions
-from policies.features import Observation, featurize
 from policies.greedy import GreedyPolicy
 from policies.interface import FleetSnapshot, MacroAction
+from policies.observation import Observation, featurize
 from policies.registry import PRETRAINED_POLICY
 from policies.sim import EventSimulator
 

@@ -27,8 +27,8 @@ from typing import Any
 
 from policies.ahsmdp.config import TrainConfig
 from policies.envs.smdp import Alignment, EnvConfig
-from policies.features import FeatureConfig
 from policies.masking import MaskingConfig
+from policies.observation import FeatureConfig
 from policies.reward import RewardConfig
 
 VARIANTS: dict[str, dict[str, Any]] = {

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from experiments.evrptw_bench import best_known, instance_path
 from mock_vehicle.scenarios import generate, import_evrptw
 from mock_vehicle.scenarios.model import Scenario
-from policies.distill.features import CONTEXT_FEATURES, TASK_FEATURES, Candidates
+from policies.distill.candidates import CONTEXT_FEATURES, TASK_FEATURES, Candidates
 from policies.distill.policy import DistilledPolicy
 from policies.interface import FleetSnapshot, MacroAction
 from policies.registry import DEFAULT_POLICY, load

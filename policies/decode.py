@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from policies.features import FeatureConfig, Observation
 from policies.interface import Charge, Hold, MacroAction, Serve, SpeedLevel
+from policies.observation import FeatureConfig, Observation
 
 F32 = NDArray[np.float32]
 IntArray = NDArray[np.int64]

@@ -16,8 +16,7 @@ from mock_vehicle.physics.battery import battery_drain_rate_w
 from mock_vehicle.physics.leg import ground_speed_m_s
 from mock_vehicle.physics.power import forward_power_w, vertical_power_w
 from mock_vehicle.scenarios.model import VehicleSpec
-
-FloatArray = NDArray[np.float64]
+from policies.interface import FloatArray
 
 
 @dataclass(frozen=True)

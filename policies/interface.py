@@ -20,6 +20,7 @@ from mock_vehicle.scenarios.model import Scenario, VehicleSpec
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+Float32Array = NDArray[np.float32]  # what the networks read and write
 
 
 class SpeedLevel(StrEnum):

@@ -14,13 +14,11 @@ and at most `MAX_HOVERS_PER_LEG` hovers on one leg.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from policies.interface import BoolArray
 from policies.micro import MAX_HOVERS_PER_LEG, N_MICRO_ACTIONS, MicroAction
 from policies.reward import RewardConfig, omega_energy
-
-BoolArray = NDArray[np.bool_]
 
 
 class MaskingConfig(BaseModel):

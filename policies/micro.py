@@ -15,13 +15,10 @@ from enum import IntEnum, StrEnum
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
 from mock_vehicle.physics.leg import eco_airspeed_m_s, track_ground_speed_m_s
 from mock_vehicle.scenarios.model import VehicleSpec
-from policies.interface import FleetSnapshot, MacroAction, Serve, SpeedLevel
-
-FloatArray = NDArray[np.float32]
+from policies.interface import FleetSnapshot, Float32Array, MacroAction, Serve, SpeedLevel
 
 CHECKPOINT_M = 500.0
 MICRO_HOVER_S = 10.0
@@ -171,7 +168,7 @@ def micro_context(
 MICRO_OBS_DIM = 9
 
 
-def micro_features(ctx: MicroContext) -> FloatArray:
+def micro_features(ctx: MicroContext) -> Float32Array:
     """The local state of the paper's micro SMDP: distance, energy, wind, urgency."""
     head = ctx.wind_east_m_s * ctx.track_east + ctx.wind_north_m_s * ctx.track_north
     cross = -ctx.wind_east_m_s * ctx.track_north + ctx.wind_north_m_s * ctx.track_east

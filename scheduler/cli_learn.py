@@ -154,8 +154,8 @@ def _train_config(
     """The typed configuration of `algo` (pydantic validates every field here, before training)."""
     from policies.ahsmdp.config import TrainConfig
     from policies.envs.smdp import EnvConfig
-    from policies.features import FeatureConfig
     from policies.masking import MaskingConfig
+    from policies.observation import FeatureConfig
     from policies.ppo.config import PpoConfig
     from policies.reward import RewardConfig
     from policies.smdp_flat.config import FlatSmdpConfig

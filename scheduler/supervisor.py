@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
-from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.errors import (
@@ -47,8 +46,7 @@ from mavlink_bridge.errors import (
 )
 from mock_vehicle.physics.leg import J_PER_WH
 from policies.estimates import SpecCosts, leg_durations_s
-
-FloatArray = NDArray[np.float64]
+from policies.interface import FloatArray
 
 MAX_RETRY_BACKOFF_S = 60.0
 # A vehicle on its way to charge is sent to another station only for this much more on arrival.

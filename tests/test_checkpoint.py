@@ -23,7 +23,7 @@ from policies.ahsmdp.policy import AhSmdpPolicy
 from policies.ahsmdp.train import CSV_FIELDS, EpisodeLog, Trainer, TrainingError
 from policies.envs.smdp import Alignment, EnvConfig
 from policies.errors import PolicyLoadError
-from policies.features import OBS_SPEC_VERSION, FeatureConfig, featurize
+from policies.observation import OBS_SPEC_VERSION, FeatureConfig, featurize
 from policies.registry import UnknownPolicyError
 from policies.sim.event_sim import EventSimulator
 

@@ -11,9 +11,7 @@ import numpy as np
 import pytest
 
 from mock_vehicle.scenarios.model import VehicleSpec
-from policies.distill.dagger import DaggerConfig, Sample, fit, teacher_sample
-from policies.distill.epoch import epoch_of
-from policies.distill.features import (
+from policies.distill.candidates import (
     CONTEXT_FEATURES,
     N_FEATURES,
     TASK_FEATURES,
@@ -22,6 +20,8 @@ from policies.distill.features import (
     candidates,
     flatten,
 )
+from policies.distill.dagger import DaggerConfig, Sample, fit, teacher_sample
+from policies.distill.epoch import epoch_of
 from policies.distill.model import AllocatorNet, Mlp, load, save
 from policies.distill.policy import DistilledPolicy
 from policies.errors import PolicyLoadError

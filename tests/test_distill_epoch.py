@@ -17,8 +17,7 @@ from numpy.typing import NDArray
 
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.scenarios import generate
-from policies.distill.epoch import Epoch, epoch_of, lean_epoch
-from policies.distill.features import (
+from policies.distill.candidates import (
     CLIP,
     CONTEXT_FEATURES,
     N_FEATURES,
@@ -28,6 +27,7 @@ from policies.distill.features import (
     Candidates,
     candidates,
 )
+from policies.distill.epoch import Epoch, epoch_of, lean_epoch
 from policies.distill.policy import DistilledPolicy, make_policy
 from policies.interface import FleetSnapshot, MacroAction
 from policies.planning.routing import build_instance

@@ -21,10 +21,12 @@ from numpy.typing import NDArray
 
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.scenarios import generate
-from policies import features
+from policies import observation as features
 from policies.decode import select_slots, slots_to_actions
 from policies.estimates import leg_durations_s, spec_costs
-from policies.features import (
+from policies.greedy import GreedyPolicy
+from policies.interface import Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel, VehicleStatus
+from policies.observation import (
     _BIG_WAIT_S,
     _BUSY_KINDS,
     CLOCK_SCALE_S,
@@ -40,8 +42,6 @@ from policies.features import (
     featurize,
     global_state,
 )
-from policies.greedy import GreedyPolicy
-from policies.interface import Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel, VehicleStatus
 from policies.sim import EventSimulator
 
 F32 = NDArray[np.float32]

@@ -14,8 +14,8 @@ from pettingzoo.test import parallel_api_test  # type: ignore[import-untyped]
 
 from policies.envs.pettingzoo_env import UavFleetParallelEnv
 from policies.envs.smdp import EnvConfig, SmdpEnv
-from policies.features import FeatureConfig
 from policies.masking import MaskingConfig
+from policies.observation import FeatureConfig
 
 SMALL = EnvConfig(scenario="baseline", n=3)
 # No masks at either level: random actions strand and lose vehicles.

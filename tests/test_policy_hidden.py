@@ -11,8 +11,8 @@ from mock_vehicle.scenarios import generate
 from policies.agents.rnn_agent import RnnAgent
 from policies.ahsmdp.numpy_agent import NumpyRnnAgent
 from policies.ahsmdp.policy import AhSmdpPolicy
-from policies.features import FeatureConfig, featurize
 from policies.interface import FleetArrays, FleetSnapshot
+from policies.observation import FeatureConfig, featurize
 from policies.sim.event_sim import EventSimulator
 
 

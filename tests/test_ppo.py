@@ -19,7 +19,6 @@ from policies.agents.mlp_agent import MlpNet
 from policies.ahsmdp.checkpoint import load_manifest
 from policies.envs.smdp import Alignment, EnvConfig, SmdpEnv
 from policies.errors import PolicyLoadError
-from policies.features import FeatureConfig, Observation
 from policies.learners.ppo import (
     PpoHyper,
     PpoLearner,
@@ -28,6 +27,7 @@ from policies.learners.ppo import (
     gae,
     masked_log_probs,
 )
+from policies.observation import FeatureConfig, Observation
 from policies.ppo.config import PpoConfig
 from policies.ppo.policy import PpoPolicy
 from policies.ppo.sampling import sample_slots

@@ -12,8 +12,8 @@ import pytest
 from mock_vehicle.scenarios import generate
 from policies.ahsmdp.checkpoint import load_manifest
 from policies.distill.policy import DistilledPolicy
-from policies.features import OBS_SPEC_VERSION
 from policies.greedy import GreedyPolicy
+from policies.observation import OBS_SPEC_VERSION
 from policies.registry import DEFAULT_POLICY, PRETRAINED_POLICY, load
 from policies.sim.evaluate import evaluate
 from policies.sim.event_sim import EventSimulator

@@ -25,9 +25,9 @@ from mock_vehicle.scenarios.model import (
 )
 from policies.decode import actions_to_slots, select_slots
 from policies.envs.smdp import MAX_EPOCHS_PER_INSTANT, Alignment, EnvConfig, SmdpEnv, StepResult
-from policies.features import FeatureConfig, Observation
 from policies.greedy import GreedyPolicy
 from policies.interface import VehicleStatus
+from policies.observation import FeatureConfig, Observation
 from policies.reward import RewardConfig
 from policies.sim.event_sim import EventSimulator
 from policies.sim.world import TaskState

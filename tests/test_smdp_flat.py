@@ -14,8 +14,8 @@ from mock_vehicle.scenarios import generate
 from policies import registry
 from policies.ahsmdp.checkpoint import load_manifest
 from policies.envs.smdp import EnvConfig, SmdpEnv
-from policies.features import FeatureConfig
 from policies.interface import Serve, SpeedLevel
+from policies.observation import FeatureConfig
 from policies.sim.event_sim import EventSimulator
 from policies.smdp_flat.actions import (
     N_SPEEDS,

@@ -37,8 +37,8 @@ from policies.ahsmdp.config import TrainConfig
 from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
 from policies.ahsmdp.policy import AhSmdpPolicy, GreedyMicro
 from policies.errors import PolicyLoadError
-from policies.features import OBS_SPEC_VERSION
 from policies.interface import Policy
+from policies.observation import OBS_SPEC_VERSION
 from policies.ppo.config import PpoConfig
 from policies.smdp_flat.config import FlatSmdpConfig
 

@@ -18,10 +18,10 @@ from numpy.typing import NDArray
 
 from policies.ahsmdp.numpy_agent import NumpyMlp, NumpyRnnAgent
 from policies.decode import select_slots, slots_to_actions
-from policies.features import FeatureConfig, featurize
 from policies.interface import FleetSnapshot, MacroAction
 from policies.masking import MaskingConfig, micro_mask
 from policies.micro import LegOutcome, MicroAction, MicroContext, micro_features, with_micro_speed
+from policies.observation import FeatureConfig, featurize
 from policies.reward import RewardConfig
 
 F32 = NDArray[np.float32]

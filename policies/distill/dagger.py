@@ -33,8 +33,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mock_vehicle.scenarios import generate
+from policies.distill.candidates import N_FEATURES, Candidates, candidates, flatten
 from policies.distill.epoch import epoch_of
-from policies.distill.features import N_FEATURES, Candidates, candidates, flatten
 from policies.distill.model import AllocatorNet, feature_names, from_torch, mask_inputs, save, torch_mlp
 from policies.distill.policy import PER_VEHICLE, DistilledPolicy, expert_label
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel

@@ -19,7 +19,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from mock_vehicle.physics.leg import J_PER_WH, MIN_GROUND_SPEED_M_S
 from policies.distill.kernels import (
@@ -34,21 +33,19 @@ from policies.distill.kernels import (
 )
 from policies.estimates import SpecCosts, spec_costs
 from policies.interface import (
+    BoolArray,
     Charge,
     FleetSnapshot,
+    FloatArray,
     MacroAction,
     Serve,
     SpeedLevel,
-    StationView,
     TaskView,
     VehicleStatus,
 )
 from policies.planning.margins import RoutingConfig
 from policies.planning.routing import RoutingInstance
-from policies.planning.starts import Commitment, expected_start
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
+from policies.planning.starts import Commitment, expected_start, pad_free_at_s
 
 
 @dataclass(frozen=True, eq=False)
@@ -241,7 +238,7 @@ def lean_starts(snap: FleetSnapshot, cfg: RoutingConfig, hints: Mapping[str, Com
     columns = (f.east_m, f.north_m, f.alt_m, f.soc, f.usable_capacity_wh, f.vel_east_m_s, f.vel_north_m_s)
     fleet = np.stack([a[keep] for a in columns])  # (7, vehicles): each row contiguous
     stations = np.array(
-        [(st.east_m, st.north_m, _pad_free_at_s(st), -1.0 if st.swap_time_s is None else st.swap_time_s,
+        [(st.east_m, st.north_m, pad_free_at_s(st), -1.0 if st.swap_time_s is None else st.swap_time_s,
           st.charge_power_w, st.cv_knee_soc) for st in snap.stations],
         dtype=np.float64,
     ).reshape(-1, 6)  # fmt: skip
@@ -258,17 +255,10 @@ def lean_starts(snap: FleetSnapshot, cfg: RoutingConfig, hints: Mapping[str, Com
     )  # fmt: skip
 
 
-def _pad_free_at_s(st: StationView) -> float:
-    """`routing._pad_wait_s` as a time: a vehicle arriving at t waits max(0, this − t)."""
-    if st.pads_busy + st.queue_length < st.pads or not st.pad_free_at_s:
-        return -math.inf
-    frees = sorted(st.pad_free_at_s)
-    return frees[min(st.queue_length, len(frees) - 1)]
-
-
 _LOST, _SERVING, _LANDING, _CHARGING = (
     VehicleStatus.LOST, VehicleStatus.SERVING, VehicleStatus.LANDING, VehicleStatus.CHARGING,
 )  # fmt: skip
+
 _FAST = SpeedLevel.FAST
 
 

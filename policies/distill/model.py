@@ -1,5 +1,5 @@
 """The distilled allocator's network: a candidate scorer and a speed head, both small MLPs
-over one candidate's features (`features.py`).
+over one candidate's features (`candidates.py`).
 
 Inference runs in numpy (no torch import, no per-call overhead: one decision at N = 50
 stays well under a millisecond); training builds the same layers in torch
@@ -17,12 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from policies.distill.features import CONTEXT_FEATURES, N_FEATURES, TASK_FEATURES
+from policies.distill.candidates import CONTEXT_FEATURES, N_FEATURES, TASK_FEATURES
 from policies.errors import PolicyLoadError
-
-FloatArray = NDArray[np.float64]
+from policies.interface import FloatArray
 
 KIND = "distilled-allocator"
 FORMAT_VERSION = 1

@@ -2,7 +2,7 @@
 per (free vehicle, task), no search.
 
 At an epoch it builds the same `RoutingInstance` the `ortools` baseline plans on, scores
-every candidate (`features.py`, `model.py`) — each free vehicle's soonest-arriving offered
+every candidate (`candidates.py`, `model.py`) — each free vehicle's soonest-arriving offered
 tasks, and a "no task" entry per vehicle — and picks the top (vehicle, task) entry,
 removes that vehicle and that task, and picks again, until the "no task" entries together
 outweigh the pairs left (`DistilledPolicy.choose`). A vehicle
@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from policies.baselines.options import check_known, get_choice, get_float
+from policies.distill.candidates import Candidates, FlatCandidates, candidates, flatten
 from policies.distill.epoch import Epoch, epoch_of, lean_epoch
-from policies.distill.features import Candidates, FlatCandidates, candidates, flatten
 from policies.distill.kernels import pick_order, warm_up
 from policies.distill.model import AllocatorNet, load
 from policies.estimates import spec_costs

@@ -52,8 +52,8 @@ from numpy.typing import NDArray
 from pettingzoo import ParallelEnv  # type: ignore[import-untyped]
 
 from policies.envs.smdp import EnvConfig, SmdpEnv
-from policies.features import Observation
 from policies.interface import VehicleStatus
+from policies.observation import Observation
 
 __all__ = ["UavFleetParallelEnv"]
 

@@ -40,10 +40,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from mock_vehicle.scenarios import generate
 from mock_vehicle.scenarios.model import Scenario
 from policies.decode import slots_to_actions
-from policies.features import FeatureConfig, Observation, featurize, state_dim
 from policies.interface import FleetSnapshot, MacroAction, SpeedLevel, VehicleStatus
 from policies.masking import MaskingConfig, micro_mask
 from policies.micro import LegOutcome, MicroAction, MicroContext, micro_features
+from policies.observation import FeatureConfig, Observation, featurize, state_dim
 from policies.reward import RewardConfig, running_cost
 from policies.sim.event_sim import EventSimulator
 from policies.sim.metrics import EpisodeMetrics

@@ -26,17 +26,22 @@ from numpy.typing import NDArray
 from torch import nn
 
 from policies.agents.mlp_agent import MlpNet
+from policies.interface import FloatArray
 
 F32 = NDArray[np.float32]
-F64 = NDArray[np.float64]
 
 # Logit of a masked action: finite, so softmax gives exactly 0 and no NaN appears anywhere.
 MASKED_LOGIT = -1e9
 
 
 def gae(
-    rewards: F64, values: F64, next_values: F64, discounts: F64, terminal: NDArray[np.bool_], lam: float
-) -> tuple[F64, F64]:
+    rewards: FloatArray,
+    values: FloatArray,
+    next_values: FloatArray,
+    discounts: FloatArray,
+    terminal: NDArray[np.bool_],
+    lam: float,
+) -> tuple[FloatArray, FloatArray]:
     """Advantages and returns over one episode. rewards, discounts, terminal: [T];
     values, next_values: [T] or [T, N] (a column per agent). Returns (A, A + V)."""
     t_len = rewards.shape[0]
@@ -144,7 +149,7 @@ class PpoLearner:
             v = v.unsqueeze(-1).expand(obs.shape[:-1])
         return v
 
-    def _targets(self, rollouts: list[Rollout]) -> tuple[F64, F64]:
+    def _targets(self, rollouts: list[Rollout]) -> tuple[FloatArray, FloatArray]:
         advs, rets = [], []
         with torch.no_grad():
             for ro in rollouts:

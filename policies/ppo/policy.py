@@ -8,8 +8,8 @@ from collections.abc import Mapping
 
 from policies.ahsmdp.numpy_agent import NumpyMlp
 from policies.decode import select_slots, slots_to_actions
-from policies.features import FeatureConfig, featurize
 from policies.interface import FleetSnapshot, MacroAction
+from policies.observation import FeatureConfig, featurize
 
 
 class PpoPolicy:

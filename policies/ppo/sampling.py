@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from policies.features import FeatureConfig, Observation
+from policies.observation import FeatureConfig, Observation
 
 F32 = NDArray[np.float32]
 

@@ -18,16 +18,13 @@ from collections.abc import Generator
 from enum import IntEnum
 
 import numpy as np
-from numpy.typing import NDArray
 
 from mock_vehicle.physics.charging import soc_after_charge
 from mock_vehicle.physics.failsafe import BatteryFailsafe
 from mock_vehicle.physics.leg import J_PER_WH, sample_leg_duration_s
 from mock_vehicle.scenarios.model import Scenario
-from policies.interface import Policy, VehicleStatus
+from policies.interface import FloatArray, Policy, VehicleStatus
 from policies.sim.world import PX4_FAILSAFE, TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
-
-FloatArray = NDArray[np.float64]
 
 
 class _Ev(IntEnum):

@@ -14,17 +14,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import NDArray
 
 from mock_vehicle.physics.charging import charge_time_s, soc_after_charge
 from mock_vehicle.physics.failsafe import BatteryFailsafe, FailsafeResponse
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.physics.wind import ou_stationary_sample, ou_step
 from mock_vehicle.scenarios.model import Scenario
-from policies.interface import Policy, VehicleStatus
+from policies.interface import FloatArray, Policy, VehicleStatus
 from policies.sim.world import PX4_FAILSAFE, TIME_EPS_S, FleetWorld, Step, StepKind, VehicleRT
-
-FloatArray = NDArray[np.float64]
 
 
 class TickSimulator(FleetWorld):

@@ -39,7 +39,6 @@ from dataclasses import dataclass, replace
 from enum import Enum, auto
 
 import numpy as np
-from numpy.typing import NDArray
 
 from mock_vehicle.physics.battery import battery_drain_rate_w, usable_capacity_wh
 from mock_vehicle.physics.failsafe import BatteryFailsafe, FailsafeResponse
@@ -51,6 +50,7 @@ from policies.interface import (
     ClairvoyantPolicy,
     FleetArrays,
     FleetSnapshot,
+    FloatArray,
     Hold,
     MacroAction,
     Policy,
@@ -76,7 +76,6 @@ from policies.snapshot import PadCharge, StationState, WindEstimate, pad_free_at
 
 log = logging.getLogger(__name__)
 
-FloatArray = NDArray[np.float64]
 
 TIME_EPS_S = 1e-6
 # PX4's battery failsafe as the mock vehicle flies it (the engines' default).

@@ -15,8 +15,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from policies.decode import select_slots
-from policies.features import FeatureConfig, Observation
 from policies.interface import SpeedLevel
+from policies.observation import FeatureConfig, Observation
 
 F32 = NDArray[np.float32]
 IntArray = NDArray[np.int64]

@@ -8,8 +8,8 @@ from collections.abc import Mapping
 from policies.ahsmdp.numpy_agent import NumpyRnnAgent
 from policies.ahsmdp.policy import AhSmdpPolicy
 from policies.decode import slots_to_actions
-from policies.features import FeatureConfig, featurize
 from policies.interface import FleetSnapshot, MacroAction
+from policies.observation import FeatureConfig, featurize
 from policies.smdp_flat.actions import select_flat
 
 

@@ -20,9 +20,7 @@ from numpy.typing import NDArray
 from mock_vehicle.physics.leg import J_PER_WH
 from policies.distill.epoch import Epoch
 from policies.distill.kernels import candidate_features
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
+from policies.interface import BoolArray, FloatArray
 
 TIME_SCALE_S = 600.0
 CLIP = 4.0
@@ -57,6 +55,7 @@ CONTEXT_FEATURES = (
     "on_ground",
     "best_lead",  # the largest lead_over_others of its feasible tasks
 )
+
 N_FEATURES = 1 + len(TASK_FEATURES) + len(CONTEXT_FEATURES)  # the first is the "no task" flag
 
 

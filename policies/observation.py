@@ -45,7 +45,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from mock_vehicle.physics.leg import J_PER_WH, MIN_GROUND_SPEED_M_S
 from policies.estimates import SpecCosts, spec_costs
-from policies.interface import FleetSnapshot, VehicleStatus
+from policies.interface import BoolArray, FleetSnapshot, FloatArray, VehicleStatus
 
 OBS_SPEC_VERSION = 1
 
@@ -56,8 +56,6 @@ WIND_SCALE_M_S = 10.0
 _BIG_WAIT_S = 1800.0
 
 F32 = NDArray[np.float32]
-F64 = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 IntpArray = NDArray[np.intp]
 
 _BUSY_KINDS = {
@@ -117,7 +115,7 @@ class Observation:
     free: BoolArray  # [N]
     task_slots: tuple[tuple[str | None, ...], ...]  # per vehicle, K task ids (None: empty)
     station_slots: tuple[tuple[str | None, ...], ...]  # per vehicle, M station ids
-    slot_eta_s: F64  # [N, K] arrival times of the task slots (inf: empty), for conflict rules
+    slot_eta_s: FloatArray  # [N, K] arrival times of the task slots (inf: empty), for conflict rules
 
 
 # Where `featurize` writes each status's busy kind: own-state columns 6..9; statuses with none
@@ -171,14 +169,14 @@ def _obs_template(n: int, obs_dim: int, id_width: int) -> F32:
 
 
 @functools.lru_cache(maxsize=64)
-def _inf_template(n: int, k: int) -> F64:
+def _inf_template(n: int, k: int) -> FloatArray:
     out = np.full((n, k), np.inf)
     out.setflags(write=False)
     return out
 
 
 @functools.lru_cache(maxsize=64)
-def _zeros(n: int) -> F64:
+def _zeros(n: int) -> FloatArray:
     out = np.zeros(n)
     out.setflags(write=False)
     return out
@@ -200,14 +198,14 @@ def _arange(n: int) -> IntpArray:
 
 
 @functools.lru_cache(maxsize=16)
-def _squared_airspeeds(airspeeds: tuple[float, ...]) -> F64:
-    out: F64 = np.asarray(airspeeds, dtype=np.float64).reshape(-1, 1, 1) ** 2
+def _squared_airspeeds(airspeeds: tuple[float, ...]) -> FloatArray:
+    out: FloatArray = np.asarray(airspeeds, dtype=np.float64).reshape(-1, 1, 1) ** 2
     out.setflags(write=False)
     return out
 
 
 @functools.lru_cache(maxsize=16)
-def _wind_products(we: float, wn: float) -> F64:
+def _wind_products(we: float, wn: float) -> FloatArray:
     """[[we, wn], [wn, we]] shaped to multiply unit tracks [2, A, B] into [2, 2, A, B]."""
     out = np.array([[we, wn], [wn, we]], dtype=np.float64).reshape(2, 2, 1, 1)
     out.setflags(write=False)
@@ -215,8 +213,8 @@ def _wind_products(we: float, wn: float) -> F64:
 
 
 def _leg_times(
-    origins: F64, dests: F64, airspeeds: tuple[float, ...], we: float, wn: float
-) -> tuple[F64, F64]:
+    origins: FloatArray, dests: FloatArray, airspeeds: tuple[float, ...], we: float, wn: float
+) -> tuple[FloatArray, FloatArray]:
     """`estimates.leg_durations_s` from origins [2, A, 1] to destinations [2, 1, B] (east, north)
     at several airspeeds at once: the same arithmetic, element by element (so the same values),
     with the geometry shared. Returns (durations [len(airspeeds), A, B], inf where unflyable;
@@ -231,7 +229,7 @@ def _leg_times(
     vg = along + np.sqrt(np.maximum(disc, 0.0))
     ok = (disc > 0.0) & (vg > MIN_GROUND_SPEED_M_S)
     # dist == 0: 0 / (vg or 1) = 0, as leg_durations_s gives.
-    dur: F64 = np.where(ok | (dist == 0.0), dist / np.where(ok, vg, 1.0), np.inf)
+    dur: FloatArray = np.where(ok | (dist == 0.0), dist / np.where(ok, vg, 1.0), np.inf)
     return dur, dist
 
 
@@ -241,7 +239,7 @@ def _exit_j(
     c: SpecCosts,
     we: float,
     wn: float,
-) -> F64:
+) -> FloatArray:
     """Per task (keys: tuples starting with its east and north), the energy (J) to cruise
     to the station nearest in time and land."""
     ctx = (c.cruise_airspeed_m_s, c.cruise_w, c.landing_j, we, wn, st_xy)
@@ -291,7 +289,7 @@ def _task_slots_small(
     now: float,
     obs: F32,
     avail: BoolArray,
-    slot_eta: F64,
+    slot_eta: FloatArray,
     task_slots: list[tuple[str | None, ...]],
     free_list: list[int],
     ids: list[str | None],
