@@ -425,7 +425,7 @@ def _run_mock_fleet(fleet: MockFleet) -> None:
     help="Run the daemon beside a fleet: MQTT intake, durable store, dispatch over MAVLink.\n\n"
     f"It flies the config's `policy`: by default {DEFAULT_POLICY}, the distilled allocator (who serves "
     "which task, when to charge) with the shipped AH-SMDP checkpoint's micro level flying each leg; "
-    "the policy it loaded is logged at start (docs/daemon.md, \"The policy\"). It needs an MQTT broker "
+    'the policy it loaded is logged at start (docs/daemon.md, "The policy"). It needs an MQTT broker '
     "(`uavsched broker` for trying it) and vehicles (`uavsched mock --config` the same file)."
 )
 def run(

@@ -7,6 +7,7 @@ import asyncio
 import re
 import textwrap
 from pathlib import Path
+from typing import Any
 
 from mavlink_bridge.state import EventKind
 from mock_vehicle.px4.fleet import MockFleet
@@ -32,7 +33,7 @@ async def test_the_bridge_snippet_sees_the_whole_mission() -> None:
     body = textwrap.indent(code.replace(WRITTEN_URL, f"udpin://127.0.0.1:{port}"), "    ")
     namespace: dict[str, object] = {}
     exec(f"async def main(print):\n{body}", namespace)  # the doc's own code
-    printed: list[tuple[object, ...]] = []
+    printed: list[tuple[Any, ...]] = []
     fleet = MockFleet(generate("baseline", 1, 0), ("127.0.0.1", port), speedup=20.0)
     async with fleet:
         main = namespace["main"]
