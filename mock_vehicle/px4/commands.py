@@ -15,7 +15,8 @@ flies toward a place that is not one, a command that goes somewhere
 (`POSITION_COMMANDS`) with a latitude outside ±90°, a longitude outside ±180°
 (one of x / y at INT32_MAX is such a coordinate, 214.7°) or an altitude
 outside the mission items' range (`mission.MIN_ALT_M`…`MAX_ALT_M`). The
-flight state machine in `vehicle.py` carries the commands out.
+flight state machine in `vehicle.py` carries the commands out: a command sees the
+vehicle as a `CommandTarget`, its state and the operations it may ask for.
 """
 
 from __future__ import annotations
@@ -24,17 +25,18 @@ import logging
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Final
+from typing import Final, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.codec import MavMessage
+from mock_vehicle.geo import GeoOrigin
 from mock_vehicle.px4 import streams
-from mock_vehicle.px4.mission import MAX_ALT_M, MIN_ALT_M, NAN_AS_INT32, RELATIVE_FRAMES
+from mock_vehicle.px4.calibration import GyroCalibration
+from mock_vehicle.px4.flight_state import FlightState
+from mock_vehicle.px4.mission import MAX_ALT_M, MIN_ALT_M, NAN_AS_INT32, RELATIVE_FRAMES, MissionServer
 from mock_vehicle.px4.modes import Px4Mode
-
-if TYPE_CHECKING:
-    from mock_vehicle.px4.vehicle import MockVehicle
+from mock_vehicle.px4.params import ParamTable
 
 log = logging.getLogger(__name__)
 
@@ -118,14 +120,42 @@ def as_int(value: float, default: int = 0) -> int:
     return int(value) if math.isfinite(value) else default
 
 
-Handler = Callable[["MockVehicle", CommandArgs, list[MavMessage]], int]
+class CommandTarget(Protocol):
+    """What a command reads and what it asks of the vehicle's state machine (`vehicle.py`
+    carries each out: the mock vehicle is one)."""
+
+    state: FlightState
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def params(self) -> ParamTable: ...
+    @property
+    def geo(self) -> GeoOrigin: ...
+    @property
+    def missions(self) -> MissionServer: ...
+    @property
+    def calibration(self) -> GyroCalibration | None: ...
+    def arm(self, arm: bool, force: bool) -> int: ...
+    def set_mode(self, mode: Px4Mode) -> int: ...
+    def takeoff(self, alt_m: float) -> int: ...
+    def reposition(self, target: tuple[float, float, float], yaw_deg: float | None) -> int: ...
+    def set_current(self, seq: int) -> bool: ...
+    def set_message_interval(self, msg_id: int, interval_us: float) -> None: ...
+    def start_gyro_calibration(self) -> MavMessage: ...
+    def cancel_calibration(self) -> None: ...
+    def statustext(self, severity: int, text: str) -> None: ...
+    def message(self, msg_id: int) -> MavMessage | None: ...
 
 
-def execute(v: MockVehicle, cmd: int, args: CommandArgs, follow_up: list[MavMessage]) -> int:
+Handler = Callable[[CommandTarget, CommandArgs, list[MavMessage]], int]
+
+
+def execute(v: CommandTarget, cmd: int, args: CommandArgs, follow_up: list[MavMessage]) -> int:
     """Carry out one command; the MAV_RESULT. Messages to send after the ACK go to follow_up."""
     refusal = args.refusal or (invalid_place(args) if cmd in POSITION_COMMANDS else None)
     if refusal is not None:
-        log.info("%s: command %d denied: %s", v.setup.name, cmd, refusal)
+        log.info("%s: command %d denied: %s", v.name, cmd, refusal)
         v.statustext(M.MAV_SEVERITY_CRITICAL, f"Command {cmd} denied: {refusal}")
         return M.MAV_RESULT_DENIED
     handler = _HANDLERS.get(cmd)
@@ -134,17 +164,17 @@ def execute(v: MockVehicle, cmd: int, args: CommandArgs, follow_up: list[MavMess
     return handler(v, args, follow_up)
 
 
-def _arm(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _arm(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     return v.arm(a.params[0] >= 0.5, as_int(a.params[1]) == FORCE_MAGIC)
 
 
-def _set_mode(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _set_mode(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     mode = Px4Mode.from_main_sub(as_int(a.params[1]), as_int(a.params[2]))
     return M.MAV_RESULT_UNSUPPORTED if mode is None else v.set_mode(mode)
 
 
-def _takeoff(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
-    if not v.armed:
+def _takeoff(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
+    if not v.state.armed:
         v.statustext(M.MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed")
         return M.MAV_RESULT_DENIED
     minimum = v.params["MIS_TAKEOFF_ALT"]
@@ -159,48 +189,52 @@ def _takeoff(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
     return v.takeoff(alt)
 
 
-def _land(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _land(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     return v.set_mode(Px4Mode.LAND)
 
 
-def _rtl(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _rtl(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     return v.set_mode(Px4Mode.RTL)
 
 
-def _loiter(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _loiter(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     return v.set_mode(Px4Mode.HOLD)
 
 
-def _reposition(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _reposition(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     """DO_REPOSITION: each of position and altitude given or kept; p1 ground speed (< 0: keep)."""
-    if not (v.armed and v.airborne):
+    if not (v.state.armed and v.state.airborne):
         return M.MAV_RESULT_DENIED
-    east, north, up = v.east_m, v.north_m, v.up_m  # PX4: what is not given is where it is now
+    east, north, up = (
+        v.state.east_m,
+        v.state.north_m,
+        v.state.up_m,
+    )  # PX4: what is not given is where it is now
     if a.has_position:
         east, north = v.geo.to_local(a.lat_deg, a.lon_deg)[:2]
     if math.isfinite(a.z_m):
         up = a.z_m if a.frame in RELATIVE_FRAMES else a.z_m - v.geo.alt_m
     speed = a.params[0]
     if math.isfinite(speed) and speed > 0.0:
-        v.speed_m_s = min(speed, v.params["MPC_XY_VEL_MAX"])
+        v.state.speed_m_s = min(speed, v.params["MPC_XY_VEL_MAX"])
     yaw = a.params[3]
     return v.reposition((east, north, max(1.0, up)), yaw if math.isfinite(yaw) else None)
 
 
-def _change_speed(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _change_speed(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     speed = a.params[1]
     if speed == -1.0 or math.isnan(speed):
         return M.MAV_RESULT_ACCEPTED  # no change
     if speed == -2.0:
-        v.speed_m_s = v.params["MPC_XY_CRUISE"]
+        v.state.speed_m_s = v.params["MPC_XY_CRUISE"]
         return M.MAV_RESULT_ACCEPTED
     if not 0.0 < speed <= v.params["MPC_XY_VEL_MAX"]:
         return M.MAV_RESULT_DENIED
-    v.speed_m_s = speed
+    v.state.speed_m_s = speed
     return M.MAV_RESULT_ACCEPTED
 
 
-def _mission_start(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _mission_start(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     if not v.missions.mission:
         return M.MAV_RESULT_DENIED
     first = as_int(a.params[0], 0)
@@ -209,31 +243,31 @@ def _mission_start(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
     return v.set_mode(Px4Mode.MISSION)
 
 
-def _set_mission_current(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _set_mission_current(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     return M.MAV_RESULT_ACCEPTED if v.set_current(as_int(a.params[0], -1)) else M.MAV_RESULT_DENIED
 
 
-def _send_once(v: MockVehicle, msg_id: int, follow_up: list[MavMessage]) -> int:
-    built = streams.build(v, msg_id)
+def _send_once(v: CommandTarget, msg_id: int, follow_up: list[MavMessage]) -> int:
+    built = v.message(msg_id)
     if built is None:
         return M.MAV_RESULT_DENIED
     follow_up.append(built)
     return M.MAV_RESULT_ACCEPTED
 
 
-def _request_message(v: MockVehicle, a: CommandArgs, follow_up: list[MavMessage]) -> int:
+def _request_message(v: CommandTarget, a: CommandArgs, follow_up: list[MavMessage]) -> int:
     return _send_once(v, as_int(a.params[0], -1), follow_up)
 
 
-def _capabilities(v: MockVehicle, a: CommandArgs, follow_up: list[MavMessage]) -> int:
+def _capabilities(v: CommandTarget, a: CommandArgs, follow_up: list[MavMessage]) -> int:
     return _send_once(v, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, follow_up)
 
 
-def _home(v: MockVehicle, a: CommandArgs, follow_up: list[MavMessage]) -> int:
+def _home(v: CommandTarget, a: CommandArgs, follow_up: list[MavMessage]) -> int:
     return _send_once(v, M.MAVLINK_MSG_ID_HOME_POSITION, follow_up)
 
 
-def _message_interval(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> int:
+def _message_interval(v: CommandTarget, a: CommandArgs, _: list[MavMessage]) -> int:
     msg_id = as_int(a.params[0], -1)
     if not streams.can_build(msg_id):
         return M.MAV_RESULT_DENIED
@@ -241,7 +275,7 @@ def _message_interval(v: MockVehicle, a: CommandArgs, _: list[MavMessage]) -> in
     return M.MAV_RESULT_ACCEPTED
 
 
-def _preflight_calibration(v: MockVehicle, a: CommandArgs, follow_up: list[MavMessage]) -> int:
+def _preflight_calibration(v: CommandTarget, a: CommandArgs, follow_up: list[MavMessage]) -> int:
     """As PX4's commander: refused while armed or calibrating (all parameters 0 then cancels),
     a gyro calibration (p1 = 1) run; of the others the mock runs none."""
     # COMMAND_LONG's p5 and p6 (accelerometer/level, airspeed) arrive decoded as a position.
@@ -251,7 +285,7 @@ def _preflight_calibration(v: MockVehicle, a: CommandArgs, follow_up: list[MavMe
             v.cancel_calibration()
             return M.MAV_RESULT_ACCEPTED
         return M.MAV_RESULT_TEMPORARILY_REJECTED
-    if v.armed:
+    if v.state.armed:
         return M.MAV_RESULT_TEMPORARILY_REJECTED
     if p[0] == 1:
         follow_up.append(v.start_gyro_calibration())

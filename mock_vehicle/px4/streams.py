@@ -23,19 +23,27 @@ import hashlib
 import math
 from collections.abc import Callable, Mapping
 from enum import StrEnum
-from typing import TYPE_CHECKING, Final
+from typing import Final, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge.codec import MavMessage
-from mock_vehicle.geo import deg_to_e7
-from mock_vehicle.physics.battery import discharge_current_a, open_circuit_voltage_v, terminal_voltage_v
+from mock_vehicle.geo import GeoOrigin, deg_to_e7
+from mock_vehicle.physics.battery import (
+    BatteryParams,
+    discharge_current_a,
+    open_circuit_voltage_v,
+    terminal_voltage_v,
+)
 from mock_vehicle.physics.leg import J_PER_WH
+from mock_vehicle.physics.power import RotorcraftParams
 from mock_vehicle.px4 import sensors
+from mock_vehicle.px4.faults import FaultState
+from mock_vehicle.px4.flight_state import FlightState
+from mock_vehicle.px4.mission import MissionServer
 from mock_vehicle.px4.modes import Px4Mode
-
-if TYPE_CHECKING:
-    from mock_vehicle.px4.vehicle import MockVehicle
+from mock_vehicle.px4.params import ParamTable
+from mock_vehicle.scenarios.model import Wind
 
 M = mavlink2
 UINT16_MAX: Final = 65535
@@ -49,6 +57,45 @@ FLOOR_HZ: Final = 1.0  # wall Hz every stream keeps (at most its own rate) howev
 # PX4's "unlimited" streams (sent on every new sample): the mock's GPS gives a sample at 10 Hz.
 UNLIMITED_HZ: Final = 10.0
 BATCH_S: Final = 0.01  # streams due this close together go in one wake-up of the telemetry loop
+
+
+BatteryReading = tuple[tuple[float, float], tuple[float, float]]  # (soc, power W) → (volts, amps)
+
+
+class TelemetrySource(Protocol):
+    """What the messages are built from: the vehicle's flight state, who it is and what it
+    is made of, and what its physics says now (the mock vehicle is one)."""
+
+    state: FlightState
+    battery_reading: BatteryReading | None  # the last `battery_now` result (numpy is slow per call)
+
+    @property
+    def sysid(self) -> int: ...
+    @property
+    def mav(self) -> mavlink2.MAVLink: ...
+    @property
+    def geo(self) -> GeoOrigin: ...
+    @property
+    def battery(self) -> BatteryParams: ...
+    @property
+    def capacity_wh(self) -> float: ...
+    @property
+    def rotor(self) -> RotorcraftParams: ...
+    @property
+    def wind(self) -> Wind: ...
+    @property
+    def faults(self) -> FaultState: ...
+    @property
+    def params(self) -> ParamTable: ...
+    @property
+    def missions(self) -> MissionServer: ...
+    @property
+    def boot_unix_s(self) -> float: ...
+    def geodetic(self) -> tuple[float, float, float]: ...
+    def attitude(self) -> sensors.Attitude: ...
+    def air_velocity_ne_m_s(self) -> tuple[float, float]: ...
+    def wind_ne_m_s(self) -> tuple[float, float]: ...
+    def drain_w(self, power_w: float) -> float: ...
 
 
 class StreamMode(StrEnum):
@@ -200,11 +247,11 @@ _NAN_COVARIANCE: Final = [math.nan] + [0.0] * 20  # MAVLink: a NaN first element
 _IMU_FIELDS_ALL: Final = 0x1FFF  # every HIGHRES_IMU field is fresh
 
 
-def build(v: MockVehicle, msg_id: int) -> MavMessage | None:
+def build(v: TelemetrySource, msg_id: int) -> MavMessage | None:
     """The message `msg_id` as the vehicle would send it now; None if it cannot build it
     (unknown id, or no GPS fix for a position message)."""
     builder = _BUILDERS.get(msg_id)
-    if builder is None or (msg_id in _BATTERY_MESSAGES and v.faults.battery_is_silent(v.sim_time_s)):
+    if builder is None or (msg_id in _BATTERY_MESSAGES and v.faults.battery_is_silent(v.state.sim_time_s)):
         return None
     return builder(v)
 
@@ -213,47 +260,61 @@ def can_build(msg_id: int) -> bool:
     return msg_id in _BUILDERS
 
 
-def _time_boot_ms(v: MockVehicle) -> int:
-    return int(v.sim_time_s * 1000.0) & 0xFFFFFFFF
+def _time_boot_ms(v: TelemetrySource) -> int:
+    return int(v.state.sim_time_s * 1000.0) & 0xFFFFFFFF
 
 
-def _time_usec(v: MockVehicle) -> int:
-    return int(v.sim_time_s * 1e6)
+def _time_usec(v: TelemetrySource) -> int:
+    return int(v.state.sim_time_s * 1e6)
 
 
-def heartbeat(v: MockVehicle) -> MavMessage:
+def heartbeat(v: TelemetrySource) -> MavMessage:
     base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-    if v.armed:
+    if v.state.armed:
         base |= M.MAV_MODE_FLAG_SAFETY_ARMED
-    if v.mode.is_auto:
+    if v.state.mode.is_auto:
         base |= (
             M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
         )
     else:
         base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-    level = v.battery_level
+    level = v.state.battery_level
     status = (
         M.MAV_STATE_EMERGENCY
         if level >= 3
         else M.MAV_STATE_CRITICAL
         if level == 2
         else M.MAV_STATE_ACTIVE
-        if v.airborne
+        if v.state.airborne
         else M.MAV_STATE_STANDBY
     )
-    return v.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, status)
+    return v.mav.heartbeat_encode(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, v.state.mode.custom_mode, status
+    )
 
 
-def _sys_status(v: MockVehicle) -> MavMessage:
-    gps_lost = v.faults.gps_lost(v.sim_time_s)
+def _sys_status(v: TelemetrySource) -> MavMessage:
+    gps_lost = v.faults.gps_lost(v.state.sim_time_s)
     health = SENSORS & ~M.MAV_SYS_STATUS_SENSOR_GPS if gps_lost else SENSORS
-    armable = not v.crashed and v.soc >= v.params["BAT_LOW_THR"] and not gps_lost
+    armable = not v.state.crashed and v.state.soc >= v.params["BAT_LOW_THR"] and not gps_lost
     if armable:
         health |= M.MAV_SYS_STATUS_PREARM_CHECK
     volts, amps = battery_now(v)
     present = SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK
     return v.mav.sys_status_encode(
-        present, present, health, 100, int(volts * 1000), int(amps * 100), _percent(v.soc), 0, 0, 0, 0, 0, 0
+        present,
+        present,
+        health,
+        100,
+        int(volts * 1000),
+        int(amps * 100),
+        _percent(v.state.soc),
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
     )
 
 
@@ -261,9 +322,9 @@ def _percent(soc: float) -> int:
     return max(0, min(100, round(soc * 100)))
 
 
-def battery_now(v: MockVehicle) -> tuple[float, float]:
+def battery_now(v: TelemetrySource) -> tuple[float, float]:
     """(terminal voltage V, current A) under the present load."""
-    soc, power_w = max(v.soc, 0.0), v.power_w
+    soc, power_w = max(v.state.soc, 0.0), v.state.power_w
     key = (soc, power_w)
     cached = v.battery_reading
     if cached is not None and cached[0] == key:
@@ -280,21 +341,21 @@ def battery_now(v: MockVehicle) -> tuple[float, float]:
     return reading
 
 
-def _battery_status(v: MockVehicle) -> MavMessage:
+def _battery_status(v: TelemetrySource) -> MavMessage:
     volts, amps = battery_now(v)
     cells = min(v.battery.cells_in_series, 10)
     voltages = [int(volts * 1000 / v.battery.cells_in_series)] * cells + [UINT16_MAX] * (10 - cells)
-    drain = v.drain_w(v.power_w) if v.power_w > 0 else 0.0
-    remaining_s = int(max(v.soc, 0.0) * v.capacity_wh * J_PER_WH / drain) if drain > 0 else 0
+    drain = v.drain_w(v.state.power_w) if v.state.power_w > 0 else 0.0
+    remaining_s = int(max(v.state.soc, 0.0) * v.capacity_wh * J_PER_WH / drain) if drain > 0 else 0
     state = (
         M.MAV_BATTERY_CHARGE_STATE_CHARGING
-        if v.charging
+        if v.state.charging
         else (
             M.MAV_BATTERY_CHARGE_STATE_OK,
             M.MAV_BATTERY_CHARGE_STATE_LOW,
             M.MAV_BATTERY_CHARGE_STATE_CRITICAL,
             M.MAV_BATTERY_CHARGE_STATE_EMERGENCY,
-        )[v.battery_level]
+        )[v.state.battery_level]
     )
     return v.mav.battery_status_encode(
         0,
@@ -303,21 +364,21 @@ def _battery_status(v: MockVehicle) -> MavMessage:
         32767,
         voltages,
         int(amps * 100),
-        int(v.charge_consumed_mah),
-        int(v.energy_wh * J_PER_WH / 100.0),
-        _percent(v.soc),
+        int(v.state.charge_consumed_mah),
+        int(v.state.energy_wh * J_PER_WH / 100.0),
+        _percent(v.state.soc),
         remaining_s,
         state,
     )
 
 
-def _heading_cdeg(v: MockVehicle) -> int:
+def _heading_cdeg(v: TelemetrySource) -> int:
     # The yaw the vehicle holds, moving or not (PX4 reports its yaw estimate, never "unknown").
-    return int(round(v.heading_deg * 100)) % 36000
+    return int(round(v.state.heading_deg * 100)) % 36000
 
 
-def _global_position(v: MockVehicle) -> MavMessage | None:
-    if v.faults.gps_lost(v.sim_time_s):
+def _global_position(v: TelemetrySource) -> MavMessage | None:
+    if v.faults.gps_lost(v.state.sim_time_s):
         return None
     lat, lon, alt = v.geodetic()
     return v.mav.global_position_int_encode(
@@ -325,16 +386,16 @@ def _global_position(v: MockVehicle) -> MavMessage | None:
         deg_to_e7(lat),
         deg_to_e7(lon),
         int(alt * 1000),
-        int(v.up_m * 1000),
-        int(v.vel_north_m_s * 100),
-        int(v.vel_east_m_s * 100),
-        int(-v.vel_up_m_s * 100),
+        int(v.state.up_m * 1000),
+        int(v.state.vel_north_m_s * 100),
+        int(v.state.vel_east_m_s * 100),
+        int(-v.state.vel_up_m_s * 100),
         _heading_cdeg(v),
     )
 
 
-def _gps_raw(v: MockVehicle) -> MavMessage:
-    lost = v.faults.gps_lost(v.sim_time_s)
+def _gps_raw(v: TelemetrySource) -> MavMessage:
+    lost = v.faults.gps_lost(v.state.sim_time_s)
     lat, lon, alt = v.geodetic()
     return v.mav.gps_raw_int_encode(
         _time_usec(v),
@@ -344,23 +405,23 @@ def _gps_raw(v: MockVehicle) -> MavMessage:
         0 if lost else int(alt * 1000),
         UINT16_MAX if lost else 80,
         UINT16_MAX if lost else 120,
-        int(math.hypot(v.vel_east_m_s, v.vel_north_m_s) * 100),
+        int(math.hypot(v.state.vel_east_m_s, v.state.vel_north_m_s) * 100),
         _heading_cdeg(v),
         0 if lost else 14,
     )
 
 
-def _local_ned(v: MockVehicle, east_m: float, north_m: float, up_m: float) -> tuple[float, float, float]:
+def _local_ned(v: TelemetrySource, east_m: float, north_m: float, up_m: float) -> tuple[float, float, float]:
     """A point in the vehicle's local NED frame, whose origin is where it booted (PX4's EKF origin)."""
-    e0, n0 = v.local_origin
+    e0, n0 = v.state.local_origin
     return north_m - n0, east_m - e0, -up_m
 
 
-def _home_position(v: MockVehicle) -> MavMessage | None:
-    if v.faults.gps_lost(v.sim_time_s):
+def _home_position(v: TelemetrySource) -> MavMessage | None:
+    if v.faults.gps_lost(v.state.sim_time_s):
         return None
-    lat, lon, alt = v.geo.to_geodetic(v.home[0], v.home[1], 0.0)
-    x, y, z = _local_ned(v, v.home[0], v.home[1], 0.0)
+    lat, lon, alt = v.geo.to_geodetic(v.state.home[0], v.state.home[1], 0.0)
+    x, y, z = _local_ned(v, v.state.home[0], v.state.home[1], 0.0)
     return v.mav.home_position_encode(
         deg_to_e7(lat),
         deg_to_e7(lon),
@@ -376,23 +437,23 @@ def _home_position(v: MockVehicle) -> MavMessage | None:
     )
 
 
-def _gps_global_origin(v: MockVehicle) -> MavMessage:
-    lat, lon, alt = v.geo.to_geodetic(*v.local_origin, 0.0)
+def _gps_global_origin(v: TelemetrySource) -> MavMessage:
+    lat, lon, alt = v.geo.to_geodetic(*v.state.local_origin, 0.0)
     return v.mav.gps_global_origin_encode(deg_to_e7(lat), deg_to_e7(lon), int(alt * 1000), _time_usec(v))
 
 
-def _local_position(v: MockVehicle) -> MavMessage:
-    x, y, z = _local_ned(v, v.east_m, v.north_m, v.up_m)
+def _local_position(v: TelemetrySource) -> MavMessage:
+    x, y, z = _local_ned(v, v.state.east_m, v.state.north_m, v.state.up_m)
     return v.mav.local_position_ned_encode(
-        _time_boot_ms(v), x, y, z, v.vel_north_m_s, v.vel_east_m_s, -v.vel_up_m_s
+        _time_boot_ms(v), x, y, z, v.state.vel_north_m_s, v.state.vel_east_m_s, -v.state.vel_up_m_s
     )
 
 
-def _mission_current(v: MockVehicle) -> MavMessage:
+def _mission_current(v: TelemetrySource) -> MavMessage:
     total = len(v.missions.mission)
-    state = M.MISSION_STATE_COMPLETE if total and v.faults.claims_mission_complete else v.mission_state
+    state = M.MISSION_STATE_COMPLETE if total and v.faults.claims_mission_complete else v.state.mission_state
     return v.mav.mission_current_encode(
-        v.mission_seq if total else 0, total, state, 1 if v.mode is Px4Mode.MISSION else 2
+        v.state.mission_seq if total else 0, total, state, 1 if v.state.mode is Px4Mode.MISSION else 2
     )
 
 
@@ -403,7 +464,7 @@ def hardware_uid(system_id: int) -> list[int]:
     return list(hashlib.blake2b(f"uavsched-mock-px4-{system_id}".encode(), digest_size=18).digest())
 
 
-def autopilot_version(v: MockVehicle) -> MavMessage:
+def autopilot_version(v: TelemetrySource) -> MavMessage:
     return v.mav.autopilot_version_encode(
         CAPABILITIES,
         (1 << 24) | (15 << 16) | (0 << 8) | 255,  # 1.15.0 release
@@ -420,28 +481,28 @@ def autopilot_version(v: MockVehicle) -> MavMessage:
     )
 
 
-def extended_sys_state(v: MockVehicle) -> MavMessage:
-    return v.mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, v.landed_state)
+def extended_sys_state(v: TelemetrySource) -> MavMessage:
+    return v.mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, v.state.landed_state)
 
 
-def _system_time(v: MockVehicle) -> MavMessage:
-    return v.mav.system_time_encode(int((v.boot_unix_s + v.sim_time_s) * 1e6), _time_boot_ms(v))
+def _system_time(v: TelemetrySource) -> MavMessage:
+    return v.mav.system_time_encode(int((v.boot_unix_s + v.state.sim_time_s) * 1e6), _time_boot_ms(v))
 
 
-def _attitude(v: MockVehicle) -> MavMessage:
+def _attitude(v: TelemetrySource) -> MavMessage:
     att = v.attitude()
     return v.mav.attitude_encode(_time_boot_ms(v), att.roll_rad, att.pitch_rad, att.yaw_rad, 0.0, 0.0, 0.0)
 
 
-def _attitude_quaternion(v: MockVehicle) -> MavMessage:
+def _attitude_quaternion(v: TelemetrySource) -> MavMessage:
     w, x, y, z = v.attitude().quaternion()
     return v.mav.attitude_quaternion_encode(_time_boot_ms(v), w, x, y, z, 0.0, 0.0, 0.0)
 
 
-def _odometry(v: MockVehicle) -> MavMessage:
+def _odometry(v: TelemetrySource) -> MavMessage:
     att = v.attitude()
-    x, y, z = _local_ned(v, v.east_m, v.north_m, v.up_m)
-    vx, vy, vz = att.to_body(v.vel_north_m_s, v.vel_east_m_s, -v.vel_up_m_s)
+    x, y, z = _local_ned(v, v.state.east_m, v.state.north_m, v.state.up_m)
+    vx, vy, vz = att.to_body(v.state.vel_north_m_s, v.state.vel_east_m_s, -v.state.vel_up_m_s)
     return v.mav.odometry_encode(
         _time_usec(v),
         M.MAV_FRAME_LOCAL_NED,
@@ -464,7 +525,7 @@ def _odometry(v: MockVehicle) -> MavMessage:
     )
 
 
-def _highres_imu(v: MockVehicle) -> MavMessage:
+def _highres_imu(v: TelemetrySource) -> MavMessage:
     att = v.attitude()
     _, _, alt = v.geodetic()
     mag = att.to_body(*sensors.EARTH_FIELD_NED_GAUSS)
@@ -485,40 +546,40 @@ def _highres_imu(v: MockVehicle) -> MavMessage:
     )
 
 
-def _scaled_pressure(v: MockVehicle) -> MavMessage:
+def _scaled_pressure(v: TelemetrySource) -> MavMessage:
     _, _, alt = v.geodetic()
     return v.mav.scaled_pressure_encode(
         _time_boot_ms(v), sensors.pressure_pa(alt) / 100.0, 0.0, int(round(sensors.temperature_c(alt) * 100))
     )
 
 
-def _altitude(v: MockVehicle) -> MavMessage:
+def _altitude(v: TelemetrySource) -> MavMessage:
     _, _, alt = v.geodetic()
-    return v.mav.altitude_encode(_time_usec(v), alt, alt, v.up_m, v.up_m, math.nan, math.nan)
+    return v.mav.altitude_encode(_time_usec(v), alt, alt, v.state.up_m, v.state.up_m, math.nan, math.nan)
 
 
-def _vfr_hud(v: MockVehicle) -> MavMessage:
-    ground = math.hypot(v.vel_east_m_s, v.vel_north_m_s)
-    air_n, air_e = v.air_velocity_ne_m_s() if v.airborne else (0.0, 0.0)
-    throttle = int(min(100.0, v.power_w / (2.0 * v.rotor.hover_power_w) * 100.0))
+def _vfr_hud(v: TelemetrySource) -> MavMessage:
+    ground = math.hypot(v.state.vel_east_m_s, v.state.vel_north_m_s)
+    air_n, air_e = v.air_velocity_ne_m_s() if v.state.airborne else (0.0, 0.0)
+    throttle = int(min(100.0, v.state.power_w / (2.0 * v.rotor.hover_power_w) * 100.0))
     _, _, alt = v.geodetic()
     return v.mav.vfr_hud_encode(
-        math.hypot(air_n, air_e), ground, int(v.heading_deg) % 360, throttle, alt, v.vel_up_m_s
+        math.hypot(air_n, air_e), ground, int(v.state.heading_deg) % 360, throttle, alt, v.state.vel_up_m_s
     )
 
 
-def _wind_cov(v: MockVehicle) -> MavMessage:
+def _wind_cov(v: TelemetrySource) -> MavMessage:
     """PX4's wind estimate: the mock knows its wind exactly (mean plus its gust), so it sends that."""
     north, east = v.wind_ne_m_s()
     _, _, alt = v.geodetic()
-    var = v.setup.wind.gust_std_m_s**2
+    var = v.wind.gust_std_m_s**2
     return v.mav.wind_cov_encode(_time_usec(v), north, east, 0.0, var, 0.0, alt, 0.0, 0.0)
 
 
 # Not sent while the vehicle's `battery_silent` fault is on.
 _BATTERY_MESSAGES: Final = frozenset({M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_BATTERY_STATUS})
 
-_BUILDERS: Final[dict[int, Callable[[MockVehicle], MavMessage | None]]] = {
+_BUILDERS: Final[dict[int, Callable[[TelemetrySource], MavMessage | None]]] = {
     M.MAVLINK_MSG_ID_HEARTBEAT: heartbeat,
     M.MAVLINK_MSG_ID_SYS_STATUS: _sys_status,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: _system_time,
