@@ -85,6 +85,12 @@ def test_the_plan_is_the_files_vehicles_links_homes_and_time_scale(tmp_path: Pat
     assert signing.secret_key == bytes.fromhex(KEY_HEX)
 
 
+def test_the_time_scale_comes_with_the_environments_override_as_for_run(tmp_path: Path) -> None:
+    path = fleet_yaml(tmp_path, '- {id: uav1, url: "udpin://127.0.0.1:14540", system_id: 1}\n')
+    assert fleet_from_config(load_config(path, env={})).speedup == 1.0
+    assert fleet_from_config(load_config(path, env={"UAVSCHED_TIME_SCALE": "10"})).speedup == 10.0
+
+
 def test_a_link_the_mock_cannot_reach_is_refused_naming_the_vehicle(tmp_path: Path) -> None:
     path = fleet_yaml(
         tmp_path,
