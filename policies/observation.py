@@ -45,7 +45,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from mock_vehicle.physics.leg import J_PER_WH, MIN_GROUND_SPEED_M_S
 from policies.estimates import SpecCosts, spec_costs
-from policies.interface import BoolArray, FleetSnapshot, FloatArray, VehicleStatus
+from policies.interface import BoolArray, FleetSnapshot, FloatArray, StationView, TaskView, VehicleStatus
 
 OBS_SPEC_VERSION = 1
 
@@ -431,39 +431,31 @@ def _station_slots_small(
     return keep_hold
 
 
-def featurize(snap: FleetSnapshot, cfg: FeatureConfig) -> Observation:
-    c = spec_costs(snap.spec)
-    fleet = snap.fleet
-    n = len(fleet)
-    k_slots, m_slots = cfg.k_tasks, cfg.m_stations
-    now = snap.time_s
-    we, wn = snap.wind_east_m_s, snap.wind_north_m_s
-    ar = _arange(n)
-    obs = _obs_template(n, cfg.obs_dim, cfg.id_width).copy()
-    avail = np.zeros((n, cfg.n_actions), dtype=np.bool_)
-    status = fleet.status
-    if _LOST in status:
-        alive = np.array([s is not _LOST for s in status], dtype=np.bool_)
-        free = fleet.free & alive
-    else:
-        free = fleet.free.copy()
-    free_idx = free.nonzero()[0]
-    n_free = free_idx.size
-    open_tasks = [t for t in snap.tasks if t.assigned_to is None]
-    n_open = len(open_tasks)
-    stations = snap.stations
-    n_st = len(stations)
+@dataclass(frozen=True, slots=True)
+class _Destinations:
+    """One table of the destinations, open tasks then stations (`tab`, one row each:
+    east, north, deadline, release, service, priority for a task; east, north, queue / pads,
+    free pads / pads, 0, 0 for a station), with what the station slots and the mixer's state
+    read of the stations."""
 
-    # One table of the destinations: open tasks (east, north, deadline, release, service, priority),
-    # then stations (east, north, queue / pads, free pads / pads, -, -).
+    rows: list[tuple[float, ...]]  # `tab` as tuples (the exit-energy memo's keys)
+    tab: FloatArray
+    st_tail: list[float]  # the global state's per-station part
+    st_ids: list[str]
+    st_xy: tuple[tuple[float, float], ...]
+    st_wait: FloatArray  # expected wait at a station = max(0, st_wait - arrival) ...
+    st_big: list[int]  # ... or, at these, _BIG_WAIT_S
+
+
+def _destinations(open_tasks: list[TaskView], stations: tuple[StationView, ...]) -> _Destinations:
     rows: list[tuple[float, ...]] = [
         (t.east_m, t.north_m, t.deadline_s, t.release_s, t.service_s, t.priority) for t in open_tasks
     ]
-    st_tail: list[float] = []  # the global state's per-station part
+    st_tail: list[float] = []
     st_ids: list[str] = []
     st_xy: list[tuple[float, float]] = []
-    st_wait = np.zeros(n_st)  # expected wait at a station = max(0, st_wait - arrival) ...
-    st_big: list[int] = []  # ... or, at these, _BIG_WAIT_S
+    st_wait = np.zeros(len(stations))
+    st_big: list[int] = []
     for k, s in enumerate(stations):
         pads, busy, queue = s.pads, s.pads_busy, s.queue_length
         rows.append((s.east_m, s.north_m, queue / pads, (pads - busy) / pads, 0.0, 0.0))
@@ -478,8 +470,25 @@ def featurize(snap: FleetSnapshot, cfg: FeatureConfig) -> Observation:
         else:
             st_big.append(k)
     tab = np.array(rows, dtype=np.float64).reshape(len(rows), 6)
+    return _Destinations(rows, tab, st_tail, st_ids, tuple(st_xy), st_wait, st_big)
 
-    # ---- own state (every agent) ----
+
+@dataclass(frozen=True, slots=True)
+class _Slots:
+    """What `featurize` fills in: observations, availability, each task slot's arrival and
+    the ids behind the slots (the arrays and lists are written in place)."""
+
+    obs: F32
+    avail: BoolArray
+    slot_eta: FloatArray
+    task_slots: list[tuple[str | None, ...]]
+    station_slots: list[tuple[str | None, ...]]
+
+
+def _own_state(obs: F32, snap: FleetSnapshot, free: BoolArray, n_open: int, n_free: int) -> None:
+    """Columns 0..16 of every agent: its own state, what it is busy with, the wind, the load."""
+    fleet = snap.fleet
+    n = len(fleet)
     airborne = fleet.alt_m > 0.0
     zeros = _zeros(n)
     obs[:, :12] = np.array(
@@ -499,250 +508,384 @@ def featurize(snap: FleetSnapshot, cfg: FeatureConfig) -> Observation:
             fleet.north_m / DISTANCE_SCALE_M,
         )
     ).T
-    kind_col = np.array([_KIND_COLUMN.get(st, _NO_KIND_COLUMN) for st in status], dtype=np.intp)
+    kind_col = np.array([_KIND_COLUMN.get(st, _NO_KIND_COLUMN) for st in fleet.status], dtype=np.intp)
     kind_col[free] = _NO_KIND_COLUMN
-    obs[ar, kind_col] = 1.0
+    obs[_arange(n), kind_col] = 1.0
     obs[:, 12:17] = (
-        we / WIND_SCALE_M_S,
-        wn / WIND_SCALE_M_S,
+        snap.wind_east_m_s / WIND_SCALE_M_S,
+        snap.wind_north_m_s / WIND_SCALE_M_S,
         snap.gust_std_m_s / WIND_SCALE_M_S,
         n_open / max(n, 1),
         n_free / max(n, 1),
     )
 
-    avail[:, cfg.continue_action] = ~free
-    avail[:, cfg.hold_action] = free
-    task_slots: list[tuple[str | None, ...]] = [(None,) * k_slots] * n
-    station_slots: list[tuple[str | None, ...]] = [(None,) * m_slots] * n
-    slot_eta = _inf_template(n, k_slots).copy()
 
-    if n_free:
-        fl = np.array((fleet.east_m, fleet.north_m, fleet.soc, fleet.usable_capacity_wh, fleet.alt_m))[
-            :, free_idx
-        ]
-        fe, fn, soc, cap_wh, alt = fl
-        fl_l = fl.tolist()
-        cap_j = cap_wh * J_PER_WH
-        air_f = alt > 0.0
-        climb_s = np.maximum(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
-        climb_j = climb_s * c.climb_w
-        base = OWN_DIM_BASE + cfg.id_width
-        free_list = free_idx.tolist()
-        fe_c = fe[:, None]
-        fn_c = fn[:, None]
-        # Every free vehicle to every task and station, at cruise and at maximum airspeed.
-        legs, dist_all = _leg_times(
-            fl[:2, :, None], tab[:, :2].T[:, None, :], (c.cruise_airspeed_m_s, c.max_airspeed_m_s), we, wn
-        )
-        start_s = (now + climb_s)[:, None]
-        arrive_all = start_s + legs[0]
-        energy_all = climb_j[:, None] + legs[0] * c.cruise_w  # climb and cruise there
-        any_air = bool(air_f.any())
-        finite = np.isfinite(legs)
-        avail_j = np.maximum(0.0, soc - cfg.reserve_soc) * cap_j
-        keep_hold = True  # no free vehicle lost its hold action to the shield
+@dataclass(frozen=True, slots=True)
+class _FreeLegs:
+    """The free vehicles (`idx` in the fleet) and their legs to every destination of the
+    table, at cruise (`legs[0]`) and at maximum airspeed (`legs[1]`)."""
 
-        # ---- tasks ----
+    idx: IntpArray
+    rows: list[int]  # `idx` as ints
+    east_m: FloatArray
+    north_m: FloatArray
+    soc: FloatArray
+    cap_j: FloatArray
+    airborne: BoolArray
+    columns: list[list[float]]  # east, north, soc, capacity (Wh), altitude: as floats
+    start_s: FloatArray  # [F, 1]: when each reaches cruise altitude
+    legs: FloatArray  # [2, F, D]
+    dist_m: FloatArray  # [F, D]
+    arrive_s: FloatArray  # [F, D] at cruise
+    energy_j: FloatArray  # [F, D]: climb and cruise there
+    finite: BoolArray  # [2, F, D]
+    avail_j: FloatArray  # [F]: above the reserve
+    base: int  # the first task-slot column
+
+
+def _free_legs(
+    snap: FleetSnapshot, c: SpecCosts, cfg: FeatureConfig, free_idx: IntpArray, tab: FloatArray
+) -> _FreeLegs:
+    fleet = snap.fleet
+    fl = np.array((fleet.east_m, fleet.north_m, fleet.soc, fleet.usable_capacity_wh, fleet.alt_m))[
+        :, free_idx
+    ]
+    fe, fn, soc, cap_wh, alt = fl
+    cap_j = cap_wh * J_PER_WH
+    climb_s = np.maximum(0.0, c.cruise_alt_m - alt) / c.climb_rate_m_s
+    climb_j = climb_s * c.climb_w
+    # Every free vehicle to every task and station, at cruise and at maximum airspeed.
+    legs, dist_all = _leg_times(
+        fl[:2, :, None],
+        tab[:, :2].T[:, None, :],
+        (c.cruise_airspeed_m_s, c.max_airspeed_m_s),
+        snap.wind_east_m_s,
+        snap.wind_north_m_s,
+    )
+    start_s = (snap.time_s + climb_s)[:, None]
+    return _FreeLegs(
+        idx=free_idx,
+        rows=free_idx.tolist(),
+        east_m=fe,
+        north_m=fn,
+        soc=soc,
+        cap_j=cap_j,
+        airborne=alt > 0.0,
+        columns=fl.tolist(),
+        start_s=start_s,
+        legs=legs,
+        dist_m=dist_all,
+        arrive_s=start_s + legs[0],
+        energy_j=climb_j[:, None] + legs[0] * c.cruise_w,
+        finite=np.isfinite(legs),
+        avail_j=np.maximum(0.0, soc - cfg.reserve_soc) * cap_j,
+        base=OWN_DIM_BASE + cfg.id_width,
+    )
+
+
+def featurize(snap: FleetSnapshot, cfg: FeatureConfig) -> Observation:
+    """The observation of every agent, the availability masks and the mixer's state
+    (module docstring): the destinations' table, each agent's own state, then, for the free
+    vehicles, the task slots and the station slots (with the safety shield)."""
+    c = spec_costs(snap.spec)
+    fleet = snap.fleet
+    n = len(fleet)
+    status = fleet.status
+    if _LOST in status:
+        alive = np.array([s is not _LOST for s in status], dtype=np.bool_)
+        free = fleet.free & alive
+    else:
+        free = fleet.free.copy()
+    free_idx = free.nonzero()[0]
+    open_tasks = [t for t in snap.tasks if t.assigned_to is None]
+    n_open = len(open_tasks)
+    dest = _destinations(open_tasks, snap.stations)
+    out = _Slots(
+        obs=_obs_template(n, cfg.obs_dim, cfg.id_width).copy(),
+        avail=np.zeros((n, cfg.n_actions), dtype=np.bool_),
+        slot_eta=_inf_template(n, cfg.k_tasks).copy(),
+        task_slots=[(None,) * cfg.k_tasks] * n,
+        station_slots=[(None,) * cfg.m_stations] * n,
+    )
+    _own_state(out.obs, snap, free, n_open, free_idx.size)
+    out.avail[:, cfg.continue_action] = ~free
+    out.avail[:, cfg.hold_action] = free
+    if free_idx.size:
+        fl = _free_legs(snap, c, cfg, free_idx, dest.tab)
         if n_open:
-            tk = tab[:n_open]
-            exit_j = _exit_j(rows[:n_open], tuple(st_xy), c, we, wn)
-            deadline, service = tk[:, 2], tk[:, 4]
-            fast_s = legs[1, :, :n_open]
-            arrival = arrive_all[:, :n_open]
-            flyable = finite[0, :, :n_open] & finite[1, :, :n_open]
-            travel_j = energy_all[:, :n_open] * cfg.energy_margin
-            stay_s, stay_j = c.service_costs(
-                service, np.fromiter((t.service_landed for t in open_tasks), np.bool_, n_open)
-            )
-            need_j = travel_j + (stay_j + exit_j) * cfg.energy_margin
-            if cfg.masking:
-                on_time = start_s + fast_s + stay_s <= deadline
-                reach = need_j <= avail_j[:, None]
-                arrive_ok = soc[:, None] - travel_j / cap_j[:, None] >= cfg.arrival_soc_floor
-                feasible = on_time & reach & arrive_ok & flyable
-            else:
-                feasible = flyable
-            key = np.where(flyable, np.where(feasible, arrival, arrival + 1e7), np.inf)
-            n_take = min(k_slots, n_open)
-            top = key.argsort(axis=1, kind="stable")[:, :n_take]
-            flat = top + _row_offsets(n_free, n_open)
-            ids: list[str | None] = [t.id for t in open_tasks]
-            if n_free * n_take <= _SMALL_PAIRS:
-                sel_rank: list[list[int]] | None = None
-                if n_free > 1:
-                    # Rank of this vehicle among the free ones by arrival at each task (0: first there).
-                    order = np.where(flyable, arrival, np.inf).argsort(axis=0, kind="stable")
-                    sel_rank = order.argsort(axis=0).take(flat).tolist()  # the inverse permutation
-                _task_slots_small(
-                    cfg,
-                    now,
-                    obs,
-                    avail,
-                    slot_eta,
-                    task_slots,
-                    free_list,
-                    ids,
-                    base,
-                    key.take(flat).tolist(),
-                    arrival.take(flat).tolist(),
-                    dist_all[:, :n_open].take(flat).tolist(),
-                    need_j.take(flat).tolist(),
-                    feasible.take(flat).tolist(),
-                    tk[top].tolist(),
-                    top.tolist(),
-                    sel_rank,
-                    fl_l,
-                    avail_j.tolist(),
-                )
-            else:
-                sel_ok = np.isfinite(key.take(flat))
-                sel_arr = arrival.take(flat)
-                g_e, g_n, g_dl, g_rel, g_sv, g_pr = tk[top].transpose(2, 0, 1)  # [F, K'] each
-                columns: list[NDArray[Any]] = [
-                    sel_ok,
-                    g_e - fe_c,
-                    g_n - fn_c,
-                    dist_all[:, :n_open].take(flat),
-                    np.minimum(np.where(sel_ok, sel_arr - now, 0.0), 3 * TIME_SCALE_S),
-                    np.where(sel_ok, g_dl - sel_arr - g_sv, 0.0),
-                    need_j.take(flat) / np.maximum(avail_j[:, None], 1.0),
-                    g_pr,
-                    (now - g_rel) / np.maximum(g_dl - g_rel, 1e-6),
-                ]
-                if n_free > 1:
-                    # Rank of this vehicle among the free ones by arrival at each task (0: first there).
-                    order = np.where(flyable, arrival, np.inf).argsort(axis=0, kind="stable")
-                    rank = order.argsort(axis=0)  # the inverse permutation, column by column
-                    columns.append(rank.take(flat) / (n_free - 1))
-                n_col = len(columns)  # alone, a vehicle's rank is 0: the column stays zero
-                t_feat = np.zeros((n_free, k_slots, TASK_DIM), dtype=np.float32)
-                tf = t_feat[:, :n_take]
-                tf[:, :, :n_col] = np.clip(
-                    np.array(columns) / _TASK_DIV[:n_col], _TASK_LO[:n_col], _TASK_HI[:n_col]
-                ).transpose(1, 2, 0)
-                tf *= sel_ok[:, :, None]
-                obs[free_idx, base : base + k_slots * TASK_DIM] = t_feat.reshape(n_free, -1)
-                avail[free_idx, :n_take] = feasible.take(flat) & sel_ok
-                slot_eta[free_idx, :n_take] = np.where(sel_ok, sel_arr, np.inf)
-                ids.append(None)
-                pad = (None,) * (k_slots - n_take)
-                pick = ids.__getitem__
-                for vi, row in zip(free_list, np.where(sel_ok, top, n_open).tolist(), strict=True):
-                    task_slots[vi] = (*map(pick, row), *pad)
+            _task_slots(snap, c, cfg, open_tasks, dest, fl, out)
+        if dest.st_ids and not _station_slots(snap, c, cfg, n_open, dest, fl, out):
+            # Never an empty mask: a shielded vehicle with no usable station slot holds.
+            empty = ~out.avail[free_idx].any(axis=1)
+            out.avail[free_idx[empty], cfg.hold_action] = True
+    return Observation(
+        obs=out.obs,
+        avail=out.avail,
+        state=_mixer_state(snap, out.obs, dest, n_open),
+        free=free,
+        task_slots=tuple(out.task_slots),
+        station_slots=tuple(out.station_slots),
+        slot_eta_s=out.slot_eta,
+    )
 
-        # ---- stations ----
-        if n_st:
-            sids = [fleet.station_id[i] for i in free_list]
-            if n_free * n_st <= _SMALL_PAIRS:
-                keep_hold = _station_slots_small(
-                    cfg,
-                    c,
-                    now,
-                    obs,
-                    avail,
-                    station_slots,
-                    free_list,
-                    sids,
-                    st_ids,
-                    tab[n_open:].tolist(),
-                    st_wait.tolist(),
-                    st_big,
-                    arrive_all[:, n_open:].tolist(),
-                    energy_all[:, n_open:].tolist(),
-                    finite[0, :, n_open:].tolist(),
-                    fl_l,
-                    cap_j.tolist(),
-                    base + k_slots * TASK_DIM,
-                )
-            else:
-                arrive_st = arrive_all[:, n_open:] + c.landing_s
-                need_st = (energy_all[:, n_open:] + c.landing_j) * cfg.energy_margin
-                here: BoolArray | None = None  # landed at that station (None: nobody is)
-                if any(sid is not None for sid in sids):
-                    at = (
-                        np.array([[sid == x for x in st_ids] for sid in sids], dtype=np.bool_)
-                        > air_f[:, None]
-                    )
-                    if at.any():
-                        here = at
-                        arrive_st = np.where(at, now, arrive_st)
-                        need_st = np.where(at, 0.0, need_st)
-                wait = np.maximum(0.0, st_wait - arrive_st)
-                if st_big:
-                    wait[:, st_big] = _BIG_WAIT_S
-                # Algorithm 1's safety shield lifted to the macro level: an airborne vehicle that
-                # could not hover through one more hold and still reach a station above the
-                # reserve may not hold or take a task; it must go to charge.
-                if cfg.masking and any_air:
-                    hold_j = cfg.hold_s * c.hover_w * cfg.energy_margin
-                    spare_j = (soc - cfg.reserve_soc) * cap_j - np.minimum.reduce(need_st, axis=1) - hold_j
-                    must_charge = air_f & (spare_j < 0.0)
-                    if must_charge.any():
-                        shielded = free_idx[must_charge]
-                        avail[shielded, : cfg.k_tasks] = False
-                        avail[shielded, cfg.hold_action] = False
-                        keep_hold = False
-                if cfg.masking:
-                    usable = (need_st <= (soc * cap_j)[:, None]) & finite[0, :, n_open:]
-                else:
-                    usable = finite[0, :, n_open:].copy()
-                if here is not None:
-                    usable &= ~(here & (soc[:, None] >= cfg.charge_target_soc - 0.01))
-                # Nothing reachable and airborne: the nearest station stays open, a last resort.
-                if any_air:
-                    stranded = air_f > usable.any(axis=1)
-                    if stranded.any():
-                        nearest = np.where(np.isfinite(arrive_st), arrive_st, np.inf).argmin(axis=1)
-                        usable[stranded, nearest[stranded]] = True
-                key_st = np.where(usable, arrive_st + wait, 1e9 + arrive_st)
-                m_take = min(m_slots, n_st)
-                top_st = key_st.argsort(axis=1, kind="stable")[:, :m_take]
-                flat_st = top_st + _row_offsets(n_free, n_st)
-                sel_usable = usable.take(flat_st)
-                gs_e, gs_n, gs_q, gs_f = tab[n_open + top_st, :4].transpose(2, 0, 1)  # [F, M'] each
-                numer_st = np.array(
-                    (
-                        gs_e - fe_c,
-                        gs_n - fn_c,
-                        np.minimum(arrive_st.take(flat_st) - now, 3 * TIME_SCALE_S),
-                        np.minimum(wait.take(flat_st), 3 * TIME_SCALE_S),
-                        gs_q,
-                        gs_f,
-                        sel_usable,
-                    )
-                )
-                s_feat = np.zeros((n_free, m_slots, STATION_DIM), dtype=np.float32)
-                s_feat[:, :m_take, 0] = 1.0
-                s_feat[:, :m_take, 1:] = (numer_st / _STATION_DIV).transpose(1, 2, 0)
-                off = base + k_slots * TASK_DIM
-                obs[free_idx, off : off + m_slots * STATION_DIM] = s_feat.reshape(n_free, -1)
-                avail[free_idx, k_slots : k_slots + m_take] = sel_usable
-                pad_st = (None,) * (m_slots - m_take)
-                pick_st = st_ids.__getitem__
-                for vi, row in zip(free_list, top_st.tolist(), strict=True):
-                    station_slots[vi] = (*map(pick_st, row), *pad_st)
-            if not keep_hold:
-                # Never an empty mask: a shielded vehicle with no usable station slot holds.
-                empty = ~avail[free_idx].any(axis=1)
-                avail[free_idx[empty], cfg.hold_action] = True
 
-    # The mixer's state, as `global_state` computes it, from the columns already written.
-    st_tail += (
+def _task_slots(
+    snap: FleetSnapshot,
+    c: SpecCosts,
+    cfg: FeatureConfig,
+    open_tasks: list[TaskView],
+    dest: _Destinations,
+    fl: _FreeLegs,
+    out: _Slots,
+) -> None:
+    """The K task slots of every free vehicle: its K soonest-arriving open tasks (feasible
+    ones first, under masking), their features and availability."""
+    n_open = len(open_tasks)
+    n_free = fl.idx.size
+    now = snap.time_s
+    tk = dest.tab[:n_open]
+    exit_j = _exit_j(dest.rows[:n_open], dest.st_xy, c, snap.wind_east_m_s, snap.wind_north_m_s)
+    deadline, service = tk[:, 2], tk[:, 4]
+    fast_s = fl.legs[1, :, :n_open]
+    arrival = fl.arrive_s[:, :n_open]
+    flyable = fl.finite[0, :, :n_open] & fl.finite[1, :, :n_open]
+    travel_j = fl.energy_j[:, :n_open] * cfg.energy_margin
+    stay_s, stay_j = c.service_costs(
+        service, np.fromiter((t.service_landed for t in open_tasks), np.bool_, n_open)
+    )
+    need_j = travel_j + (stay_j + exit_j) * cfg.energy_margin
+    if cfg.masking:
+        on_time = fl.start_s + fast_s + stay_s <= deadline
+        reach = need_j <= fl.avail_j[:, None]
+        arrive_ok = fl.soc[:, None] - travel_j / fl.cap_j[:, None] >= cfg.arrival_soc_floor
+        feasible = on_time & reach & arrive_ok & flyable
+    else:
+        feasible = flyable
+    key = np.where(flyable, np.where(feasible, arrival, arrival + 1e7), np.inf)
+    n_take = min(cfg.k_tasks, n_open)
+    top = key.argsort(axis=1, kind="stable")[:, :n_take]
+    flat = top + _row_offsets(n_free, n_open)
+    ids: list[str | None] = [t.id for t in open_tasks]
+    if n_free * n_take <= _SMALL_PAIRS:
+        sel_rank: list[list[int]] | None = None
+        if n_free > 1:
+            # Rank of this vehicle among the free ones by arrival at each task (0: first there).
+            order = np.where(flyable, arrival, np.inf).argsort(axis=0, kind="stable")
+            sel_rank = order.argsort(axis=0).take(flat).tolist()  # the inverse permutation
+        _task_slots_small(
+            cfg,
+            now,
+            out.obs,
+            out.avail,
+            out.slot_eta,
+            out.task_slots,
+            fl.rows,
+            ids,
+            fl.base,
+            key.take(flat).tolist(),
+            arrival.take(flat).tolist(),
+            fl.dist_m[:, :n_open].take(flat).tolist(),
+            need_j.take(flat).tolist(),
+            feasible.take(flat).tolist(),
+            tk[top].tolist(),
+            top.tolist(),
+            sel_rank,
+            fl.columns,
+            fl.avail_j.tolist(),
+        )
+        return
+    _write_task_slots(cfg, now, tk, top, flat, key, arrival, flyable, feasible, need_j, ids, fl, out)
+
+
+def _write_task_slots(
+    cfg: FeatureConfig,
+    now: float,
+    tk: FloatArray,
+    top: IntpArray,
+    flat: IntpArray,
+    key: FloatArray,
+    arrival: FloatArray,
+    flyable: BoolArray,
+    feasible: BoolArray,
+    need_j: FloatArray,
+    ids: list[str | None],
+    fl: _FreeLegs,
+    out: _Slots,
+) -> None:
+    """Each free vehicle's K' = `top.shape[1]` soonest tasks into its slots, in numpy (the
+    many-pairs path; `_task_slots_small` is the same in plain floats)."""
+    n_free, n_open, n_take = fl.idx.size, len(ids), top.shape[1]
+    sel_ok = np.isfinite(key.take(flat))
+    sel_arr = arrival.take(flat)
+    g_e, g_n, g_dl, g_rel, g_sv, g_pr = tk[top].transpose(2, 0, 1)  # [F, K'] each
+    columns: list[NDArray[Any]] = [
+        sel_ok,
+        g_e - fl.east_m[:, None],
+        g_n - fl.north_m[:, None],
+        fl.dist_m[:, :n_open].take(flat),
+        np.minimum(np.where(sel_ok, sel_arr - now, 0.0), 3 * TIME_SCALE_S),
+        np.where(sel_ok, g_dl - sel_arr - g_sv, 0.0),
+        need_j.take(flat) / np.maximum(fl.avail_j[:, None], 1.0),
+        g_pr,
+        (now - g_rel) / np.maximum(g_dl - g_rel, 1e-6),
+    ]
+    if n_free > 1:
+        # Rank of this vehicle among the free ones by arrival at each task (0: first there).
+        order = np.where(flyable, arrival, np.inf).argsort(axis=0, kind="stable")
+        rank = order.argsort(axis=0)  # the inverse permutation, column by column
+        columns.append(rank.take(flat) / (n_free - 1))
+    n_col = len(columns)  # alone, a vehicle's rank is 0: the column stays zero
+    t_feat = np.zeros((n_free, cfg.k_tasks, TASK_DIM), dtype=np.float32)
+    tf = t_feat[:, :n_take]
+    tf[:, :, :n_col] = np.clip(
+        np.array(columns) / _TASK_DIV[:n_col], _TASK_LO[:n_col], _TASK_HI[:n_col]
+    ).transpose(1, 2, 0)
+    tf *= sel_ok[:, :, None]
+    out.obs[fl.idx, fl.base : fl.base + cfg.k_tasks * TASK_DIM] = t_feat.reshape(n_free, -1)
+    out.avail[fl.idx, :n_take] = feasible.take(flat) & sel_ok
+    out.slot_eta[fl.idx, :n_take] = np.where(sel_ok, sel_arr, np.inf)
+    ids.append(None)
+    pad = (None,) * (cfg.k_tasks - n_take)
+    pick = ids.__getitem__
+    for vi, row in zip(fl.rows, np.where(sel_ok, top, n_open).tolist(), strict=True):
+        out.task_slots[vi] = (*map(pick, row), *pad)
+
+
+def _station_slots(
+    snap: FleetSnapshot,
+    c: SpecCosts,
+    cfg: FeatureConfig,
+    n_open: int,
+    dest: _Destinations,
+    fl: _FreeLegs,
+    out: _Slots,
+) -> bool:
+    """The M station slots of every free vehicle (soonest arrival plus pad wait, usable ones
+    first) and the safety shield. Returns False when the shield took some vehicle's hold
+    action away."""
+    fleet = snap.fleet
+    sids = [fleet.station_id[i] for i in fl.rows]
+    n_free, n_st = fl.idx.size, len(dest.st_ids)
+    if n_free * n_st <= _SMALL_PAIRS:
+        return _station_slots_small(
+            cfg,
+            c,
+            snap.time_s,
+            out.obs,
+            out.avail,
+            out.station_slots,
+            fl.rows,
+            sids,
+            dest.st_ids,
+            dest.tab[n_open:].tolist(),
+            dest.st_wait.tolist(),
+            dest.st_big,
+            fl.arrive_s[:, n_open:].tolist(),
+            fl.energy_j[:, n_open:].tolist(),
+            fl.finite[0, :, n_open:].tolist(),
+            fl.columns,
+            fl.cap_j.tolist(),
+            fl.base + cfg.k_tasks * TASK_DIM,
+        )
+    now = snap.time_s
+    keep_hold = True
+    arrive_st = fl.arrive_s[:, n_open:] + c.landing_s
+    need_st = (fl.energy_j[:, n_open:] + c.landing_j) * cfg.energy_margin
+    here: BoolArray | None = None  # landed at that station (None: nobody is)
+    if any(sid is not None for sid in sids):
+        at = (
+            np.array([[sid == x for x in dest.st_ids] for sid in sids], dtype=np.bool_) > fl.airborne[:, None]
+        )
+        if at.any():
+            here = at
+            arrive_st = np.where(at, now, arrive_st)
+            need_st = np.where(at, 0.0, need_st)
+    wait = np.maximum(0.0, dest.st_wait - arrive_st)
+    if dest.st_big:
+        wait[:, dest.st_big] = _BIG_WAIT_S
+    any_air = bool(fl.airborne.any())
+    # Algorithm 1's safety shield lifted to the macro level: an airborne vehicle that
+    # could not hover through one more hold and still reach a station above the
+    # reserve may not hold or take a task; it must go to charge.
+    if cfg.masking and any_air:
+        hold_j = cfg.hold_s * c.hover_w * cfg.energy_margin
+        spare_j = (fl.soc - cfg.reserve_soc) * fl.cap_j - np.minimum.reduce(need_st, axis=1) - hold_j
+        must_charge = fl.airborne & (spare_j < 0.0)
+        if must_charge.any():
+            shielded = fl.idx[must_charge]
+            out.avail[shielded, : cfg.k_tasks] = False
+            out.avail[shielded, cfg.hold_action] = False
+            keep_hold = False
+    if cfg.masking:
+        usable = (need_st <= (fl.soc * fl.cap_j)[:, None]) & fl.finite[0, :, n_open:]
+    else:
+        usable = fl.finite[0, :, n_open:].copy()
+    if here is not None:
+        usable &= ~(here & (fl.soc[:, None] >= cfg.charge_target_soc - 0.01))
+    # Nothing reachable and airborne: the nearest station stays open, a last resort.
+    if any_air:
+        stranded = fl.airborne > usable.any(axis=1)
+        if stranded.any():
+            nearest = np.where(np.isfinite(arrive_st), arrive_st, np.inf).argmin(axis=1)
+            usable[stranded, nearest[stranded]] = True
+    _write_station_slots(cfg, now, n_open, dest, fl, out, arrive_st, wait, usable)
+    return keep_hold
+
+
+def _write_station_slots(
+    cfg: FeatureConfig,
+    now: float,
+    n_open: int,
+    dest: _Destinations,
+    fl: _FreeLegs,
+    out: _Slots,
+    arrive_st: FloatArray,
+    wait: FloatArray,
+    usable: BoolArray,
+) -> None:
+    """Each free vehicle's M best stations (arrival plus wait, usable first) into its slots."""
+    n_free, n_st, m_slots = fl.idx.size, len(dest.st_ids), cfg.m_stations
+    key_st = np.where(usable, arrive_st + wait, 1e9 + arrive_st)
+    m_take = min(m_slots, n_st)
+    top_st = key_st.argsort(axis=1, kind="stable")[:, :m_take]
+    flat_st = top_st + _row_offsets(n_free, n_st)
+    sel_usable = usable.take(flat_st)
+    gs_e, gs_n, gs_q, gs_f = dest.tab[n_open + top_st, :4].transpose(2, 0, 1)  # [F, M'] each
+    numer_st = np.array(
+        (
+            gs_e - fl.east_m[:, None],
+            gs_n - fl.north_m[:, None],
+            np.minimum(arrive_st.take(flat_st) - now, 3 * TIME_SCALE_S),
+            np.minimum(wait.take(flat_st), 3 * TIME_SCALE_S),
+            gs_q,
+            gs_f,
+            sel_usable,
+        )
+    )
+    s_feat = np.zeros((n_free, m_slots, STATION_DIM), dtype=np.float32)
+    s_feat[:, :m_take, 0] = 1.0
+    s_feat[:, :m_take, 1:] = (numer_st / _STATION_DIV).transpose(1, 2, 0)
+    off = fl.base + cfg.k_tasks * TASK_DIM
+    out.obs[fl.idx, off : off + m_slots * STATION_DIM] = s_feat.reshape(n_free, -1)
+    out.avail[fl.idx, cfg.k_tasks : cfg.k_tasks + m_take] = sel_usable
+    pad_st = (None,) * (m_slots - m_take)
+    pick_st = dest.st_ids.__getitem__
+    for vi, row in zip(fl.rows, top_st.tolist(), strict=True):
+        out.station_slots[vi] = (*map(pick_st, row), *pad_st)
+
+
+def _mixer_state(snap: FleetSnapshot, obs: F32, dest: _Destinations, n_open: int) -> F32:
+    """The mixer's state, as `global_state` computes it, from the columns already written."""
+    n = len(snap.fleet)
+    now = snap.time_s
+    tail = (
+        *dest.st_tail,
         now / CLOCK_SCALE_S,
         n_open / max(n, 1),
         (len(snap.tasks) - n_open) / max(n, 1),
-        ((float(tab[:n_open, 2].min()) - now) / TIME_SCALE_S) if n_open else 3.0,
+        ((float(dest.tab[:n_open, 2].min()) - now) / TIME_SCALE_S) if n_open else 3.0,
     )
-    state = np.concatenate((obs[:, _STATE_COLUMNS].reshape(-1), np.array(st_tail, dtype=np.float32)))
-    return Observation(
-        obs=obs,
-        avail=avail,
-        state=state,
-        free=free,
-        task_slots=tuple(task_slots),
-        station_slots=tuple(station_slots),
-        slot_eta_s=slot_eta,
-    )
+    return np.concatenate((obs[:, _STATE_COLUMNS].reshape(-1), np.array(tail, dtype=np.float32)))
 
 
 def global_state(snap: FleetSnapshot, free: BoolArray, airborne: BoolArray, busy_kind: F32) -> F32:
