@@ -24,11 +24,11 @@ tests/test_features_equivalence.py (same forward), for a before/after in one run
 `--clock cpu` times with the thread's CPU clock instead of the wall clock, which
 a machine shared with other work disturbs less.
 
-`--blas-threads` times the AH-SMDP forward pass and `decide()` twice per snapshot,
-interleaved: with the BLAS library's default thread count (what a process got before
+`--blas-threads` then times the AH-SMDP forward pass and `decide()` over the snapshots
+with the BLAS library's default thread count (what a process got before
 `policies.threads.limit_blas_threads`) and with the one thread the inference entry points
-now set; a before/after in one run, reported as medians and their ratio
-(docs/operations.md, "One BLAS thread at inference").
+now set, in alternating whole passes (`--repeats` of each); a before/after in one run,
+reported as medians, p99 and their ratio (docs/operations.md, "One BLAS thread at inference").
 
 `--baselines SPEC …` (or `--baselines all`: every registered policy that loads) also
 times each named policy's `decide()` on the same snapshots, in episode order, one
@@ -279,8 +279,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def time_blas_threads(
     args: argparse.Namespace, snapshots: list[FleetSnapshot], clock: Callable[[], float]
 ) -> dict[str, float]:
-    """The forward pass and `decide()` with the default BLAS threads and with one, interleaved
-    snapshot by snapshot (each setting its own policy, so each carries its own GRU state)."""
+    """The forward pass and `decide()` with the default BLAS threads and with one, in
+    alternating passes over the snapshots (each setting its own policy and GRU state)."""
     from threadpoolctl import ThreadpoolController
 
     from policies.threads import INFERENCE_BLAS_THREADS, blas_threads
@@ -298,22 +298,24 @@ def time_blas_threads(
                 policies[key].decide(snap)
     gc.collect()
     for _ in range(args.repeats):
-        hidden = {k: np.zeros((args.n, p.agent.hidden_dim), dtype=np.float32) for k, p in policies.items()}
-        for p in policies.values():
-            p.reset(args.seed)
-        for snap in snapshots:
-            obs = featurize(snap, fcfg)
-            for key, threads in settings.items():
-                with controller.limit(limits=threads, user_api="blas"):
+        # Whole passes, the settings alternating: within a pass the thread pool behaves as in a
+        # process that keeps one setting (switching it per call would disturb its threads).
+        for key, threads in settings.items():
+            policy = policies[key]
+            policy.reset(args.seed)
+            hidden = np.zeros((args.n, policy.agent.hidden_dim), dtype=np.float32)
+            with controller.limit(limits=threads, user_api="blas"):
+                for snap in snapshots:
+                    obs = featurize(snap, fcfg)
                     t0 = clock()
-                    _, hidden[key] = policies[key].agent.forward(obs.obs, hidden[key])
+                    _, hidden = policy.agent.forward(obs.obs, hidden)
                     t1 = clock()
-                    policies[key].decide(snap)
+                    policy.decide(snap)
                     t2 = clock()
-                stats.add(f"forward_{key}", t1 - t0)
-                stats.add(f"decide_{key}", t2 - t1)
+                    stats.add(f"forward_{key}", t1 - t0)
+                    stats.add(f"decide_{key}", t2 - t1)
     out: dict[str, float] = {"blas_threads_default": default, "blas_threads_one": settings["one"]}
-    print(f"\n  BLAS threads: default {default} vs {settings['one']} (interleaved, {args.clock} clock)")
+    print(f"\n  BLAS threads: default {default} vs {settings['one']} (alternate passes, {args.clock} clock)")
     print(f"  {'per decision':<26} {'median ms':>10} {'p99 ms':>10} {'mean ms':>10}")
     for stage in ("forward", "decide"):
         for key, threads in settings.items():
@@ -324,9 +326,9 @@ def time_blas_threads(
                 f"  {label:<26} {summary['median_ms']:>10.3f} {summary['p99_ms']:>10.3f} "
                 f"{summary['mean_ms']:>10.3f}"
             )
-        ratio = out[f"{stage}_default_median_ms"] / out[f"{stage}_one_median_ms"]
-        out[f"{stage}_default_over_one_median"] = round(ratio, 2)
-        print(f"  {stage}: default / one thread, median: {ratio:.2f}x")
+        ratios = {m: out[f"{stage}_default_{m}_ms"] / out[f"{stage}_one_{m}_ms"] for m in ("median", "p99")}
+        out.update({f"{stage}_default_over_one_{m}": round(r, 2) for m, r in ratios.items()})
+        print(f"  {stage}: default / one thread: median {ratios['median']:.2f}x, p99 {ratios['p99']:.2f}x")
     return out
 
 
@@ -388,7 +390,7 @@ def main() -> None:
     parser.add_argument(
         "--blas-threads",
         action="store_true",
-        help="also time forward and decide() with the default BLAS threads and with one, interleaved",
+        help="also time forward and decide() with the default BLAS threads and with one, alternating",
     )
     args = parser.parse_args()
     print(json.dumps(run(args)))
