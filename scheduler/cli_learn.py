@@ -21,6 +21,7 @@ from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
     Progress,
+    TaskID,
     TextColumn,
     TimeElapsedColumn,
     TimeRemainingColumn,
@@ -197,6 +198,12 @@ def _trainer(config: Any, out_dir: Path, command: str) -> Any:
 
 
 def register(app: typer.Typer, fail: Fail) -> None:
+    """Add `train` and `evaluate` to the main app."""
+    _register_train(app, fail)
+    _register_evaluate(app, fail)
+
+
+def _register_train(app: typer.Typer, fail: Fail) -> None:
     @app.command()
     def train(
         out_dir: Annotated[
@@ -259,8 +266,6 @@ def register(app: typer.Typer, fail: Fail) -> None:
             raise fail(f"{inapplicable} does not apply to --algo {algo}")
         from pydantic import ValidationError
 
-        from policies.ahsmdp.train import TrainingError
-
         try:
             config = _train_config(
                 algo, scenario, n, seed, alignment, episodes,
@@ -270,56 +275,80 @@ def register(app: typer.Typer, fail: Fail) -> None:
             )  # fmt: skip
         except ValidationError as e:
             raise fail(str(e)) from e
-        command = "uavsched " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-        trainer = _trainer(config, out_dir, command)
+        _run_training(config, out_dir, episodes, fail)
+
+
+def _run_training(config: Any, out_dir: Path, episodes: int, fail: Fail) -> None:
+    """Resume or start the trainer of `config` in `out_dir` and train it to `episodes`, with a
+    progress bar; Ctrl-C saves a checkpoint and exits 130."""
+    from policies.ahsmdp.train import TrainingError
+
+    command = "uavsched " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    trainer = _trainer(config, out_dir, command)
+    try:
+        resumed = trainer.resume_if_possible()
+    except (TrainingError, PolicyLoadError) as e:
+        raise fail(str(e)) from e
+    start = trainer.episode
+    if resumed:
+        out.print(f"resuming {out_dir} at episode {start}")
+    progress = Progress(
+        TextColumn("[bold]train[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("return {task.fields[ret]:>8}  completion {task.fields[completion]:>5}"),
+        TextColumn("lost {task.fields[lost]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=out,
+    )
+    with progress:
+        task = progress.add_task("train", total=episodes, completed=start, ret="-", completion="-", lost="-")
         try:
-            resumed = trainer.resume_if_possible()
-        except (TrainingError, PolicyLoadError) as e:
-            raise fail(str(e)) from e
-        if resumed:
-            out.print(f"resuming {out_dir} at episode {trainer.episode}")
-        progress = Progress(
-            TextColumn("[bold]train[/]"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("return {task.fields[ret]:>8}  completion {task.fields[completion]:>5}"),
-            TextColumn("lost {task.fields[lost]}"),
-            TimeElapsedColumn(),
-            TextColumn("ETA"),
-            TimeRemainingColumn(),
-            console=out,
+            trainer.train(_progress_updater(progress, task))
+        except KeyboardInterrupt:
+            progress.stop()
+            trainer.save({})
+            err.print(f"interrupted at episode {trainer.episode}; checkpoint saved in {out_dir}")
+            raise typer.Exit(code=130) from None
+    done = trainer.episode - start
+    if done == 0:
+        out.print(f"trained no episodes: the checkpoint in {out_dir} holds {trainer.episode} already")
+    elif resumed:
+        out.print(
+            f"trained {done} episodes, {start + 1}-{trainer.episode}, {trainer.wall_s:.0f} s of training "
+            f"in all; checkpoint: {out_dir}"
         )
-        with progress:
-            task = progress.add_task(
-                "train", total=episodes, completed=trainer.episode, ret="-", completion="-", lost="-"
-            )
-            window: list[tuple[float, float, int]] = []
+    else:
+        out.print(f"trained {done} episodes in {trainer.wall_s:.0f} s; checkpoint: {out_dir}")
 
-            def on_episode(e: object) -> None:
-                from policies.train_loop import EpisodeLog
 
-                if not isinstance(e, EpisodeLog):
-                    return
-                window.append((e.ret, e.completion_rate, e.vehicles_lost))
-                del window[:-20]
-                k = len(window)
-                progress.update(
-                    task,
-                    advance=1,
-                    ret=f"{sum(w[0] for w in window) / k:.2f}",
-                    completion=f"{sum(w[1] for w in window) / k:.2f}",
-                    lost=f"{sum(w[2] for w in window) / k:.1f}",
-                )
+def _progress_updater(progress: Progress, task: TaskID) -> Callable[[object], None]:
+    """The trainer's per-episode callback: the bar advances and shows the last 20 episodes'
+    mean return, completion and losses."""
+    window: list[tuple[float, float, int]] = []
 
-            try:
-                trainer.train(on_episode)
-            except KeyboardInterrupt:
-                progress.stop()
-                trainer.save({})
-                err.print(f"interrupted at episode {trainer.episode}; checkpoint saved in {out_dir}")
-                raise typer.Exit(code=130) from None
-        out.print(f"trained {trainer.episode} episodes in {trainer.wall_s:.0f} s; checkpoint: {out_dir}")
+    def on_episode(e: object) -> None:
+        from policies.train_loop import EpisodeLog
 
+        if not isinstance(e, EpisodeLog):
+            return
+        window.append((e.ret, e.completion_rate, e.vehicles_lost))
+        del window[:-20]
+        k = len(window)
+        progress.update(
+            task,
+            advance=1,
+            ret=f"{sum(w[0] for w in window) / k:.2f}",
+            completion=f"{sum(w[1] for w in window) / k:.2f}",
+            lost=f"{sum(w[2] for w in window) / k:.1f}",
+        )
+
+    return on_episode
+
+
+def _register_evaluate(app: typer.Typer, fail: Fail) -> None:
     @app.command("evaluate")
     def evaluate_cmd(
         policy: Annotated[str, typer.Option("--policy", help=POLICY_HELP)],

@@ -60,6 +60,9 @@ def test_train_again_with_the_same_options_resumes(trained_dir: Path, tmp_path: 
     result = _invoke(["train", "--out", str(out), "--episodes", "3", "--scenario", "baseline", "--n", "3"])
     assert result.exit_code == 0, (result.output, result.exception)
     assert "resuming" in result.stdout
+    # Already at --episodes: it says it trained none (not "trained 3 episodes").
+    assert "trained no episodes" in result.stdout
+    assert "trained 3 episodes" not in result.stdout
     assert load_manifest(out).episodes_trained == 3
     # Other options on the same directory: refused with the reason, exit 2.
     _usage_error(
