@@ -94,8 +94,8 @@ def build(side: str, rev: str | None, work: Path) -> Side:
         _sources_of_work_tree(src)
     else:
         _sources_of_revision(rev, src)
-    _run(sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
-         "--wheel-dir", dist, src)  # fmt: skip
+    # Built as a user builds it: in pip's isolated environment, with pyproject's build-system.
+    _run(sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--wheel-dir", dist, src)
     wheel = next(dist.glob("uavsched-*.whl"))
     _run(sys.executable, "-m", "venv", venv)
     result = Side(side, venv)
