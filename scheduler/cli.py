@@ -142,6 +142,11 @@ class EvrptwRelease(StrEnum):
     zero = "zero"
 
 
+class EvrptwFleet(StrEnum):
+    best_known = "best-known"
+    demand = "demand"
+
+
 @scenario_app.command("import-evrptw")
 def scenario_import(
     path: Annotated[Path, typer.Argument(help="E-VRPTW instance (Schneider et al. 2014 format).")],
@@ -157,14 +162,33 @@ def scenario_import(
     ] = EvrptwService.landed,
     release: Annotated[
         EvrptwRelease,
-        typer.Option("--release", help="ready: tasks appear at their ReadyTime; zero: all known at t = 0."),
-    ] = EvrptwRelease.ready,
+        typer.Option(
+            "--release",
+            help="zero: every customer known at t = 0, the static instance as published; "
+            "ready: each appears at its ReadyTime (the dynamic variant).",
+        ),
+    ] = EvrptwRelease.zero,
+    fleet: Annotated[
+        EvrptwFleet,
+        typer.Option(
+            "--fleet",
+            help="Without --n: best-known: the best-known solution's vehicles (bks.csv beside the "
+            "instance; else as demand); demand: ceil(total demand / C).",
+        ),
+    ] = EvrptwFleet.best_known,
 ) -> None:
-    """Convert an E-VRPTW text instance into a scenario file (scaling in docs/scenarios.md)."""
+    """Convert an E-VRPTW text instance into a scenario file (scaling in docs/scenarios.md). The
+    defaults are the benchmark as published: every customer known at the start, flown by the
+    best-known solution's fleet."""
+    from mock_vehicle.scenarios.evrptw import fleet_size, read_evrptw
+
     if not path.is_file():
         raise _fail(f"{path}: no such file")
     try:
-        scenario = import_evrptw(path, n_vehicles=n, service=service.value, release=release.value)
+        scenario = import_evrptw(
+            path, n_vehicles=n, service=service.value, release=release.value, fleet=fleet.value
+        )
+        origin = "--n" if n is not None else fleet_size(read_evrptw(path), fleet.value)[1]
     except (ScenarioError, ValueError) as e:
         raise _fail(str(e)) from e
     try:
@@ -173,7 +197,7 @@ def scenario_import(
         raise _fail(f"{output}: cannot write scenario file: {e.strerror or e}") from e
     out.print(
         f"wrote {escape(str(output))}: {len(scenario.tasks)} tasks, {len(scenario.stations)} stations, "
-        f"{scenario.n_vehicles} vehicles",
+        f"{scenario.n_vehicles} vehicles ({escape(origin)}), release {release.value}",
         highlight=False,
     )
 

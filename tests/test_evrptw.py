@@ -17,6 +17,8 @@ from mock_vehicle.scenarios import (
     Scenario,
     ScenarioError,
     VehicleSpec,
+    best_known_fleet,
+    fleet_size,
     import_evrptw,
     parse_evrptw,
     read_evrptw,
@@ -130,7 +132,7 @@ def test_metres_per_unit_override_and_margin() -> None:
 @pytest.mark.parametrize("text_source", [True, False], ids=["small-v2", "sample"])
 def test_time_scaling_preserves_travel_time_to_window_ratio(text_source: bool) -> None:
     instance = parse_evrptw(SMALL) if text_source else read_evrptw(sample_instance_path())
-    scenario = import_evrptw(instance, service="hover")
+    scenario = import_evrptw(instance, service="hover", release="ready")
     spec = scenario.fleet.spec
     depot_node = instance.depot
     depot = scenario.stations[0]
@@ -163,7 +165,7 @@ def test_seconds_per_unit_formula() -> None:
 
 def test_deadline_is_due_plus_service() -> None:
     instance = parse_evrptw(SMALL)
-    scenario = import_evrptw(instance, service="hover")
+    scenario = import_evrptw(instance, service="hover", release="ready")
     spu = evrptw_scaling(instance, scenario.fleet.spec, service="hover").seconds_per_unit
     for customer, task in zip(instance.customers, scenario.tasks, strict=True):
         assert task.deadline_s == pytest.approx((customer.due_date + customer.service_time) * spu)
@@ -175,8 +177,11 @@ def test_deadline_is_due_plus_service() -> None:
 
 
 def test_release_zero() -> None:
-    ready = import_evrptw(SMALL)
+    ready = import_evrptw(SMALL, release="ready")
     zero = import_evrptw(SMALL, release="zero")
+    assert [t.release_s for t in import_evrptw(SMALL).tasks] == [0.0, 0.0]  # the default: static
+    spu = evrptw_scaling(parse_evrptw(SMALL), VehicleSpec()).seconds_per_unit
+    assert [t.release_s for t in ready.tasks] == pytest.approx([20.0 * spu, 0.0])  # the ReadyTimes
     assert all(t.release_s == 0.0 for t in zero.tasks)
     assert [t.deadline_s for t in zero.tasks] == [t.deadline_s for t in ready.tasks]
 
@@ -357,3 +362,52 @@ def test_all_nodes_at_one_point_needs_a_scale() -> None:
         import_evrptw(text)
     scenario = import_evrptw(text, metres_per_unit=10.0, service="hover")
     assert scenario.area.width_m == pytest.approx(200.0)
+
+
+def _with_bks(tmp_path: Path, text: str, rows: str) -> Path:
+    """`text` as tmp_path/mine.txt, with a bks.csv beside it holding `rows`."""
+    path = tmp_path / "mine.txt"
+    path.write_text(text, encoding="utf-8")
+    (tmp_path / "bks.csv").write_text(
+        "instance,vehicles,distance,reference,read_from\n" + rows, encoding="utf-8"
+    )
+    return path
+
+
+def test_default_fleet_is_the_best_known_solutions(tmp_path: Path) -> None:
+    path = _with_bks(tmp_path, SMALL, "other,9,1.0,x,y\nmine,4,100.0,x,y\n")
+    assert best_known_fleet(read_evrptw(path)) == 4
+    assert import_evrptw(path).n_vehicles == 4
+    assert fleet_size(read_evrptw(path)) == (4, "the best-known solution's fleet (bks.csv)")
+    # The demand rule on request, and --n over both.
+    assert import_evrptw(path, fleet="demand").n_vehicles == 2
+    assert import_evrptw(path, n_vehicles=7).n_vehicles == 7
+
+
+def test_an_instance_not_in_bks_falls_back_to_the_demand_fleet(tmp_path: Path) -> None:
+    path = _with_bks(tmp_path, SMALL, "other,9,1.0,x,y\n")
+    assert best_known_fleet(read_evrptw(path)) is None
+    assert import_evrptw(path).n_vehicles == 2  # ceil(110 / 100)
+    assert best_known_fleet(parse_evrptw(SMALL)) is None  # text: no file, no table
+
+
+def test_a_bad_bks_row_is_a_scenario_error(tmp_path: Path) -> None:
+    path = _with_bks(tmp_path, SMALL, "mine,many,1.0,x,y\n")
+    with pytest.raises(ScenarioError, match="whole number"):
+        import_evrptw(path)
+
+
+def test_unknown_fleet_rule() -> None:
+    with pytest.raises(ValueError, match="fleet must be"):
+        import_evrptw(SMALL, fleet="most")  # type: ignore[arg-type]
+
+
+def test_shipped_r102_21_defaults_to_the_benchmark() -> None:
+    # The issue's case: the best-known solution flies 16 vehicles over the static instance.
+    path = Path(__file__).resolve().parents[1] / "experiments" / "data" / "evrptw" / "r102_21.txt"
+    scenario = import_evrptw(path)
+    assert scenario.n_vehicles == 16
+    assert all(t.release_s == 0.0 for t in scenario.tasks)
+    dynamic = import_evrptw(path, release="ready", fleet="demand")
+    assert dynamic.n_vehicles == 8
+    assert any(t.release_s > 0.0 for t in dynamic.tasks)

@@ -374,7 +374,7 @@ def test_greedy_costs_a_landed_service_as_landing_and_take_off() -> None:
 
 @pytest.mark.parametrize(
     ("args", "service_mode", "zero"),
-    [([], "landed", False), (["--service", "hover", "--release", "zero"], "hover", True)],
+    [([], "landed", True), (["--service", "hover", "--release", "ready"], "hover", False)],
 )
 def test_cli_import_options(tmp_path: Path, args: list[str], service_mode: str, zero: bool) -> None:
     source = tmp_path / "c5.txt"

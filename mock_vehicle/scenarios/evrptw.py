@@ -25,8 +25,9 @@ Mapping (docs/scenarios.md, "E-VRPTW instances", has the derivations):
   the two, one time unit is s = v·k/V seconds, so every travel time keeps its
   ratio to every time window and service time. Instance time 0 is t = 0 s.
 - Tasks. One per customer, id = StringID, priority 1, at the cruise altitude,
-  `service_mode` = `service`; release_s = ReadyTime·s (``release="ready"``)
-  or 0 (``release="zero"``). DueDate is the latest *start* of service in the
+  `service_mode` = `service`; release_s = 0 (``release="zero"``, the default:
+  the static instance as published, every customer known at the start) or
+  ReadyTime·s (``release="ready"``: the dynamic variant). DueDate is the latest *start* of service in the
   format while our deadline is the end of service. Demand is not modelled (we
   model no payload); it only sizes the default fleet.
 - Service "hover": service_s = ServiceTime·s, deadline_s = DueDate·s +
@@ -49,7 +50,9 @@ Mapping (docs/scenarios.md, "E-VRPTW instances", has the derivations):
   which merges into the depot. All get `pads` pads (default: one per
   vehicle, the instance's stations being uncapacitated). Stations' own time
   windows are ignored.
-- Fleet. `n_vehicles` defaults to max(1, ceil(total demand / C)); vehicles
+- Fleet. `n_vehicles` defaults to the best-known solution's fleet when a
+  `bks.csv` beside the instance file lists it (``fleet="best-known"``, the
+  default), else (or with ``fleet="demand"``) to max(1, ceil(total demand / C)); vehicles
   ``uav0``… start landed at the depot with soc 1.0 and state of health 1.0.
 - horizon_s = depot DueDate·s (landed: + t_v); calm wind.
 
@@ -60,6 +63,7 @@ is slower than the instance's linear rate.
 
 from __future__ import annotations
 
+import csv
 import logging
 import math
 import os
@@ -92,6 +96,7 @@ from mock_vehicle.scenarios.model import (
 
 NodeType = Literal["d", "f", "c"]
 ReleaseMode = Literal["ready", "zero"]
+FleetRule = Literal["best-known", "demand"]
 
 COLUMNS = ("StringID", "Type", "x", "y", "demand", "ReadyTime", "DueDate", "ServiceTime")
 NODE_TYPES: Mapping[str, str] = {"d": "depot", "f": "recharging station", "c": "customer"}
@@ -109,6 +114,7 @@ MARGIN_FRACTION = 0.05
 MIN_MARGIN_M = 100.0
 DEPOT_STATION_ID = "depot"
 SAMPLE_INSTANCE = "evrptw_sample.txt"
+BKS_FILE_NAME = "bks.csv"  # best-known solutions, beside the instances
 
 log = logging.getLogger(__name__)
 
@@ -530,6 +536,39 @@ def _default_fleet_size(instance: EvrptwInstance) -> int:
     return max(1, math.ceil(round(instance.total_demand / instance.load_capacity, 9)))
 
 
+def best_known_fleet(instance: EvrptwInstance) -> int | None:
+    """The number of vehicles of the instance's best-known solution, read from a `bks.csv`
+    beside the instance file (columns `instance`, `vehicles`, …: the shipped instances in
+    experiments/data/evrptw have one); None for instance text, or an instance not listed."""
+    if instance.source == "<text>":
+        return None
+    path = Path(instance.source)
+    table = path.parent / BKS_FILE_NAME
+    if not table.is_file():
+        return None
+    with table.open(encoding="utf-8", newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("instance") == path.stem:
+                try:
+                    return max(1, int(row["vehicles"]))
+                except (KeyError, ValueError) as e:
+                    raise ScenarioError(f"{table}: {path.stem}'s vehicles is not a whole number") from e
+    return None
+
+
+def fleet_size(instance: EvrptwInstance, fleet: FleetRule = "best-known") -> tuple[int, str]:
+    """The default fleet and where it comes from: the best-known solution's (`best-known`,
+    when `bks.csv` lists the instance; otherwise as `demand`), or ceil(total demand / C)
+    (`demand`)."""
+    if fleet not in ("best-known", "demand"):
+        raise ValueError(f"fleet must be 'best-known' or 'demand', got {fleet!r}")
+    if fleet == "best-known":
+        known = best_known_fleet(instance)
+        if known is not None:
+            return known, "the best-known solution's fleet (bks.csv)"
+    return _default_fleet_size(instance), "ceil(total demand / C)"
+
+
 def _load(path_or_text: str | os.PathLike[str] | EvrptwInstance) -> EvrptwInstance:
     if isinstance(path_or_text, EvrptwInstance):
         return path_or_text
@@ -538,27 +577,7 @@ def _load(path_or_text: str | os.PathLike[str] | EvrptwInstance) -> EvrptwInstan
     return read_evrptw(path_or_text)
 
 
-def import_evrptw(
-    path_or_text: str | os.PathLike[str] | EvrptwInstance,
-    *,
-    n_vehicles: int | None = None,
-    metres_per_unit: float | None = None,
-    spec: VehicleSpec | None = None,
-    release: ReleaseMode = "ready",
-    name: str | None = None,
-    pads: int | None = None,
-    service: ServiceMode = "landed",
-) -> Scenario:
-    """Build a scenario from an E-VRPTW instance (mapping in the module docstring).
-
-    `path_or_text` is a path, instance text (a string with a line break in it)
-    or an already parsed `EvrptwInstance`. `spec` gives the airframe and
-    speeds (default `VehicleSpec()`); its battery capacity is replaced by the
-    one derived from the instance. `service` "landed" (default) or "hover",
-    `release` "ready" (default) or "zero"; `pads` per station, default one per
-    vehicle. Raises `ScenarioError` for a malformed instance or one that does
-    not make a valid scenario.
-    """
+def _check_options(release: str, n_vehicles: int | None, pads: int | None, service: str, fleet: str) -> None:
     if release not in ("ready", "zero"):
         raise ValueError(f"release must be 'ready' or 'zero', got {release!r}")
     if n_vehicles is not None and n_vehicles < 1:
@@ -567,89 +586,65 @@ def import_evrptw(
         raise ValueError(f"pads must be at least 1, got {pads}")
     if service not in ("landed", "hover"):
         raise ValueError(f"service must be 'landed' or 'hover', got {service!r}")
+    if fleet not in ("best-known", "demand"):
+        raise ValueError(f"fleet must be 'best-known' or 'demand', got {fleet!r}")
+
+
+def import_evrptw(
+    path_or_text: str | os.PathLike[str] | EvrptwInstance,
+    *,
+    n_vehicles: int | None = None,
+    metres_per_unit: float | None = None,
+    spec: VehicleSpec | None = None,
+    release: ReleaseMode = "zero",
+    name: str | None = None,
+    pads: int | None = None,
+    service: ServiceMode = "landed",
+    fleet: FleetRule = "best-known",
+) -> Scenario:
+    """Build a scenario from an E-VRPTW instance (mapping in the module docstring).
+
+    `path_or_text` is a path, instance text (a string with a line break in it)
+    or an already parsed `EvrptwInstance`. The defaults are the benchmark as
+    published: the static instance (`release` "zero": every customer known at
+    t = 0; "ready": each appears at its ReadyTime, the dynamic variant) flown
+    by the best-known solution's fleet (`fleet` "best-known", from `bks.csv`
+    beside the instance file; "demand", or an instance not listed there:
+    ceil(total demand / C)); `n_vehicles` overrides the fleet. `spec` gives
+    the airframe and speeds (default `VehicleSpec()`); its battery capacity is
+    replaced by the one derived from the instance. `service` "landed"
+    (default) or "hover"; `pads` per station, default one per vehicle. Raises
+    `ScenarioError` for a malformed instance or one that does not make a valid
+    scenario.
+    """
+    _check_options(release, n_vehicles, pads, service, fleet)
     instance = _load(path_or_text)
     base_spec = spec if spec is not None else VehicleSpec()
     scale = evrptw_scaling(instance, base_spec, metres_per_unit, service)
     if n_vehicles is None:
-        n_vehicles = _default_fleet_size(instance)
-    if pads is None:
-        pads = n_vehicles  # the instance's stations serve any number of vehicles at once
-    depot = instance.depot
-    spu = scale.seconds_per_unit
-    landed = scale.service_mode == "landed"
-    horizon_s = depot.due_date * spu + scale.start_slack_s
+        n_vehicles, _ = fleet_size(instance, fleet)
+    horizon_s = instance.depot.due_date * scale.seconds_per_unit + scale.start_slack_s
     if horizon_s <= 0.0:
         raise _fail(
             instance.source,
-            depot.line,
-            f"the depot's DueDate must be positive, got {depot.due_date:g}",
+            instance.depot.line,
+            f"the depot's DueDate must be positive, got {instance.depot.due_date:g}",
         )
-
     try:
         # Validated afresh, not model_copy'd: a copy could keep a stale cached `battery`.
         vehicle_spec = VehicleSpec.model_validate(
             {**base_spec.model_dump(), "battery_capacity_wh": scale.battery_capacity_wh}
         )
-        depot_east, depot_north = scale.position_m(depot.x, depot.y)
-        stations = [
-            Station(
-                id=DEPOT_STATION_ID,
-                east_m=depot_east,
-                north_m=depot_north,
-                pads=pads,
-                charge_power_w=scale.charge_power_w,
-            )
-        ]
-        for node in instance.stations:
-            if (node.x, node.y) == (depot.x, depot.y):
-                continue  # merged into the depot's station
-            east, north = scale.position_m(node.x, node.y)
-            stations.append(
-                Station(
-                    id=node.id,
-                    east_m=east,
-                    north_m=north,
-                    pads=pads,
-                    charge_power_w=scale.charge_power_w,
-                )
-            )
-        tasks = []
-        for node in instance.customers:
-            east, north = scale.position_m(node.x, node.y)
-            service_s = scale.service_s(node.service_time)
-            if landed and node.service_time * spu < scale.stop_overhead_s:
-                log.warning(
-                    "%s: customer %s's ServiceTime (%g) is too short to hold the landing and take-off; "
-                    "its routes may not stay feasible",
-                    instance.source,
-                    node.id,
-                    node.service_time,
-                )
-            tasks.append(
-                Task(
-                    id=node.id,
-                    east_m=east,
-                    north_m=north,
-                    alt_m=vehicle_spec.cruise_alt_m,
-                    release_s=node.ready_time * spu if release == "ready" else 0.0,
-                    # due·s + slack + service_s rather than (due + service)·s: it rounds like the
-                    # model's window check, so due == ready never fails by an ulp.
-                    deadline_s=node.due_date * spu + scale.start_slack_s + service_s,
-                    service_s=service_s,
-                    priority=1,
-                    service_mode=scale.service_mode,
-                )
-            )
+        # The instance's stations serve any number of vehicles at once: a pad per vehicle.
+        stations = _stations(instance, scale, pads if pads is not None else n_vehicles)
+        tasks = _tasks(instance, scale, vehicle_spec, release)
+        depot = stations[0]
         vehicles = [
-            VehicleConfig(id=f"uav{i}", east_m=depot_east, north_m=depot_north, soc=1.0, state_of_health=1.0)
+            VehicleConfig(
+                id=f"uav{i}", east_m=depot.east_m, north_m=depot.north_m, soc=1.0, state_of_health=1.0
+            )
             for i in range(n_vehicles)
         ]
-        xs = [n.x for n in instance.nodes]
-        ys = [n.y for n in instance.nodes]
-        area = Area(
-            width_m=(max(xs) - scale.x_min) * scale.metres_per_unit + 2.0 * scale.margin_m,
-            height_m=(max(ys) - scale.y_min) * scale.metres_per_unit + 2.0 * scale.margin_m,
-        )
         from_file = instance.source != "<text>"
         return Scenario(
             name=name or (Path(instance.source).stem if from_file else "evrptw"),
@@ -657,9 +652,10 @@ def import_evrptw(
                 f"E-VRPTW instance {Path(instance.source).name if from_file else '(text)'}: "
                 f"{len(tasks)} customers, {len(instance.stations)} recharging stations; "
                 f"a distance unit is {scale.metres_per_unit:.6g} m, "
-                f"a time unit {spu:.6g} s (cruise {vehicle_spec.cruise_airspeed_m_s:g} m/s)."
+                f"a time unit {scale.seconds_per_unit:.6g} s "
+                f"(cruise {vehicle_spec.cruise_airspeed_m_s:g} m/s)."
             ),
-            area=area,
+            area=_area(instance, scale),
             fleet=Fleet(spec=vehicle_spec, vehicles=vehicles),
             stations=stations,
             wind=Wind(),
@@ -670,3 +666,68 @@ def import_evrptw(
         raise ScenarioError(
             f"{instance.source}: does not make a valid scenario: {format_validation_error(err)}"
         ) from err
+
+
+def _stations(instance: EvrptwInstance, scale: EvrptwScaling, pads: int) -> list[Station]:
+    """The depot's station first, then every `f` node not at the depot's coordinates."""
+    depot = instance.depot
+    east, north = scale.position_m(depot.x, depot.y)
+    stations = [
+        Station(
+            id=DEPOT_STATION_ID, east_m=east, north_m=north, pads=pads, charge_power_w=scale.charge_power_w
+        )
+    ]
+    for node in instance.stations:
+        if (node.x, node.y) == (depot.x, depot.y):
+            continue  # merged into the depot's station
+        east, north = scale.position_m(node.x, node.y)
+        stations.append(
+            Station(id=node.id, east_m=east, north_m=north, pads=pads, charge_power_w=scale.charge_power_w)
+        )
+    return stations
+
+
+def _tasks(
+    instance: EvrptwInstance, scale: EvrptwScaling, vehicle_spec: VehicleSpec, release: ReleaseMode
+) -> list[Task]:
+    """One task per customer (module docstring, "Tasks")."""
+    spu = scale.seconds_per_unit
+    landed = scale.service_mode == "landed"
+    tasks = []
+    for node in instance.customers:
+        east, north = scale.position_m(node.x, node.y)
+        service_s = scale.service_s(node.service_time)
+        if landed and node.service_time * spu < scale.stop_overhead_s:
+            log.warning(
+                "%s: customer %s's ServiceTime (%g) is too short to hold the landing and take-off; "
+                "its routes may not stay feasible",
+                instance.source,
+                node.id,
+                node.service_time,
+            )
+        tasks.append(
+            Task(
+                id=node.id,
+                east_m=east,
+                north_m=north,
+                alt_m=vehicle_spec.cruise_alt_m,
+                release_s=node.ready_time * spu if release == "ready" else 0.0,
+                # due·s + slack + service_s rather than (due + service)·s: it rounds like the
+                # model's window check, so due == ready never fails by an ulp.
+                deadline_s=node.due_date * spu + scale.start_slack_s + service_s,
+                service_s=service_s,
+                priority=1,
+                service_mode=scale.service_mode,
+            )
+        )
+    return tasks
+
+
+def _area(instance: EvrptwInstance, scale: EvrptwScaling) -> Area:
+    """The scaled bounding box of every node, plus the margin on each side."""
+    xs = [n.x for n in instance.nodes]
+    ys = [n.y for n in instance.nodes]
+    return Area(
+        width_m=(max(xs) - scale.x_min) * scale.metres_per_unit + 2.0 * scale.margin_m,
+        height_m=(max(ys) - scale.y_min) * scale.metres_per_unit + 2.0 * scale.margin_m,
+    )
