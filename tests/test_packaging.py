@@ -8,6 +8,7 @@ The wheel itself is built, installed outside the checkout and run by `.ci/wheel-
 from __future__ import annotations
 
 import fnmatch
+import os
 import subprocess
 import sys
 import tomllib
@@ -270,3 +271,24 @@ def test_the_shipped_distilled_allocator_computes_in_numpy_what_its_torch_net_co
                 layer.bias.copy_(torch.from_numpy(b))
             expected = t_net(torch.from_numpy(x)).numpy()[..., 0]
         np.testing.assert_allclose(mlp(x), expected, rtol=0, atol=1e-9)
+
+
+# ------------------------------------------------------------------ the kernels without numba
+
+
+def test_the_kernels_warm_up_within_their_arrays_when_run_uncompiled(tmp_path: Path) -> None:
+    # Uncompiled (what docs/operations.md times as the no-numba fallback), numpy checks every
+    # index that compiled code does not: the warm-up epoch must be as wide as a real one.
+    script = (
+        "from policies.distill.model import N_FEATURES\n"
+        "from policies.distill.kernels import warm_up\n"
+        "import numba\n"
+        "assert numba.config.DISABLE_JIT\n"
+        "warm_up()\n"
+        "print(N_FEATURES)\n"
+    )
+    env = {**os.environ, "NUMBA_DISABLE_JIT": "1"}
+    proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == [str(1 + 16 + 8)]
