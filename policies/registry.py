@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import cast
 
 from policies.errors import PolicyLoadError
-from policies.extras import as_missing_extra
+from policies.extras import MissingExtraError, import_extra
 from policies.interface import Policy
 
 # The checkpoint that ships in the repository (trained on multi_constraint; docs/training.md).
@@ -250,11 +250,10 @@ def _load_checkpoint(path: Path) -> Policy:
 def _factory(entry: PolicyEntry) -> Callable[[Mapping[str, str]], Policy]:
     assert entry.module is not None
     try:
-        module = importlib.import_module(entry.module)
+        module = import_extra(entry.module, entry.module)
+    except MissingExtraError as err:  # e.g. ortools without the `baselines` extra: say what to install
+        raise PolicyUnavailableError(entry.name, str(err)) from err
     except ModuleNotFoundError as err:
-        extra = as_missing_extra(err)
-        if extra is not None:  # e.g. ortools without the `baselines` extra: say what to install
-            raise PolicyUnavailableError(entry.name, f"{entry.module} {extra}") from err
         missing = err.name or "?"
         what = "not built yet" if entry.module.startswith(missing) else f"needs the package {missing!r}"
         raise PolicyUnavailableError(entry.name, f"{entry.module} {what} ({err})") from err
