@@ -44,8 +44,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from deap import base, tools  # type: ignore[import-untyped]
 
-from policies.baselines.options import check_known, get_bool, get_int
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel
+from policies.options import check_known, get_bool, get_int
 from policies.planning.idle import idle_action
 from policies.planning.margins import RoutingConfig
 from policies.planning.routing import RoutingInstance, build_instance, commitment_for

@@ -18,10 +18,10 @@ from collections.abc import Mapping
 from dataclasses import fields, replace
 
 from mock_vehicle.scenarios.model import VehicleSpec
-from policies.baselines.options import check_known, get_float
 from policies.greedy import GreedyConfig, GreedyPolicy
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel
 from policies.micro import MicroHook, with_micro_speed
+from policies.options import check_known, get_float
 
 
 def greedy_config(options: Mapping[str, str], policy: str) -> GreedyConfig:

@@ -47,7 +47,6 @@ from mock_vehicle.physics.battery import usable_capacity_wh
 from mock_vehicle.physics.charging import charge_time_s
 from mock_vehicle.physics.leg import J_PER_WH
 from mock_vehicle.scenarios.model import Scenario
-from policies.baselines.options import check_known, get_choice, get_float, get_int
 from policies.baselines.ortools_policy import OrtoolsConfig, OrtoolsPolicy, RoutingModel, SolvedPlan
 from policies.estimates import spec_costs
 from policies.interface import (
@@ -63,6 +62,7 @@ from policies.interface import (
     VehicleStatus,
     VehicleView,
 )
+from policies.options import check_known, get_choice, get_float, get_int
 from policies.planning.idle import idle_action
 from policies.planning.margins import RoutingConfig
 from policies.planning.routing import RoutingInstance, build_instance, schedule_route

@@ -47,9 +47,9 @@ import numpy as np
 from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
 from mock_vehicle.scenarios.model import VehicleSpec
-from policies.baselines.options import check_known, get_choice, get_float, get_int
 from policies.estimates import leg_durations_s, spec_costs
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve, SpeedLevel, TaskView
+from policies.options import check_known, get_choice, get_float, get_int
 from policies.planning.idle import idle_action
 from policies.planning.margins import RoutingConfig
 from policies.planning.routing import (

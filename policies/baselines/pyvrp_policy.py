@@ -56,8 +56,8 @@ from pyvrp import solve as pyvrp_solve
 from pyvrp.solve import SolveParams
 from pyvrp.stop import MaxIterations, MaxRuntime, StoppingCriterion
 
-from policies.baselines.options import check_known, get_choice, get_float, get_int
 from policies.baselines.ortools_policy import OrtoolsConfig, OrtoolsPolicy, SolvedPlan
+from policies.options import check_known, get_choice, get_float, get_int
 from policies.planning.margins import RoutingConfig
 from policies.planning.routing import RoutingInstance, schedule_route
 

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from policies.baselines.options import check_known, get_choice, get_float
 from policies.distill.candidates import Candidates, FlatCandidates, candidates, flatten
 from policies.distill.epoch import Epoch, epoch_of, lean_epoch
 from policies.distill.kernels import pick_order, warm_up
@@ -28,6 +27,7 @@ from policies.distill.model import AllocatorNet, load
 from policies.estimates import spec_costs
 from policies.interface import BoolArray, Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel
 from policies.micro import MicroHook, with_micro_speed
+from policies.options import check_known, get_choice, get_float
 from policies.planning.idle import idle_action
 from policies.planning.legs import leg_time_s
 from policies.planning.margins import RoutingConfig

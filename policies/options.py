@@ -1,4 +1,4 @@
-"""Typed reading of a baseline's `key=value` options (`policies.load("name:key=value,…")`).
+"""Typed reading of a policy's `key=value` options (`policies.load("name:key=value,…")`).
 
 Each reader raises `ValueError` naming the option and what was expected; `check_known`
 rejects options the policy does not have, so a typo is an error, not a silent default.
