@@ -33,7 +33,7 @@ mosquitto:
 
 # The wheel built from the checkout, installed (not editable) into a fresh venv outside it, then
 # run from outside it: the core install's commands and the default policy, a missing extra
-# named, a short demo with the demo extra (.ci/wheel-check; about a minute with pip's cache).
+# named, a short demo with the demo extra (.ci/wheel-check; 1-2 minutes with pip's cache).
 wheel-check: $(STAMP)
 	PYTHON=$(PYTHON) .ci/wheel-check $(BIN)/python
 
