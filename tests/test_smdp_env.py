@@ -357,7 +357,7 @@ def _greedy_through_env(scenario: str, n: int, seed: int, micro: bool) -> float:
     greedy = GreedyPolicy()
     while not env.done:
         acts = dict(greedy.decide(env.snapshot))
-        obs = env.step(actions_to_slots(acts, obs, env.world._vehicle_ids, env.config.features)).obs
+        obs = env.step(actions_to_slots(acts, obs, env.world.vehicle_ids, env.config.features)).obs
     return env.metrics().completion_rate
 
 

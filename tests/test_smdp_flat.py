@@ -100,7 +100,7 @@ def test_the_speed_reaches_the_world_without_a_micro_level() -> None:
     slots[i] = 0
     task_id = obs.task_slots[i][0]
     assert task_id is not None
-    vid = env.world._vehicle_ids[i]
+    vid = env.world.vehicle_ids[i]
     applied: list[Any] = []
     plans: list[list[Any]] = []
     original = env.world.apply_actions

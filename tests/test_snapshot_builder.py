@@ -32,17 +32,17 @@ def old_world_snapshot(world: FleetWorld, t: float) -> FleetSnapshot:
     vs = world.vehicles
     n = len(vs)
     east, north, alt, soc = world._fleet_now(t)
-    station_ids = world._station_ids
+    station_ids = world.view.station_ids
     fleet = FleetArrays(
-        ids=world._vehicle_ids,
+        ids=world.view.vehicle_ids,
         east_m=east,
         north_m=north,
         alt_m=alt,
         vel_east_m_s=np.fromiter((v.vel_e for v in vs), np.float64, n),
         vel_north_m_s=np.fromiter((v.vel_n for v in vs), np.float64, n),
         soc=soc,
-        state_of_health=world._soh,
-        usable_capacity_wh=world._cap_wh,
+        state_of_health=world.view.soh,
+        usable_capacity_wh=world.view.cap_wh,
         free=np.fromiter((v.free for v in vs), np.bool_, n),
         status=tuple(v.status for v in vs),
         task_id=tuple(world.tasks[v.task].spec.id if v.task >= 0 else None for v in vs),

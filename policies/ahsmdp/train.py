@@ -138,7 +138,7 @@ class Trainer(EpisodicTrainer):
                 q, h = self.agent(torch.from_numpy(obs.obs), h)
             if demo:
                 acts = dict(self.greedy.decide(env.snapshot))
-                slots = actions_to_slots(acts, obs, env.world._vehicle_ids, fcfg)
+                slots = actions_to_slots(acts, obs, env.world.vehicle_ids, fcfg)
             else:
                 slots = select_slots(q.numpy(), obs, fcfg, eps, rng)
             res = env.step(slots)

@@ -231,7 +231,7 @@ class SmdpEnv:
         cfg = self.config
         t = self._t_k
         obs = self._obs
-        actions = slots_to_actions(slots, obs, world._vehicle_ids, t, cfg.features, speeds)
+        actions = slots_to_actions(slots, obs, world.vehicle_ids, t, cfg.features, speeds)
         askable = [v for v in world.vehicles if obs.free[v.idx]]
         self._energy0 = np.array([world.energy_now_wh(v, t) for v in world.vehicles])
         self._soc0 = np.array([v.soc for v in world.vehicles])

@@ -7,6 +7,9 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 
+from policies.interface import VehicleStatus
+from policies.sim.records import TaskRT, TaskState, VehicleRT
+
 
 @dataclass(frozen=True)
 class EpisodeMetrics:
@@ -77,3 +80,40 @@ def aggregate(runs: Sequence[EpisodeMetrics]) -> dict[str, MeanStd]:
         std = statistics.stdev(values) if len(values) > 1 else 0.0
         out[f.name] = MeanStd(statistics.fmean(values), 0.0 if math.isnan(std) else std)
     return out
+
+
+def episode_metrics(
+    tasks: Sequence[TaskRT],
+    vehicles: Sequence[VehicleRT],
+    decisions: int,
+    decision_epochs: int,
+    invalid_actions: int,
+    decide_cpu_s: float,
+    end_time_s: float,
+    wall_s: float,
+) -> EpisodeMetrics:
+    """An episode's metrics from the world's tasks and vehicles at its end, and its counters."""
+    n = len(tasks)
+    completed = sum(1 for t in tasks if t.state is TaskState.COMPLETED)
+    failed = sum(1 for t in tasks if t.state is TaskState.FAILED)
+    expired = sum(1 for t in tasks if t.state is TaskState.EXPIRED)
+    return EpisodeMetrics(
+        makespan_s=max((v.last_done_s for v in vehicles), default=0.0),
+        completion_rate=completed / n if n else 1.0,
+        energy_wh=sum(v.energy_wh for v in vehicles),
+        distance_m=sum(v.distance_m for v in vehicles),
+        failure_rate=failed / n if n else 0.0,
+        vehicles_lost=sum(1 for v in vehicles if v.status is VehicleStatus.LOST),
+        vehicles_stranded=sum(1 for v in vehicles if v.stranded),
+        tasks_total=n,
+        tasks_completed=completed,
+        tasks_failed=failed,
+        tasks_expired=expired,
+        decisions=decisions,
+        decision_epochs=decision_epochs,
+        invalid_actions=invalid_actions,
+        charges=sum(v.charge_count for v in vehicles),
+        end_time_s=end_time_s,
+        wall_s=wall_s,
+        decide_cpu_s=decide_cpu_s,
+    )

@@ -35,20 +35,17 @@ import math
 import time
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
-from enum import Enum, auto
+from dataclasses import replace
 
 import numpy as np
 
-from mock_vehicle.physics.battery import battery_drain_rate_w, usable_capacity_wh
+from mock_vehicle.physics.battery import usable_capacity_wh
 from mock_vehicle.physics.failsafe import BatteryFailsafe, FailsafeResponse
 from mock_vehicle.physics.leg import J_PER_WH, track_ground_speed_m_s
-from mock_vehicle.physics.power import forward_power_w, vertical_power_w
-from mock_vehicle.scenarios.model import Scenario, Station, Task
+from mock_vehicle.scenarios.model import Scenario
 from policies.interface import (
     Charge,
     ClairvoyantPolicy,
-    FleetArrays,
     FleetSnapshot,
     FloatArray,
     Hold,
@@ -56,196 +53,51 @@ from policies.interface import (
     Policy,
     Serve,
     SpeedLevel,
-    TaskView,
     VehicleStatus,
 )
 from policies.micro import (
-    CHECKPOINT_M,
     DIVERT_CHARGE_TARGET_SOC,
-    MAX_HOVERS_PER_LEG,
-    MICRO_HOVER_S,
     LegOutcome,
     MicroAction,
     MicroHook,
-    level_airspeed_m_s,
-    micro_context,
-    speed_level,
 )
-from policies.sim.metrics import EpisodeMetrics
-from policies.snapshot import PadCharge, StationState, WindEstimate, pad_free_at_s, snapshot_from_fleet
+from policies.sim.metrics import EpisodeMetrics, episode_metrics
+from policies.sim.plans import RETURN_ACCEPT_M, TIME_EPS_S, FlightPlanner
+from policies.sim.records import (
+    TERMINAL_TASK_STATES,
+    InvalidActionError,
+    StationRT,
+    Step,
+    StepKind,
+    TaskRT,
+    TaskState,
+    VehicleRT,
+)
+from policies.sim.view import WorldView
+from policies.snapshot import PadCharge, WindEstimate, pad_free_at_s
 
 log = logging.getLogger(__name__)
 
+# The records and constants other modules read from here.
+__all__ = [
+    "PX4_FAILSAFE",
+    "RETURN_ACCEPT_M",
+    "TERMINAL_TASK_STATES",
+    "TIME_EPS_S",
+    "FleetWorld",
+    "InvalidActionError",
+    "Step",
+    "StepKind",
+    "TaskRT",
+    "TaskState",
+    "VehicleRT",
+]
 
-TIME_EPS_S = 1e-6
+
 # PX4's battery failsafe as the mock vehicle flies it (the engines' default).
 PX4_FAILSAFE = BatteryFailsafe.px4_default()
-# Within this of home a return lands at once (the mock's acceptance).
-RETURN_ACCEPT_M = 1.0
 # A vehicle asked more often than this at one instant holds until the next epoch.
 MAX_DECISIONS_PER_INSTANT = 4
-
-
-class StepKind(Enum):
-    VERTICAL = auto()
-    CRUISE = auto()
-    SERVE = auto()
-    CHARGE = auto()
-    HOVER = auto()
-    WAIT = auto()
-
-
-@dataclass(slots=True)
-class Step:
-    kind: StepKind
-    duration_s: float = 0.0  # VERTICAL, SERVE
-    power_w: float = 0.0
-    alt_to_m: float = 0.0  # VERTICAL
-    vertical_speed_m_s: float = 0.0  # VERTICAL, signed
-    target_east_m: float = 0.0  # CRUISE
-    target_north_m: float = 0.0
-    airspeed_m_s: float = 0.0
-    station: int = -1  # CHARGE
-    target_soc: float = 0.0
-    until_s: float = math.inf  # HOVER, WAIT
-    micro_leg: bool = False  # CRUISE: checkpoints are decided by the micro hook, if any
-    micro_hover: bool = False  # HOVER: a pause inside a plan, the vehicle stays busy
-
-
-class TaskState(Enum):
-    PENDING = auto()
-    OPEN = auto()
-    ASSIGNED = auto()
-    COMPLETED = auto()
-    FAILED = auto()
-    EXPIRED = auto()
-
-
-TERMINAL_TASK_STATES = frozenset({TaskState.COMPLETED, TaskState.FAILED, TaskState.EXPIRED})
-
-
-class TaskRT:
-    __slots__ = ("assigned", "failure_reason", "idx", "spec", "state", "view")
-
-    def __init__(self, idx: int, spec: Task) -> None:
-        self.idx = idx
-        self.spec = spec
-        self.state = TaskState.PENDING
-        self.assigned = -1
-        self.failure_reason: str | None = None
-        self.view = TaskView(
-            spec.id,
-            spec.east_m,
-            spec.north_m,
-            spec.release_s,
-            spec.deadline_s,
-            spec.service_s,
-            spec.priority,
-            service_landed=spec.service_mode == "landed",
-        )
-
-
-class StationRT:
-    __slots__ = ("busy", "charger", "idx", "queue", "spec", "state")
-
-    def __init__(self, idx: int, spec: Station) -> None:
-        self.idx = idx
-        self.spec = spec
-        self.charger = spec.charger
-        self.busy: dict[int, float] = {}  # vehicle index -> expected end of its charge
-        self.queue: deque[int] = deque()
-        # Its description for the snapshot builder, dropped when its pads or queue change.
-        self.state: StationState | None = None
-
-
-class VehicleRT:
-    __slots__ = (
-        "alt",
-        "cap_wh",
-        "charge",
-        "charge_count",
-        "decisions_now",
-        "decisions_now_t",
-        "distance_m",
-        "east",
-        "energy_wh",
-        "epoch",
-        "failsafe",
-        "free",
-        "home_east",
-        "home_north",
-        "id",
-        "idx",
-        "last_done_s",
-        "micro_hovers",
-        "micro_on",
-        "north",
-        "plan",
-        "soc",
-        "soc_rate",
-        "soh",
-        "station",
-        "status",
-        "step",
-        "step_alt0",
-        "step_east0",
-        "step_end",
-        "step_north0",
-        "step_soc0",
-        "step_t0",
-        "stranded",
-        "task",
-        "vel_e",
-        "vel_n",
-        "vel_up",
-    )
-
-    def __init__(self, idx: int, vid: str, east: float, north: float, soc: float, soh: float, cap: float):
-        self.idx = idx
-        self.id = vid
-        self.east = east
-        self.north = north
-        self.alt = 0.0
-        self.soc = soc
-        self.soh = soh
-        self.cap_wh = cap
-        self.status = VehicleStatus.LANDED
-        self.task = -1
-        self.station = -1
-        self.plan: deque[Step] = deque()
-        self.step: Step | None = None
-        self.step_t0 = 0.0
-        self.step_soc0 = soc
-        self.step_east0 = east
-        self.step_north0 = north
-        self.step_alt0 = 0.0
-        self.step_end = math.inf
-        self.free = True
-        self.vel_e = 0.0  # ground velocity and soc change rate within the current step
-        self.vel_n = 0.0
-        self.vel_up = 0.0
-        self.soc_rate = 0.0
-        self.epoch = 0
-        self.energy_wh = 0.0
-        self.distance_m = 0.0  # ground track flown (horizontal legs)
-        self.last_done_s = 0.0
-        self.charge_count = 0
-        self.decisions_now = 0
-        self.decisions_now_t = -1.0
-        self.micro_on = False  # on a leg whose checkpoints the micro hook decides
-        self.micro_hovers = 0  # hovers in a row on the current leg
-        self.home_east, self.home_north = east, north  # where PX4's return flies to
-        self.failsafe: FailsafeResponse | None = None  # what the failsafe did this flight
-        self.stranded = False  # down in the field below the arming floor: lost
-        self.charge: PadCharge | None = None  # on a pad: what its charge's end is computed from
-
-    @property
-    def airborne(self) -> bool:
-        return self.alt > 0.0
-
-
-class InvalidActionError(Exception):
-    """An action the world refuses; the vehicle holds instead."""
 
 
 class FleetWorld(abc.ABC):
@@ -285,11 +137,17 @@ class FleetWorld(abc.ABC):
         ]
         self.stations = [StationRT(i, s) for i, s in enumerate(scenario.stations)]
         self.station_index = {s.id: i for i, s in enumerate(scenario.stations)}
-        for v in self.vehicles:
-            v.station = self._station_at(v.east, v.north)
         ordered = sorted(scenario.tasks, key=lambda t: (t.release_s, t.id))
         self.tasks = [TaskRT(i, t) for i, t in enumerate(ordered)]
         self.task_index = {t.spec.id: t.idx for t in self.tasks}
+        # A policy with a micro level flies its legs checkpoint by checkpoint.
+        self.micro: MicroHook | None = getattr(policy, "micro", None)
+        self.planner = FlightPlanner(
+            spec, self.wind_e, self.wind_n, failsafe, self.micro is not None,
+            self.tasks, self.task_index, self.stations, self.station_index,
+        )  # fmt: skip
+        for v in self.vehicles:
+            v.station = self._station_at(v.east, v.north)
         self.open_tasks: dict[int, TaskRT] = {}
         self.terminal_count = 0
         self.epoch_needed = False
@@ -297,165 +155,42 @@ class FleetWorld(abc.ABC):
         self.decision_epochs = 0
         self.decide_cpu_s = 0.0
         self.invalid_actions = 0
-        self._power_cache: dict[float, float] = {}
-        self._drain_cache: dict[float, float] = {}
         self.hover_power_w = self.rotor.hover_power_w
-        self._vehicle_ids = tuple(v.id for v in self.vehicles)
-        self._vehicle_row = {v.id: v.idx for v in self.vehicles}
-        self._station_ids = tuple(s.spec.id for s in self.stations)
-        self._soh = np.array([v.soh for v in self.vehicles])
-        self._cap_wh = np.array([v.cap_wh for v in self.vehicles])
-        self.climb_power_w = vertical_power_w(spec.climb_rate_m_s, self.rotor)
-        self.descent_power_w = vertical_power_w(-spec.descent_rate_m_s, self.rotor)
-        # A policy with a micro level flies its legs checkpoint by checkpoint.
-        self.micro: MicroHook | None = getattr(policy, "micro", None)
         self.clock_s = 0.0  # the time of the event being handled (for subclasses' bookkeeping)
-        self._wind_estimate = WindEstimate(self.wind_e, self.wind_n, self.wind.gust_std_m_s)
+        self.view = WorldView(
+            self.vehicles, self.stations, self.tasks, self.open_tasks, spec,
+            WindEstimate(self.wind_e, self.wind_n, self.wind.gust_std_m_s),
+        )  # fmt: skip
+        self.vehicle_ids = self.view.vehicle_ids  # fleet order, as every snapshot lists them
         # None: no failsafe, no arming floor, no stranding (the simulator before it had them).
         self.failsafe = failsafe
         self.failsafe_returns = 0  # returns to home the failsafe started
         self.failsafe_landings = 0  # landings in place it started
 
-    # ---- physics helpers (cached: a handful of distinct values per episode) ----
+    # ---- physics and plans (`policies.sim.plans`) ----
 
     def forward_power(self, airspeed_m_s: float) -> float:
-        p = self._power_cache.get(airspeed_m_s)
-        if p is None:
-            p = self._power_cache[airspeed_m_s] = float(forward_power_w(airspeed_m_s, self.rotor))
-        return p
+        return self.planner.forward_power(airspeed_m_s)
 
     def drain_w(self, power_w: float) -> float:
         """Chemical power drawn from the pack for a motor load."""
-        d = self._drain_cache.get(power_w)
-        if d is None:
-            d = self._drain_cache[power_w] = float(battery_drain_rate_w(power_w, self.battery))
-        return d
+        return self.planner.drain_w(power_w)
 
     def soc_rate_per_s(self, v: VehicleRT, power_w: float) -> float:
-        return self.drain_w(power_w) / (v.cap_wh * J_PER_WH)
+        return self.planner.drain_w(power_w) / (v.cap_wh * J_PER_WH)
 
     def ground_speed(self, de: float, dn: float, airspeed: float, we: float, wn: float) -> float:
         return track_ground_speed_m_s(de, dn, airspeed, we, wn)
 
     def airspeed_for(self, level: SpeedLevel, de: float, dn: float) -> float:
-        return level_airspeed_m_s(level, de, dn, self.wind_e, self.wind_n, self.spec)
-
-    def _station_at(self, east: float, north: float) -> int:
-        for s in self.stations:
-            if abs(s.spec.east_m - east) < 1.0 and abs(s.spec.north_m - north) < 1.0:
-                return s.idx
-        return -1
-
-    # ---- plans ----
-
-    def _climb_step(self, alt_from: float) -> Step | None:
-        target = self.spec.cruise_alt_m
-        if alt_from >= target - TIME_EPS_S:
-            return None
-        rate = self.spec.climb_rate_m_s
-        return Step(StepKind.VERTICAL, (target - alt_from) / rate, self.climb_power_w, target, rate)
-
-    def _cruise_step(self, v: VehicleRT, east: float, north: float, level: SpeedLevel) -> Step | None:
-        de, dn = east - v.east, north - v.north
-        dist = math.hypot(de, dn)
-        if dist < 1e-6:
-            return None
-        de, dn = de / dist, dn / dist
-        airspeed = self.airspeed_for(level, de, dn)
-        if self.ground_speed(de, dn, airspeed, self.wind_e, self.wind_n) <= 0.0:
-            raise InvalidActionError(
-                f"leg to ({east:.0f}, {north:.0f}) cannot be flown at {airspeed:.1f} m/s in this wind"
-            )
-        return Step(
-            StepKind.CRUISE,
-            power_w=self.forward_power(airspeed),
-            target_east_m=east,
-            target_north_m=north,
-            airspeed_m_s=airspeed,
-        )
+        return self.planner.airspeed_for(level, de, dn)
 
     def build_plan(self, v: VehicleRT, action: MacroAction) -> list[Step]:
-        steps: list[Step | None] = []
-        if isinstance(action, Serve):
-            ti = self.task_index.get(action.task_id)
-            if ti is None:
-                raise InvalidActionError(f"unknown task {action.task_id!r}")
-            task = self.tasks[ti]
-            if task.state is not TaskState.OPEN:
-                raise InvalidActionError(f"task {action.task_id!r} is {task.state.name.lower()}, not open")
-            landed = task.spec.service_mode == "landed"
-            cruise = self._cruise_step(v, task.spec.east_m, task.spec.north_m, action.speed)
-            if cruise is not None or v.airborne or not landed:
-                self._check_can_take_off(v)
-                steps.append(self._climb_step(v.alt))
-                steps.append(cruise)
-                self._mark_micro(steps[-1])
-            if landed:
-                # Land on the spot, serve with the motors idle; the next plan takes off.
-                if cruise is not None or v.airborne:
-                    steps.append(self._land_step(self.spec.cruise_alt_m))
-                steps.append(Step(StepKind.SERVE, task.spec.service_s, 0.0))
-            else:
-                steps.append(Step(StepKind.SERVE, task.spec.service_s, self.hover_power_w))
-        elif isinstance(action, Charge):
-            si = self.station_index.get(action.station_id)
-            if si is None:
-                raise InvalidActionError(f"unknown station {action.station_id!r}")
-            if not 0.0 < action.target_soc <= 1.0:
-                raise InvalidActionError(f"target_soc {action.target_soc} outside (0, 1]")
-            station = self.stations[si]
-            if not (v.station == si and not v.airborne):
-                self._check_can_take_off(v)
-                steps.append(self._climb_step(v.alt))
-                steps.append(self._cruise_step(v, station.spec.east_m, station.spec.north_m, action.speed))
-                self._mark_micro(steps[-1])
-                steps.append(self._land_step(self.spec.cruise_alt_m))
-            if v.soc < action.target_soc:
-                steps.append(Step(StepKind.CHARGE, station=si, target_soc=action.target_soc))
-            if not any(step is not None for step in steps):
-                raise InvalidActionError("already charged to the target at that station")
-        else:
-            until = math.inf if action.until_s is None else action.until_s
-            kind = StepKind.HOVER if v.airborne else StepKind.WAIT
-            power = self.hover_power_w if v.airborne else 0.0
-            steps.append(Step(kind, power_w=power, until_s=until))
-        return [s for s in steps if s is not None]
+        """The steps that fly `action` from where `v` is (InvalidActionError: refused)."""
+        return self.planner.build_plan(v, action)
 
-    def _check_can_take_off(self, v: VehicleRT) -> None:
-        """PX4 refuses to arm below BAT_LOW_THR: a landed vehicle that low cannot take off."""
-        if not v.airborne and self.failsafe is not None and not self.failsafe.can_arm(v.soc):
-            raise InvalidActionError(
-                f"charge {v.soc:.3f} below the arming floor {self.failsafe.low_soc}: cannot take off"
-            )
-
-    def _mark_micro(self, step: Step | None) -> None:
-        if step is not None and self.micro is not None:
-            step.micro_leg = True
-
-    def _land_step(self, alt_from: float) -> Step:
-        rate = self.spec.descent_rate_m_s
-        return Step(StepKind.VERTICAL, alt_from / rate, self.descent_power_w, 0.0, -rate)
-
-    def _return_plan(self, v: VehicleRT, fs: BatteryFailsafe) -> list[Step]:
-        """PX4's return to launch from where the vehicle is: up to the return altitude (a
-        higher one is kept), across to home at cruise speed (the maximum if cruise makes no
-        headway), down. No way home in this wind: land where it is."""
-        if math.hypot(v.home_east - v.east, v.home_north - v.north) <= RETURN_ACCEPT_M:
-            return [self._land_step(v.alt)]
-        steps: list[Step] = []
-        alt = max(v.alt, fs.return_alt_m)
-        if alt > v.alt + TIME_EPS_S:
-            rate = self.spec.climb_rate_m_s
-            steps.append(Step(StepKind.VERTICAL, (alt - v.alt) / rate, self.climb_power_w, alt, rate))
-        for level in (SpeedLevel.CRUISE, SpeedLevel.FAST):
-            try:
-                cruise = self._cruise_step(v, v.home_east, v.home_north, level)
-            except InvalidActionError:
-                continue
-            if cruise is not None:
-                steps.append(cruise)
-            return [*steps, self._land_step(alt)]
-        return [self._land_step(v.alt)]
+    def _station_at(self, east: float, north: float) -> int:
+        return self.planner.station_at(east, north)
 
     # ---- decisions ----
 
@@ -619,56 +354,18 @@ class FleetWorld(abc.ABC):
         micro = self.micro
         if micro is None:  # pragma: no cover - guarded by the caller
             return leg
-        on_charge_leg = v.task < 0
         task = self.tasks[v.task].spec if v.task >= 0 else None
-        ctx = micro_context(
-            vehicle=v.idx,
-            time_s=t,
-            east_m=v.east,
-            north_m=v.north,
-            target_east_m=leg.target_east_m,
-            target_north_m=leg.target_north_m,
-            soc=v.soc,
-            wind_east_m_s=self.wind_e,
-            wind_north_m_s=self.wind_n,
-            spec=self.spec,
-            on_charge_leg=on_charge_leg,
-            release_s=task.release_s if task is not None else math.nan,
-            deadline_s=task.deadline_s if task is not None else math.nan,
-            service_s=task.service_s if task is not None else 0.0,
-            hovers_on_leg=v.micro_hovers if v.micro_on else 0,
-        )
+        ctx = self.planner.micro_context_at(v, leg, t, task)
         if ctx is None:
             return replace(leg, micro_leg=False)
-        dist, ue, un = ctx.remaining_m, ctx.track_east, ctx.track_north
         if not v.micro_on:
             v.micro_hovers = 0
         v.micro_on = True
         action = micro.choose(ctx)
-        if action is MicroAction.DIVERT and not on_charge_leg:
+        if action is MicroAction.DIVERT and task is not None:
             self._divert_to_charge(v, t)
             return None
-        if action is MicroAction.HOVER and v.micro_hovers < MAX_HOVERS_PER_LEG:
-            v.micro_hovers += 1
-            v.plan.appendleft(leg)
-            return Step(
-                StepKind.HOVER, power_w=self.hover_power_w, until_s=t + MICRO_HOVER_S, micro_hover=True
-            )
-        v.micro_hovers = 0
-        level = speed_level(action)
-        airspeed = self.airspeed_for(level, ue, un)
-        if self.ground_speed(ue, un, airspeed, self.wind_e, self.wind_n) <= 0.0:
-            airspeed = leg.airspeed_m_s  # the macro level's speed is known to be flyable
-        if dist > CHECKPOINT_M * 1.5:
-            v.plan.appendleft(leg)
-            return Step(
-                StepKind.CRUISE,
-                power_w=self.forward_power(airspeed),
-                target_east_m=v.east + ue * CHECKPOINT_M,
-                target_north_m=v.north + un * CHECKPOINT_M,
-                airspeed_m_s=airspeed,
-            )
-        return replace(leg, micro_leg=False, airspeed_m_s=airspeed, power_w=self.forward_power(airspeed))
+        return self.planner.micro_step(v, leg, t, ctx, action)
 
     def _end_micro_leg(self, v: VehicleRT, t: float, next_step: Step) -> None:
         v.micro_on = False
@@ -720,7 +417,7 @@ class FleetWorld(abc.ABC):
             v.failsafe = response
             rest = list(v.plan)
             self._interrupt(v, t)
-            v.plan = deque([self._land_step(v.alt), *rest])
+            v.plan = deque([self.planner.land_step(v.alt), *rest])
             self._next_step(v, t)
             return
         self._interrupt(v, t)
@@ -728,10 +425,10 @@ class FleetWorld(abc.ABC):
         v.failsafe = response
         if response is FailsafeResponse.RETURN:
             self.failsafe_returns += 1
-            plan = self._return_plan(v, fs)
+            plan = self.planner.return_plan(v, fs)
         else:
             self.failsafe_landings += 1
-            plan = [self._land_step(v.alt)]
+            plan = [self.planner.land_step(v.alt)]
         log.debug("t=%.1f vehicle %s battery failsafe at soc %.3f: %s", t, v.id, v.soc, response.value)
         v.plan = deque(plan)
         self._next_step(v, t)
@@ -855,80 +552,13 @@ class FleetWorld(abc.ABC):
 
     def snapshot(self, t: float) -> FleetSnapshot:
         """The policies' view at t, built by `policies.snapshot` (the daemon's builder too)."""
-        vs = self.vehicles
-        n = len(vs)
-        east, north, alt, soc = self._fleet_now(t)
-        ids = self._vehicle_ids
-        station_ids = self._station_ids
-        fleet = FleetArrays(
-            ids=ids,
-            east_m=east,
-            north_m=north,
-            alt_m=alt,
-            vel_east_m_s=np.fromiter((v.vel_e for v in vs), np.float64, n),
-            vel_north_m_s=np.fromiter((v.vel_n for v in vs), np.float64, n),
-            soc=soc,
-            state_of_health=self._soh,
-            usable_capacity_wh=self._cap_wh,
-            free=np.fromiter((v.free for v in vs), np.bool_, n),
-            status=tuple(v.status for v in vs),
-            task_id=tuple(self.tasks[v.task].spec.id if v.task >= 0 else None for v in vs),
-            station_id=tuple(station_ids[v.station] if v.station >= 0 else None for v in vs),
-        )
-        charges: dict[str, PadCharge] = {}
-        stations = []
-        for s in self.stations:
-            for i in s.busy:
-                charge = vs[i].charge
-                if charge is not None:
-                    charges[ids[i]] = charge
-            if s.state is None:
-                s.state = StationState(
-                    s.spec.id,
-                    s.spec.east_m,
-                    s.spec.north_m,
-                    s.spec.pads,
-                    s.charger,
-                    tuple(ids[i] for i in s.busy),
-                    tuple(ids[i] for i in s.queue),
-                )
-            stations.append(s.state)
-        return snapshot_from_fleet(
-            t,
-            fleet,
-            charges,
-            stations,
-            tuple(task.view for task in self.open_tasks.values()),
-            self.spec,
-            self._wind_estimate,
-            self._vehicle_row,
-        )
+        return self.view.at(t, *self._fleet_now(t))
 
     def metrics(self, end_time_s: float, wall_s: float) -> EpisodeMetrics:
-        n = len(self.tasks)
-        completed = sum(1 for t in self.tasks if t.state is TaskState.COMPLETED)
-        failed = sum(1 for t in self.tasks if t.state is TaskState.FAILED)
-        expired = sum(1 for t in self.tasks if t.state is TaskState.EXPIRED)
-        return EpisodeMetrics(
-            makespan_s=max((v.last_done_s for v in self.vehicles), default=0.0),
-            completion_rate=completed / n if n else 1.0,
-            energy_wh=sum(v.energy_wh for v in self.vehicles),
-            distance_m=sum(v.distance_m for v in self.vehicles),
-            failure_rate=failed / n if n else 0.0,
-            vehicles_lost=sum(1 for v in self.vehicles if v.status is VehicleStatus.LOST),
-            vehicles_stranded=sum(1 for v in self.vehicles if v.stranded),
-            tasks_total=n,
-            tasks_completed=completed,
-            tasks_failed=failed,
-            tasks_expired=expired,
-            decisions=self.decisions,
-            decision_epochs=self.decision_epochs,
-            invalid_actions=self.invalid_actions,
-            charges=sum(v.charge_count for v in self.vehicles),
-            end_time_s=end_time_s,
-            wall_s=wall_s,
-            decide_cpu_s=self.decide_cpu_s,
-        )
+        return episode_metrics(
+            self.tasks, self.vehicles, self.decisions, self.decision_epochs, self.invalid_actions,
+            self.decide_cpu_s, end_time_s, wall_s,
+        )  # fmt: skip
 
     def _close(self, t: float) -> None:
         """End of episode at t: settle every vehicle, expire what is left."""
