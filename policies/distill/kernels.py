@@ -75,7 +75,11 @@ def candidate_features(
 ) -> None:
     """Fill `feats` (free vehicles, tasks + 1, features; zeros on entry) and `mask` (False on
     entry) as `features.candidates` documents: the "no task" flag, `TASK_FEATURES` in order,
-    then `CONTEXT_FEATURES`, for the free starts `rows` of the epoch."""
+    then `CONTEXT_FEATURES`, for the free starts `rows` of the epoch.
+
+    One function of ~100 lines on purpose: it is one compiled loop over (vehicle, task), and a
+    split would pass the same 25 arrays through every part without making any part readable
+    alone."""
     nv, nt = leg_s.shape
     nf = rows.shape[0]
     arrive = np.empty((nv, nt))
