@@ -3,7 +3,7 @@
 Each generator takes a fleet size N and a seed and returns a `Scenario`. The
 area is fixed, and the number of tasks grows in proportion to N (the paper's
 scaling keeps the load per UAV constant, so task density grows with N). What
-binds in each (DESIGN.md):
+binds in each (the constraint each scenario is built to stress):
 
 - `baseline`: ample battery, loose deadlines, calm wind, a pad per vehicle;
 - `temporal`: tight deadlines, otherwise as baseline;

@@ -101,7 +101,14 @@ MAX_DECISIONS_PER_INSTANT = 4
 
 
 class FleetWorld(abc.ABC):
-    """Shared state and rules; subclasses run the clock (see `run`)."""
+    """Shared state and rules; subclasses run the clock (see `run`).
+
+    The episode's state machine: decisions, step sequencing, the micro level's checkpoints,
+    PX4's battery failsafe, tasks and stations. Its transitions read and write the same
+    vehicle, task and station records and call one another (a finished step starts the
+    next, a failsafe releases a task), so they stay one class, in sections; what stands
+    apart is elsewhere: the plans and their physics (`plans.py`), the records
+    (`records.py`), the policies' view (`view.py`), the metrics (`metrics.py`)."""
 
     def __init__(
         self,
