@@ -230,6 +230,11 @@ class FleetSnapshot:
         """The open task `task_id`, or None when it is not open (finished, or unknown)."""
         return self._tasks_by_id.get(task_id)
 
+    @property
+    def tasks_by_id(self) -> Mapping[str, TaskView]:
+        """The open tasks by id (what `task` and `find_task` look up)."""
+        return self._tasks_by_id
+
     def station(self, station_id: str) -> StationView:
         return self._stations_by_id[station_id]
 

@@ -265,7 +265,7 @@ _FAST = SpeedLevel.FAST
 def _gather(snap: FleetSnapshot, hints: Mapping[str, Commitment]) -> _Gathered:
     """`_Gathered` of the snapshot (a plain loop: it runs at every decision, for every vehicle)."""
     f = snap.fleet
-    tasks, stations = snap._tasks_by_id, snap.stations
+    tasks, stations = snap.tasks_by_id, snap.stations
     station_index = {st.id: k for k, st in enumerate(stations)}
     keep: list[int] = []
     rows: list[tuple[float, ...]] = []

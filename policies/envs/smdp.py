@@ -200,8 +200,7 @@ class SmdpEnv:
         self.micro_transitions = []
         self.done = False
         self.end_s = 0.0
-        for v in world.vehicles:
-            world._next_step(v, 0.0)
+        world.start()
         self._epochs = world.epochs()
         if self.config.alignment is Alignment.FIXED:
             world.schedule_epoch(0.0)
@@ -316,7 +315,7 @@ class SmdpEnv:
     def _finish(self, end_s: float) -> None:
         world = self.world
         world.clock_s = end_s
-        world._close(end_s)
+        world.close(end_s)
         for vi in list(self._pending):
             self._close_micro(vi, end_s, 0.0, done=True)
         self.done = True

@@ -567,7 +567,12 @@ class FleetWorld(abc.ABC):
             self.decide_cpu_s, end_time_s, wall_s,
         )  # fmt: skip
 
-    def _close(self, t: float) -> None:
+    def start(self) -> None:
+        """Every vehicle starts free, idle where it stands, at t = 0."""
+        for v in self.vehicles:
+            self._next_step(v, 0.0)
+
+    def close(self, t: float) -> None:
         """End of episode at t: settle every vehicle, expire what is left."""
         for v in self.vehicles:
             if v.step is not None and v.status is not VehicleStatus.LOST:
@@ -584,10 +589,9 @@ class FleetWorld(abc.ABC):
         self.policy.reset(self.seed)
         if isinstance(self.policy, ClairvoyantPolicy):
             self.policy.plan_episode(self.scenario)  # the oracle only: it sees every task now
-        for v in self.vehicles:
-            self._next_step(v, 0.0)  # every vehicle starts free, idle where it stands
+        self.start()
         end = self._run()
-        self._close(end)
+        self.close(end)
         return self.metrics(end, time.perf_counter() - started)
 
     # ---- the clock (subclasses) ----
