@@ -164,13 +164,35 @@ def generate(name: str, n_vehicles: int, seed: int) -> Scenario:
         raise ValueError(f"fleet size must be in [{MIN_FLEET_SIZE}, {MAX_FLEET_SIZE}], got {n_vehicles}")
     prof = PROFILES[name]
     rng = np.random.default_rng([seed, n_vehicles, sorted(PROFILES).index(name)])
-    side = prof.area_side_m
     spec = VehicleSpec(battery_capacity_wh=prof.battery_capacity_wh)
+    # One generator drawn from in this order: stations, wind, vehicles, tasks.
+    stations = _stations(prof, n_vehicles, rng)
+    wind = _wind(prof, rng)
+    depot = stations[0]
+    vehicles = _vehicles(prof, n_vehicles, depot, rng)
+    tasks = _tasks(prof, n_vehicles, spec, stations, wind, rng)
+    horizon = max(t.deadline_s for t in tasks) + prof.horizon_tail_s if tasks else prof.horizon_tail_s
+    side = prof.area_side_m
+    return Scenario(
+        name=name,
+        description=prof.description,
+        seed=seed,
+        origin=_origin_for_depot(depot.east_m, depot.north_m),
+        area=Area(width_m=side, height_m=side),
+        fleet=Fleet(spec=spec, vehicles=vehicles),
+        stations=stations,
+        wind=wind,
+        tasks=tasks,
+        horizon_s=round(horizon, 1),
+    )
 
+
+def _stations(prof: GeneratorProfile, n_vehicles: int, rng: np.random.Generator) -> list[Station]:
+    """The depot and the added stations, the pads spread over them."""
     n_extra = prof.extra_stations + n_vehicles // prof.vehicles_per_added_station
-    station_xy = _station_positions(n_extra, side, rng)
+    station_xy = _station_positions(n_extra, prof.area_side_m, rng)
     pads = _spread_pads(max(len(station_xy), math.ceil(prof.pads_per_vehicle * n_vehicles)), len(station_xy))
-    stations = [
+    return [
         Station(
             id="depot" if i == 0 else f"st{i}",
             east_m=round(x, 1),
@@ -181,17 +203,22 @@ def generate(name: str, n_vehicles: int, seed: int) -> Scenario:
         for i, (x, y) in enumerate(station_xy)
     ]
 
+
+def _wind(prof: GeneratorProfile, rng: np.random.Generator) -> Wind:
     wind_speed = rng.uniform(*prof.wind_speed_m_s)
     wind_dir = rng.uniform(0.0, 2.0 * math.pi)
-    wind = Wind(
+    return Wind(
         mean_east_m_s=round(wind_speed * math.cos(wind_dir), 3),
         mean_north_m_s=round(wind_speed * math.sin(wind_dir), 3),
         gust_std_m_s=prof.gust_std_m_s,
         gust_time_constant_s=prof.gust_time_constant_s,
     )
 
-    depot = stations[0]
-    vehicles = [
+
+def _vehicles(
+    prof: GeneratorProfile, n_vehicles: int, depot: Station, rng: np.random.Generator
+) -> list[VehicleConfig]:
+    return [
         VehicleConfig(
             id=f"uav{i}",
             east_m=depot.east_m,
@@ -202,6 +229,18 @@ def generate(name: str, n_vehicles: int, seed: int) -> Scenario:
         for i in range(n_vehicles)
     ]
 
+
+def _tasks(
+    prof: GeneratorProfile,
+    n_vehicles: int,
+    spec: VehicleSpec,
+    stations: list[Station],
+    wind: Wind,
+    rng: np.random.Generator,
+) -> list[Task]:
+    """The tasks, each deadline a drawn slack past the shortest possible service (module
+    docstring)."""
+    side = prof.area_side_m
     n_tasks = round(prof.tasks_per_vehicle * n_vehicles)
     margin = 0.05 * side
     xs = rng.uniform(margin, side - margin, n_tasks)
@@ -240,19 +279,7 @@ def generate(name: str, n_vehicles: int, seed: int) -> Scenario:
                 priority=int(priorities[j]),
             )
         )
-    horizon = max(t.deadline_s for t in tasks) + prof.horizon_tail_s if tasks else prof.horizon_tail_s
-    return Scenario(
-        name=name,
-        description=prof.description,
-        seed=seed,
-        origin=_origin_for_depot(depot.east_m, depot.north_m),
-        area=Area(width_m=side, height_m=side),
-        fleet=Fleet(spec=spec, vehicles=vehicles),
-        stations=stations,
-        wind=wind,
-        tasks=tasks,
-        horizon_s=round(horizon, 1),
-    )
+    return tasks
 
 
 def builtin_scenario_names() -> list[str]:
