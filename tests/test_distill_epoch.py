@@ -29,13 +29,10 @@ from policies.distill.candidates import (
 )
 from policies.distill.epoch import Epoch, epoch_of, lean_epoch
 from policies.distill.policy import DistilledPolicy, make_policy
-from policies.interface import FleetSnapshot, MacroAction
+from policies.interface import BoolArray, FleetSnapshot, FloatArray, MacroAction
 from policies.planning.routing import build_instance
 from policies.planning.starts import Commitment
 from policies.sim import EventSimulator
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 
 class Recording:
