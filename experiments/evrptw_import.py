@@ -35,7 +35,8 @@ def rows_for(
     rows: list[dict[str, Any]] = []
     for service, release, policy in itertools.product(services, releases, policies):
         scale = evrptw_scaling(instance, VehicleSpec(), service=service)
-        scenario = import_evrptw(instance, service=service, release=release)
+        # The fleet the table in docs/scenarios.md was made with: ceil(demand / C), not the best-known one.
+        scenario = import_evrptw(instance, service=service, release=release, fleet="demand")
         metrics = EventSimulator(scenario, load(policy), seed).run()
         rows.append(
             {
