@@ -10,8 +10,10 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -720,14 +722,26 @@ def _load_faults(path: Path) -> FaultConfig | dict[int, FaultConfig]:
         raise ValueError(f"{path}: invalid faults: {format_validation_error(e)}") from e
 
 
-# train / evaluate (and experiments) live in their own modules (torch is imported only when run).
+# train / evaluate live in their own module (torch is imported only when run).
 from scheduler.cli_broker import register as _register_broker  # noqa: E402
-from scheduler.cli_experiments import register as _register_experiments  # noqa: E402
 from scheduler.cli_learn import register as _register_learning  # noqa: E402
 
 _register_learning(app, _fail)
-_register_experiments(app, _fail)
 _register_broker(app, _fail)
+
+# Commands of packages above this one (`experiments`, which flies the daemon in its sweeps) are
+# plugged in through the `uavsched.commands` entry points (pyproject.toml), so the import graph
+# keeps pointing one way: scheduler never imports experiments.
+COMMAND_PLUGINS = "uavsched.commands"
+
+
+def _register_plugins() -> None:
+    for entry in sorted(entry_points(group=COMMAND_PLUGINS), key=lambda e: e.name):
+        register: Callable[[typer.Typer, Callable[[str], typer.Exit]], None] = entry.load()
+        register(app, _fail)
+
+
+_register_plugins()
 
 
 def main() -> None:
