@@ -1,5 +1,7 @@
-"""Decisions and the world they are trained in: the policy interface, the fleet
-simulators, the greedy dispatcher, and `load` for policies by name or path."""
+"""Decisions and the world they are trained in. This module exports the policy interface
+(`Policy`, the snapshot views, the macro actions) and the registry (`load` for a policy by
+name or path, `REGISTRY`); the simulators are in `policies.sim`, the policies in their own
+modules (`policies.greedy`, `policies.distill`, `policies.ahsmdp`, `policies.baselines`, ...)."""
 
 from policies.interface import (
     Charge,
