@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from mock_vehicle.physics.leg import J_PER_WH
 from policies.distill.epoch import Epoch
-from policies.distill.kernels import candidate_features
+from policies.distill.kernels import candidate_features, flat_candidates
 from policies.interface import BoolArray, FloatArray
 
 TIME_SCALE_S = 600.0
@@ -85,21 +85,10 @@ class FlatCandidates:
 
 
 def flatten(cands: Candidates, per_vehicle: int) -> FlatCandidates:
-    nt = cands.n_tasks
-    rows: list[int] = []
-    cols: list[int] = []
-    travel = cands.features[:, :nt, 1 + TASK_FEATURES.index("travel")]
-    for r in range(len(cands.starts)):
-        offered = np.flatnonzero(cands.mask[r, :nt])
-        if offered.size > per_vehicle:
-            offered = offered[np.argsort(travel[r, offered], kind="stable")[:per_vehicle]]
-        rows.extend([r] * offered.size)
-        cols.extend(int(c) for c in np.sort(offered))
-    rows.extend(range(len(cands.starts)))
-    cols.extend([-1] * len(cands.starts))
-    r_arr, c_arr = np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64)
-    feats = cands.features[r_arr, np.where(c_arr >= 0, c_arr, nt)]
-    return FlatCandidates(feats, r_arr, c_arr)
+    """The flat list of `cands` (`FlatCandidates`), assembled compiled (`kernels.flat_candidates`)."""
+    travel_col = 1 + TASK_FEATURES.index("travel")
+    feats, rows, cols = flat_candidates(cands.features, cands.mask, travel_col, per_vehicle)
+    return FlatCandidates(feats, rows, cols)
 
 
 def candidates(epoch: Epoch) -> Candidates:

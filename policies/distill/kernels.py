@@ -39,13 +39,37 @@ def _scaled(x: float, time_scale_s: float, clip: float) -> float:
 
 
 @compiled
-def _best_excluding(values: FloatArray, k_self: int, among: BoolArray, j: int) -> float:
-    """The least of values[k, j] over the vehicles k in `among`, k ≠ k_self (inf: none)."""
-    best = math.inf
+def _two_least(values: FloatArray, among: BoolArray, j: int) -> tuple[float, int, float]:
+    """Over the vehicles k in `among`: the least of values[k, j], the first k holding it
+    (−1: none) and the least over the others (inf: none). The least of values[k, j] over
+    `among` without one vehicle k_self is then the second if k_self is that first k, else
+    the first: what the pair-by-pair loop this replaced computed, at a fraction of the cost."""
+    best, at = math.inf, -1
     for k in range(values.shape[0]):
-        if among[k] and k != k_self and values[k, j] < best:
-            best = values[k, j]
-    return best
+        if among[k] and values[k, j] < best:
+            best, at = values[k, j], k
+    second = math.inf
+    for k in range(values.shape[0]):
+        if among[k] and k != at and values[k, j] < second:
+            second = values[k, j]
+    return best, at, second
+
+
+@compiled
+def _excluding(least: FloatArray, j: int, k_self: int) -> float:
+    """The least of a column over its vehicles but `k_self`, from `_two_least`'s row
+    `least[j]` = (least, its first vehicle, the least over the others)."""
+    return float(least[j, 2] if int(least[j, 1]) == k_self else least[j, 0])
+
+
+@compiled
+def _column_least(values: FloatArray, among: BoolArray) -> FloatArray:
+    """`_two_least` of every column of `values`, as rows (tasks, 3)."""
+    out = np.empty((values.shape[1], 3))
+    for j in range(values.shape[1]):
+        best, at, second = _two_least(values, among, j)
+        out[j, 0], out[j, 1], out[j, 2] = best, float(at), second
+    return out
 
 
 @compiled
@@ -108,6 +132,10 @@ def candidate_features(
                     follow[j] += 1.0
                 nearest[j] = min(nearest[j], task_leg_s[j, j2])
     everyone = np.ones(nv, dtype=np.bool_)
+    # Per task, the best arrival and the shortest leg over everyone and over the free
+    # vehicles, each with its runner-up: "the best other than me" is then a lookup.
+    arrive_all, arrive_free = _column_least(arrive_ok, everyone), _column_least(arrive_ok, free)
+    leg_all, leg_free = _column_least(leg_ok, everyone), _column_least(leg_ok, free)
     far = clip * time_scale_s
     ts, c0 = time_scale_s, 1 + n_task_features  # first context column
     for r in range(nf):
@@ -116,10 +144,10 @@ def candidate_features(
         for j in range(nt):
             a, leg = arrive[k, j], leg_s[k, j]
             need = leg_j[k, j] + home_j[j]
-            other = _best_excluding(arrive_ok, k, everyone, j)
-            other_free = _best_excluding(arrive_ok, k, free, j)
-            shorter = _best_excluding(leg_ok, k, everyone, j)
-            shorter_free = _best_excluding(leg_ok, k, free, j)
+            other = _excluding(arrive_all, j, k)
+            other_free = _excluding(arrive_free, j, k)
+            shorter = _excluding(leg_all, j, k)
+            shorter_free = _excluding(leg_free, j, k)
             earlier = 0
             for k2 in range(nv):
                 if arrive_ok[k2, j] < a:
@@ -367,6 +395,234 @@ def pick_order(score: FloatArray, rows: IntArray, cols: IntArray, stop_margin: f
                 alive[i] = False
 
 
+@compiled
+def flat_candidates(
+    features: FloatArray, mask: BoolArray, travel_col: int, per_vehicle: int
+) -> tuple[FloatArray, IntArray, IntArray]:
+    """`candidates.flatten`: (features, rows, cols) of the entries — per free row, its
+    offered tasks, at most `per_vehicle` of them, those of the least `features[..., travel_col]`
+    (ties to the lower column, as a stable sort leaves them), in column order — then one
+    "no task" entry per row (column −1, the features' last column)."""
+    nf, nt = mask.shape[0], mask.shape[1] - 1
+    chosen = np.empty((nf, max(min(per_vehicle, nt), 0)), dtype=np.int64)
+    counts = np.zeros(nf, dtype=np.int64)
+    for r in range(nf):
+        offered = np.flatnonzero(mask[r, :nt])
+        if offered.size > per_vehicle:
+            travel = np.empty(offered.size)
+            for i in range(offered.size):
+                travel[i] = features[r, offered[i], travel_col]
+            offered = np.sort(offered[np.argsort(travel, kind="mergesort")[:per_vehicle]])
+        counts[r] = offered.size
+        chosen[r, : offered.size] = offered
+    n = int(counts.sum()) + nf
+    feats = np.empty((n, features.shape[2]))
+    rows, cols = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    e = 0
+    for r in range(nf):
+        for i in range(counts[r]):
+            rows[e], cols[e] = r, chosen[r, i]
+            feats[e] = features[r, chosen[r, i]]
+            e += 1
+    for r in range(nf):
+        rows[e], cols[e] = r, -1
+        feats[e] = features[r, nt]
+        e += 1
+    return feats, rows, cols
+
+
+@compiled
+def energy_limited_rows(
+    starts: IntArray, start_time_s: FloatArray, leg_s: FloatArray, leg_j: FloatArray, home_j: FloatArray,
+    budget_j: FloatArray, window_close_s: FloatArray, out: BoolArray,
+) -> None:  # fmt: skip
+    """`Epoch.energy_limited` of each start in `starts`, into `out`: some task is reachable
+    in time but not on the charge."""
+    for i in range(starts.shape[0]):
+        k = starts[i]
+        out[i] = False
+        for j in range(leg_s.shape[1]):
+            if start_time_s[k] + leg_s[k, j] <= window_close_s[j] and leg_j[k, j] + home_j[j] > budget_j[k]:
+                out[i] = True
+                break
+
+
+# ---------------------------------------------------------------- deferrals and last calls
+
+
+@compiled
+def _maximum(a: float, b: float) -> float:
+    """`np.maximum` of two floats: NaN if either is."""
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
+
+
+@compiled
+def _row_least(legs_s: FloatArray, b: int, kept: FloatArray) -> int:
+    """The column of row b's least finite leg among the tasks not kept yet (the first on
+    ties; −1: none)."""
+    at, least = -1, math.inf
+    for j in range(legs_s.shape[1]):
+        leg = legs_s[b, j]
+        if leg < least and not math.isfinite(kept[j]):
+            at, least = j, leg
+    return at
+
+
+@compiled
+def one_each(legs_s: FloatArray, kept: FloatArray) -> None:
+    """`policy._one_each` as it was: into `kept` (tasks; inf on entry), per task the leg of
+    the busy vehicle it is left to when each busy vehicle keeps one task at most, the
+    finite pairs taken shortest leg first, ties in row-major order (a stable sort of the
+    pairs by leg). Equivalently, and without sorting them all: take the least (leg, row,
+    column) pair of an unused row and a task not kept, again and again; each row's least
+    is kept at hand and rescanned only when its task is taken."""
+    nb = legs_s.shape[0]
+    used = np.zeros(nb, dtype=np.bool_)
+    least = np.empty(nb, dtype=np.int64)
+    for b in range(nb):
+        least[b] = _row_least(legs_s, b, kept)
+    while True:
+        pick = -1
+        for b in range(nb):  # strict <: the lower row on ties
+            j = least[b]
+            if not used[b] and j >= 0 and (pick < 0 or legs_s[b, j] < legs_s[pick, least[pick]]):
+                pick = b
+        if pick < 0:
+            return
+        j = least[pick]
+        used[pick], kept[j] = True, legs_s[pick, j]
+        for b in range(nb):
+            if not used[b] and least[b] == j:
+                least[b] = _row_least(legs_s, b, kept)
+
+
+@compiled
+def busy_reach(
+    busy: IntArray, start_time_s: FloatArray, leg_s: FloatArray, leg_j: FloatArray, home_j: FloatArray,
+    budget_j: FloatArray, window_open_s: FloatArray, window_close_s: FloatArray,
+    slack_out: FloatArray, on_charge_out: BoolArray,
+) -> None:  # fmt: skip
+    """`policy._busy_reach` for the busy starts `busy`, into (busy, tasks) arrays: the time
+    to spare at the close flown from the expected free time and place, and whether the leg,
+    the service and the way home fit the charge (the legs are `leg_s[busy]`)."""
+    for r in range(busy.shape[0]):
+        k = busy[r]
+        for j in range(leg_s.shape[1]):
+            arrive = _maximum(start_time_s[k] + leg_s[k, j], window_open_s[j])
+            slack_out[r, j] = window_close_s[j] - arrive
+            on_charge_out[r, j] = leg_j[k, j] + home_j[j] <= budget_j[k]
+
+
+@compiled
+def deferral_mask(
+    busy: IntArray, on_task: BoolArray, starts: IntArray, leg_s: FloatArray, slack_s: FloatArray,
+    on_charge: BoolArray, defer_s: float, defer_task_s: float, mask: BoolArray,
+) -> None:  # fmt: skip
+    """`DistilledPolicy.deferred`'s rule on `mask` (free rows, tasks + 1), in place: a pair
+    is dropped when a busy vehicle reaches the task over a shorter leg and keeps `defer_s`
+    to spare on its charge; or, with `defer_task_s` (NaN: off), when a busy vehicle bound
+    for or over a task (`on_task`, per busy row) keeps it with `defer_task_s` to spare, one
+    task per such vehicle (`one_each`). `slack_s`, `on_charge`: `busy_reach`'s."""
+    nb, nt = slack_s.shape
+    busy_leg = np.full(nt, math.inf)
+    for r in range(nb):
+        for j in range(nt):
+            leg = leg_s[busy[r], j]
+            if slack_s[r, j] >= defer_s and on_charge[r, j] and leg < busy_leg[j]:
+                busy_leg[j] = leg
+    if not math.isnan(defer_task_s):
+        tight = np.full((int(on_task.sum()), nt), math.inf)
+        t = 0
+        for r in range(nb):
+            if on_task[r]:
+                for j in range(nt):
+                    if slack_s[r, j] >= defer_task_s and on_charge[r, j]:
+                        tight[t, j] = leg_s[busy[r], j]
+                t += 1
+        kept = np.full(nt, math.inf)
+        one_each(tight, kept)
+        for j in range(nt):
+            busy_leg[j] = min(busy_leg[j], kept[j])
+    for f in range(starts.shape[0]):
+        for j in range(nt):
+            if busy_leg[j] < leg_s[starts[f], j]:
+                mask[f, j] = False
+
+
+@compiled
+def covered_tasks(
+    busy: IntArray, leg_s: FloatArray, slack_s: FloatArray, on_charge: BoolArray, wanted: BoolArray,
+    last_call_s: float, out: BoolArray,
+) -> None:  # fmt: skip
+    """`DistilledPolicy._covered` into `out` (tasks): the `wanted` tasks a busy vehicle
+    reaches `last_call_s` before the close on its charge, one task per busy vehicle."""
+    nb, nt = slack_s.shape
+    legs = np.full((nb, nt), math.inf)
+    for r in range(nb):
+        for j in range(nt):
+            if slack_s[r, j] >= last_call_s and on_charge[r, j] and wanted[j]:
+                legs[r, j] = leg_s[busy[r], j]
+    kept = np.full(nt, math.inf)
+    one_each(legs, kept)
+    for j in range(nt):
+        out[j] = math.isfinite(kept[j])
+
+
+@compiled
+def idle_slack(
+    starts: IntArray, offered: BoolArray, start_time_s: FloatArray, leg_s: FloatArray,
+    window_open_s: FloatArray, window_close_s: FloatArray, out: FloatArray,
+) -> None:  # fmt: skip
+    """`DistilledPolicy.last_calls`' slack of the idle starts `starts` (idle, tasks): the
+    time to spare at the close, −inf where the task is not `offered` to that vehicle."""
+    for i in range(starts.shape[0]):
+        k = starts[i]
+        for j in range(leg_s.shape[1]):
+            if offered[i, j]:
+                arrive = _maximum(start_time_s[k] + leg_s[k, j], window_open_s[j])
+                out[i, j] = window_close_s[j] - arrive
+            else:
+                out[i, j] = -math.inf
+
+
+@compiled
+def last_call_picks(slack_s: FloatArray, covered: BoolArray, due_by_s: float, calls: IntArray) -> float:
+    """`DistilledPolicy.last_calls`' rule: into `calls` (idle; −1 on entry) the task sent to
+    each idle vehicle — tasks tightest first (ties by column), each not covered and due
+    (its best slack in (−inf, `due_by_s`]) to the idle vehicle with the most slack left
+    (the first on ties); returns the least best slack above `due_by_s` over the tasks,
+    counting the idle vehicles left (inf: none), which sets the idle vehicles' wake-up."""
+    ni, nt = slack_s.shape
+    best = np.full(nt, -math.inf)
+    for j in range(nt):
+        for i in range(ni):
+            best[j] = _maximum(best[j], slack_s[i, j])
+    used = np.zeros(ni, dtype=np.bool_)
+    for j in np.argsort(best, kind="mergesort"):  # stable
+        if covered[j] or not -math.inf < best[j] <= due_by_s:
+            continue
+        top = -math.inf  # the most slack left, NaN-propagating as `np.max`
+        for i in range(ni):
+            top = _maximum(top, -math.inf if used[i] else slack_s[i, j])
+        if math.isfinite(top):
+            at = 0
+            while used[at] or slack_s[at, j] != top:  # the first that holds it (`np.argmax`)
+                at += 1
+            used[at] = True
+            calls[at] = j
+    later = math.inf
+    for j in range(nt):
+        left = -math.inf
+        for i in range(ni):
+            if not used[i]:
+                left = _maximum(left, slack_s[i, j])
+        if math.isfinite(left) and left > due_by_s:
+            later = min(later, left)
+    return later
+
+
 def warm_up() -> None:
     """Compile (or load from the on-disk cache) every kernel, on a tiny epoch with the
     argument types real calls use (C-contiguous float64, int64 and bool arrays), so that no
@@ -387,3 +643,11 @@ def warm_up() -> None:
                np.zeros((2, 1)), grid.copy(), one_f.copy())  # fmt: skip
     pick_order(np.zeros(2), np.zeros(2, dtype=np.int64), np.array([0, -1], dtype=np.int64), 0.0,
                np.zeros(2, dtype=np.int64))  # fmt: skip
+    flat_candidates(feats, mask, 2, 8)
+    energy_limited_rows(one_i, one_f, grid, grid, one_f, one_f, one_f, one_b.copy())
+    slack, on_charge = np.zeros((1, 1)), np.ones((1, 1), dtype=np.bool_)
+    busy_reach(one_i, one_f, grid, grid, one_f, one_f, one_f, one_f, slack, on_charge)
+    deferral_mask(one_i, one_b, one_i, grid, slack, on_charge, 0.0, 0.0, mask.copy())
+    covered_tasks(one_i, grid, slack, on_charge, one_b, 0.0, one_b.copy())
+    idle_slack(one_i, np.ones((1, 1), dtype=np.bool_), one_f, grid, one_f, one_f, slack.copy())
+    last_call_picks(slack, one_b, 0.0, one_i.copy())

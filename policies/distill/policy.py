@@ -14,6 +14,7 @@ come from `policies.planning`, the package the solver baselines plan with.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -22,7 +23,16 @@ import numpy as np
 
 from policies.distill.candidates import Candidates, FlatCandidates, candidates, flatten
 from policies.distill.epoch import Epoch, epoch_of, lean_epoch
-from policies.distill.kernels import pick_order, warm_up
+from policies.distill.kernels import (
+    busy_reach,
+    covered_tasks,
+    deferral_mask,
+    energy_limited_rows,
+    idle_slack,
+    last_call_picks,
+    pick_order,
+    warm_up,
+)
 from policies.distill.model import AllocatorNet, load
 from policies.estimates import spec_costs
 from policies.interface import BoolArray, Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel
@@ -131,7 +141,8 @@ class DistilledPolicy:
         if snapshot is None:
             return np.zeros(busy.size, dtype=bool)
         task_of = dict(zip(snapshot.fleet.ids, snapshot.fleet.task_id, strict=True))
-        return np.array([task_of.get(epoch.vehicle_ids[k]) is not None for k in busy], dtype=bool)
+        ids = epoch.vehicle_ids
+        return np.array([task_of.get(ids[k]) is not None for k in busy.tolist()], dtype=bool)
 
     def choose(self, flat: FlatCandidates) -> list[tuple[int, int, bool]]:
         """(vehicle row, task column, fast) picks in order. At each step the softmax over what
@@ -146,19 +157,18 @@ class DistilledPolicy:
     def deferred(self, epoch: Epoch, cands: Candidates, snapshot: FleetSnapshot | None = None) -> Candidates:
         """The candidates without the pairs left to a busy vehicle: `defer_s` before the
         window's close for any busy vehicle and any number of tasks; with `defer_task_s`,
-        also one task per vehicle on a task, down to `defer_task_s` before the close."""
+        also one task per vehicle on a task, down to `defer_task_s` before the close
+        (`kernels.deferral_mask`)."""
         busy = np.flatnonzero(~epoch.free)
         if self.defer_s is None or busy.size == 0 or not epoch.tasks:
             return cands
-        legs_s, slack_s, on_charge = _busy_reach(epoch, busy)
-        busy_leg_s = np.where((slack_s >= self.defer_s) & on_charge, legs_s, np.inf).min(axis=0)
-        if self.defer_task_s is not None:
-            on_task = self._on_task(snapshot, epoch, busy)
-            tight = (slack_s[on_task] >= self.defer_task_s) & on_charge[on_task]
-            busy_leg_s = np.minimum(busy_leg_s, _one_each(np.where(tight, legs_s[on_task], np.inf)))
-        free_leg_s = epoch.leg_s[np.asarray(cands.starts, dtype=np.int64)]  # (free, tasks)
+        slack_s, on_charge = _busy_reach(epoch, busy)
+        on_task = self._on_task(snapshot, epoch, busy) if self.defer_task_s is not None else busy < 0
         mask = cands.mask.copy()
-        mask[:, :-1] &= ~(busy_leg_s < free_leg_s)
+        starts = np.asarray(cands.starts, dtype=np.int64)
+        defer_task_s = math.nan if self.defer_task_s is None else self.defer_task_s
+        deferral_mask(busy, on_task, starts, epoch.leg_s, slack_s, on_charge, self.defer_s, defer_task_s,
+                      mask)  # fmt: skip
         return replace(cands, mask=mask)
 
     def last_calls(
@@ -168,45 +178,36 @@ class DistilledPolicy:
         not picked, not covered by a busy vehicle (`_covered`), that the best placed of them
         still reaches with under `last_call_s` to spare (tightest task first, each to the idle
         vehicle that arrives first); and when the next such task comes to that point, for the
-        idle vehicles' hold (None: none does)."""
+        idle vehicles' hold (None: none does). The rule runs compiled (`kernels.last_call_picks`)."""
         if self.last_call_s is None or not epoch.tasks:
             return {}, None
         idle = np.array([r for r in range(len(cands.starts)) if r not in picks], dtype=np.int64)
         if idle.size == 0:
             return {}, None
         starts = np.asarray(cands.starts, dtype=np.int64)[idle]
-        arrive = np.maximum(epoch.start_time_s[starts, None] + epoch.leg_s[starts], epoch.window_open_s)
-        offered = cands.mask[idle, :-1].copy()
+        offered = cands.mask[idle, :-1]  # a copy (indexed by an array)
         offered[:, [col for col, _ in picks.values()]] = False
-        slack_s = np.where(offered, epoch.window_close_s - arrive, -np.inf)  # (idle, tasks)
+        slack_s = np.empty(offered.shape)
+        idle_slack(starts, offered, epoch.start_time_s, epoch.leg_s, epoch.window_open_s,
+                   epoch.window_close_s, slack_s)  # fmt: skip
         # A covered task is not called now, but still sets the wake-up: the busy vehicle's
         # estimate may slide past it without any event to say so.
-        covered = self._covered(epoch, np.asarray(offered.any(axis=0), dtype=bool))
-        due_by_s = self.last_call_s + LAST_CALL_TOLERANCE_S
-        calls: dict[int, int] = {}
-        used = np.zeros(idle.size, dtype=bool)
-        for j in np.argsort(slack_s.max(axis=0), kind="stable"):
-            if covered[j] or not -np.inf < slack_s[:, j].max() <= due_by_s:
-                continue
-            left = np.where(used, -np.inf, slack_s[:, j])
-            if np.isfinite(left.max()):
-                i = int(np.argmax(left))
-                used[i] = True
-                calls[int(idle[i])] = int(j)
-        best = np.where(used[:, None], -np.inf, slack_s).max(axis=0)
-        later = best[np.isfinite(best) & (best > due_by_s)]
-        wake_s = epoch.time_s + float(later.min()) - self.last_call_s if later.size else None
+        covered = self._covered(epoch, np.asarray(offered.any(axis=0), dtype=np.bool_))
+        calls_at = np.full(idle.size, -1, dtype=np.int64)
+        later = last_call_picks(slack_s, covered, self.last_call_s + LAST_CALL_TOLERANCE_S, calls_at)
+        calls = {int(idle[i]): int(calls_at[i]) for i in np.flatnonzero(calls_at >= 0)}
+        wake_s = epoch.time_s + later - self.last_call_s if math.isfinite(later) else None
         return calls, wake_s
 
     def _covered(self, epoch: Epoch, wanted: BoolArray) -> BoolArray:
         """Which `wanted` tasks a busy vehicle reaches, from its expected free place and time,
         `last_call_s` before the close on its charge, each busy vehicle counted for one task."""
         busy = np.flatnonzero(~epoch.free)
+        covered: BoolArray = np.zeros(len(epoch.tasks), dtype=bool)
         if busy.size == 0 or self.last_call_s is None:
-            return np.zeros(len(epoch.tasks), dtype=bool)
-        legs_s, slack_s, on_charge = _busy_reach(epoch, busy)
-        ok = (slack_s >= self.last_call_s) & on_charge & wanted
-        covered: BoolArray = np.isfinite(_one_each(np.where(ok, legs_s, np.inf)))
+            return covered
+        slack_s, on_charge = _busy_reach(epoch, busy)
+        covered_tasks(busy, epoch.leg_s, slack_s, on_charge, wanted, self.last_call_s, covered)
         return covered
 
     def act(self, snapshot: FleetSnapshot, epoch: Epoch, cands: Candidates) -> dict[str, MacroAction]:
@@ -216,6 +217,7 @@ class DistilledPolicy:
         picks.update({row: (col, True) for row, col in calls.items()})
         actions: dict[str, MacroAction] = {}
         claims: dict[str, int] = {}
+        limited = self._energy_limited(epoch, cands)
         for row, k in enumerate(cands.starts):
             vid = epoch.vehicle_ids[k]
             action: MacroAction
@@ -228,7 +230,7 @@ class DistilledPolicy:
                 self.commitments[vid] = epoch.commitment(k, col, action)
             else:
                 view = snapshot.vehicle(vid)
-                action = idle_action(snapshot, view, epoch.energy_limited(k), claims, self.idle_config)
+                action = idle_action(snapshot, view, bool(limited[row]), claims, self.idle_config)
                 if isinstance(action, Hold) and wake_s is not None:
                     action = Hold(until_s=wake_s)
                 if isinstance(action, Charge):
@@ -236,6 +238,16 @@ class DistilledPolicy:
                     self.commitments[vid] = Commitment(action, epoch.time_s, epoch.time_s)
             actions[vid] = action
         return actions
+
+    @staticmethod
+    def _energy_limited(epoch: Epoch, cands: Candidates) -> BoolArray:
+        """`Epoch.energy_limited` of every free row, in one compiled pass."""
+        out: BoolArray = np.zeros(len(cands.starts), dtype=np.bool_)
+        if epoch.tasks:
+            starts = np.asarray(cands.starts, dtype=np.int64)
+            energy_limited_rows(starts, epoch.start_time_s, epoch.leg_s, epoch.leg_j, epoch.home_j,
+                                epoch.energy_budget_j, epoch.window_close_s, out)  # fmt: skip
+        return out
 
     def _fast(self, snap: FleetSnapshot, epoch: Epoch, k: int, col: int, learned: bool) -> bool:
         """The leg's speed: the speed head's (`learned`), the teacher's slack rule on this one
@@ -261,29 +273,15 @@ class DistilledPolicy:
 SPEED_RULES = ("learned", "slack", "both")
 
 
-def _busy_reach(epoch: Epoch, busy: np.ndarray) -> tuple[np.ndarray, np.ndarray, BoolArray]:
-    """For the busy vehicles `busy` and every task (busy, tasks): the leg from the expected
-    free place, the time to spare at the close when flown from the expected free time, and
-    whether the leg, the service and the way home fit the charge."""
-    legs_s = epoch.leg_s[busy]
-    arrive = np.maximum(epoch.start_time_s[busy, None] + legs_s, epoch.window_open_s)
-    on_charge: BoolArray = epoch.leg_j[busy] + epoch.home_j <= epoch.energy_budget_j[busy, None]
-    return legs_s, epoch.window_close_s - arrive, on_charge
-
-
-def _one_each(legs_s: np.ndarray) -> np.ndarray:
-    """Per task, the leg of the busy vehicle it is left to when each busy vehicle keeps at
-    most one task (inf: none): pairs taken shortest leg first, greedily."""
-    kept = np.full(legs_s.shape[1], np.inf)
-    flat = np.flatnonzero(np.isfinite(legs_s))
-    if flat.size == 0:
-        return kept
-    used = np.zeros(legs_s.shape[0], dtype=bool)
-    for e in flat[np.argsort(legs_s.flat[flat], kind="stable")]:
-        b, j = divmod(int(e), legs_s.shape[1])
-        if not used[b] and not np.isfinite(kept[j]):
-            used[b], kept[j] = True, legs_s[b, j]
-    return kept
+def _busy_reach(epoch: Epoch, busy: np.ndarray) -> tuple[np.ndarray, BoolArray]:
+    """For the busy vehicles `busy` and every task (busy, tasks): the time to spare at the
+    close when flown from the expected free time and place, and whether the leg, the
+    service and the way home fit the charge (`kernels.busy_reach`)."""
+    shape = (busy.size, len(epoch.tasks))
+    slack_s, on_charge = np.empty(shape), np.empty(shape, dtype=np.bool_)
+    busy_reach(busy, epoch.start_time_s, epoch.leg_s, epoch.leg_j, epoch.home_j, epoch.energy_budget_j,
+               epoch.window_open_s, epoch.window_close_s, slack_s, on_charge)  # fmt: skip
+    return slack_s, on_charge
 
 
 def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> tuple[int, int] | None:
