@@ -36,14 +36,31 @@ policy after another (`--baseline-repeats` passes; a stateful planner keeps its 
 between snapshots as in an episode, so a solver that reuses its plan when nothing
 changed shows it); the clairvoyant oracle's one-off `plan_episode` is timed apart.
 
+`--own [SPEC ...]` is another mode: each policy on ITS OWN episode's snapshots. Greedy's
+snapshots are what greedy leaves (at N = 50 one free vehicle at the median); a policy that
+leaves more vehicles free, or holds them, meets other epochs. So each named policy (none
+named: `greedy` and the shipped `distilled:micro=pretrained`; `all`: as `--baselines all`)
+plays one episode of `--scenario` with N vehicles, every snapshot it is asked about is
+recorded, and then `--repeats` passes over its own snapshots, the policies taking turns
+pass by pass, time a freshly loaded copy's `decide()` in episode order (its state, e.g. the
+commitments it keeps, built up as in the episode). Each snapshot's memoised views are
+dropped before every call, so a pass pays what the episode paid. One BLAS thread
+(`policies.threads.limit_blas_threads`, as every inference entry point). Reported per
+policy: the epochs, the free vehicles per epoch, median / p99 / mean ms of `decide()`, the
+median's and p99's ratio to greedy on greedy's own snapshots, and the episode's own
+`decide_cpu_s / decision_epochs`; then a JSON line.
+
 Run:  .venv/bin/python benchmarks/bench_decision.py [--n 50] [--seed 0] [--repeats 5]
           [--scenario multi_constraint] [--reference] [--clock wall|cpu]
           [--baselines all | SPEC ...] [--baseline-repeats 1] [--blas-threads]
+      .venv/bin/python benchmarks/bench_decision.py --own [all | SPEC ...] [--n 50] [--seed 3]
+          [--repeats 5] [--clock cpu]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import json
 import statistics
@@ -375,6 +392,121 @@ def time_baselines(
     return out
 
 
+OWN_DEFAULT = ("greedy", "distilled:micro=pretrained")
+
+
+class Recording:
+    """A policy, keeping every snapshot it is asked about."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+        self.name = str(policy.name)
+        self.snapshots: list[FleetSnapshot] = []
+
+    def reset(self, seed: int) -> None:
+        self.policy.reset(seed)
+
+    def decide(self, snapshot: FleetSnapshot) -> Mapping[str, MacroAction]:
+        self.snapshots.append(snapshot)
+        result: Mapping[str, MacroAction] = self.policy.decide(snapshot)
+        return result
+
+
+_MEMOISED = tuple(k for k, v in vars(FleetSnapshot).items() if isinstance(v, functools.cached_property))
+
+
+def forget_views(snapshot: FleetSnapshot) -> None:
+    """Drop the snapshot's memoised views (`functools.cached_property`), so that a replayed
+    `decide()` builds them again, as it did in the episode."""
+    for key in _MEMOISED:
+        snapshot.__dict__.pop(key, None)
+
+
+def own_specs(names: list[str]) -> list[str]:
+    """The policies of `--own`: greedy first (the ratios' reference), then those named."""
+    specs = baseline_specs(names) if names else list(OWN_DEFAULT)
+    return ["greedy", *[s for s in specs if s != "greedy"]]
+
+
+def time_own_episodes(args: argparse.Namespace, names: list[str]) -> dict[str, Any]:
+    """Each policy's `decide()` on the snapshots of its own episode (see the module docstring)."""
+    from policies.registry import load
+    from policies.threads import limit_blas_threads
+
+    limit_blas_threads()
+    clock = time.perf_counter if args.clock == "wall" else time.thread_time
+    scenario = generate(args.scenario, args.n, args.seed)
+    specs = own_specs(names)
+    episodes: dict[str, tuple[list[FleetSnapshot], float]] = {}
+    for spec in specs:
+        recording = Recording(load(spec))
+        metrics = EventSimulator(scenario, recording, args.seed).run()
+        per_epoch_ms = metrics.decide_cpu_s / max(metrics.decision_epochs, 1) * 1e3
+        episodes[spec] = (recording.snapshots, per_epoch_ms)
+    policies = {spec: load(spec) for spec in specs}
+    stats = Stats()
+    for spec, policy in policies.items():  # warm-up: first-call costs, caches
+        policy.reset(args.seed)
+        for snap in episodes[spec][0][:20]:
+            policy.decide(snap)
+    gc.collect()
+    for _ in range(args.repeats):
+        for spec, policy in policies.items():  # the policies take turns, pass by pass
+            policy.reset(args.seed)
+            planner = getattr(policy, "plan_episode", None)
+            if planner is not None:
+                planner(scenario)
+            for snap in episodes[spec][0]:
+                forget_views(snap)
+                t0 = clock()
+                policy.decide(snap)
+                stats.add(spec, clock() - t0)
+    return own_report(args, specs, episodes, stats)
+
+
+def own_report(
+    args: argparse.Namespace,
+    specs: list[str],
+    episodes: Mapping[str, tuple[list[FleetSnapshot], float]],
+    stats: Stats,
+) -> dict[str, Any]:
+    print(
+        f"scenario={args.scenario} N={args.n} seed={args.seed} clock={args.clock}, one BLAS thread, "
+        f"{args.repeats} passes over each policy's own episode"
+    )
+    head = f"  {'decide() on its own snapshots':<34} {'epochs':>6} {'free':>5} {'median ms':>10}"
+    print(f"{head} {'p99 ms':>8} {'mean ms':>8} {'x greedy':>9} {'p99 x':>6} {'episode ms':>11}")
+    greedy = stats.summary("greedy")
+    out: dict[str, Any] = {}
+    for spec in specs:
+        snaps, episode_ms = episodes[spec]
+        s = stats.summary(spec)
+        free = statistics.median(int(x.fleet.free.sum()) for x in snaps)
+        row = {
+            "epochs": len(snaps),
+            "free_median": free,
+            **{k: round(v, 4) for k, v in s.items()},
+            "median_over_greedy": round(s["median_ms"] / greedy["median_ms"], 2),
+            "p99_over_greedy": round(s["p99_ms"] / greedy["p99_ms"], 2),
+            "episode_decide_ms_per_epoch": round(episode_ms, 4),
+        }
+        out[spec] = row
+        print(
+            f"  {spec:<34} {len(snaps):>6} {free:>5g} {s['median_ms']:>10.3f} {s['p99_ms']:>8.3f} "
+            f"{s['mean_ms']:>8.3f} {row['median_over_greedy']:>8.2f}x {row['p99_over_greedy']:>5.2f}x "
+            f"{episode_ms:>11.3f}"
+        )
+    return {
+        "bench": "decision_own",
+        "scenario": args.scenario,
+        "n": args.n,
+        "seed": args.seed,
+        "clock": args.clock,
+        "repeats": args.repeats,
+        "policies": out,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -392,7 +524,16 @@ def main() -> None:
         action="store_true",
         help="also time forward and decide() with the default BLAS threads and with one, alternating",
     )
+    parser.add_argument(
+        "--own",
+        nargs="*",
+        default=None,
+        help="each policy on its own episode's snapshots (none named: greedy and the shipped default)",
+    )
     args = parser.parse_args()
+    if args.own is not None:
+        print(json.dumps(time_own_episodes(args, args.own)))
+        return
     print(json.dumps(run(args)))
 
 
