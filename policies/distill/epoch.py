@@ -28,8 +28,11 @@ from policies.distill.kernels import (
     STATION,
     TO_TASK,
     Costs,
+    IntArray,
     expected_starts,
     leg_blocks,
+    start_blocks,
+    task_blocks_cached,
 )
 from policies.estimates import SpecCosts, spec_costs
 from policies.interface import (
@@ -125,9 +128,14 @@ def epoch_of(inst: RoutingInstance) -> Epoch:
 
 
 def lean_epoch(
-    snap: FleetSnapshot, cfg: RoutingConfig, commitments: Mapping[str, Commitment] | None = None
+    snap: FleetSnapshot,
+    cfg: RoutingConfig,
+    commitments: Mapping[str, Commitment] | None = None,
+    task_legs: TaskLegs | None = None,
 ) -> Epoch:
-    """`epoch_of(build_instance(snap, cfg, commitments))`, computed directly."""
+    """`epoch_of(build_instance(snap, cfg, commitments))`, computed directly. With
+    `task_legs` (a policy keeps one from epoch to epoch), the legs between tasks and their
+    ways home come from its cache where the same tasks met before: the same numbers."""
     c = spec_costs(snap.spec)
     costs = kernel_costs(c)
     starts = lean_starts(snap, cfg, commitments or {})
@@ -141,22 +149,20 @@ def lean_epoch(
     service = rows[:, 2] + np.where(rows[:, 3] > 0.5, c.landing_s, 0.0)
     rows[:, 2] = service
     fast = cfg.speed is SpeedLevel.FAST
+    airspeed, power_w = (c.max_airspeed_m_s, c.max_w) if fast else (c.cruise_airspeed_m_s, c.cruise_w)
+    we, wn = snap.wind_east_m_s, snap.wind_north_m_s
     travel, energy, home = np.empty((nv + nt, nt)), np.empty((nv, nt)), np.empty(nt)
-    leg_blocks(
-        np.stack([starts.east_m, starts.north_m, starts.alt_m], axis=1),
-        rows,
-        np.array([(s.east_m, s.north_m) for s in snap.stations], dtype=np.float64).reshape(-1, 2),
-        c.max_airspeed_m_s if fast else c.cruise_airspeed_m_s,
-        c.max_w if fast else c.cruise_w,
-        cfg.time_margin,
-        cfg.energy_margin,
-        snap.wind_east_m_s,
-        snap.wind_north_m_s,
-        costs,
-        travel,
-        energy,
-        home,
-    )
+    start = np.stack([starts.east_m, starts.north_m, starts.alt_m], axis=1)
+    stations = np.array([(s.east_m, s.north_m) for s in snap.stations], dtype=np.float64).reshape(-1, 2)
+    slots = task_legs.slots(tasks, stations, airspeed, cfg, we, wn, c) if task_legs is not None else None
+    if task_legs is None or slots is None:
+        leg_blocks(start, rows, stations, airspeed, power_w, cfg.time_margin, cfg.energy_margin, we, wn,
+                   costs, travel, energy, home)  # fmt: skip
+    else:
+        start_blocks(start, rows, airspeed, power_w, cfg.time_margin, cfg.energy_margin, we, wn, costs,
+                     travel, energy)  # fmt: skip
+        task_blocks_cached(rows, slots, stations, airspeed, cfg.time_margin, cfg.energy_margin, we, wn, costs,
+                           task_legs.known, task_legs.pair_s, task_legs.home_j, travel, home)  # fmt: skip
     return Epoch(
         time_s=snap.time_s,
         vehicle_ids=starts.vehicle_ids,
@@ -177,6 +183,51 @@ def lean_epoch(
         window_close_s=rows[:, 5] - service,
         service_s=service,
     )
+
+
+class TaskLegs:
+    """The legs between tasks (`Epoch.task_leg_s`) and each task's way home (`home_j`) of
+    every task met so far, kept from epoch to epoch: they depend only on the two tasks, the
+    costs, the airspeed, the wind, the margins and the stations (`slots` starts afresh when
+    any of those changes), and recomputing them was half of each epoch's legs. A task keeps
+    its row (`slots`); `kernels.task_blocks_cached` fills what is missing and recomputes a
+    row whose task changed under the same id."""
+
+    MAX_TASKS = 1024  # rows kept before the cache starts afresh (8 MiB of pairs)
+
+    def __init__(self) -> None:
+        self._setting: tuple[object, ...] | None = None
+        self._clear()
+
+    def _clear(self) -> None:
+        self._slot_of: dict[str, int] = {}
+        self.known: FloatArray = np.full((0, 4), math.nan)
+        self.pair_s: FloatArray = np.full((0, 0), math.nan)
+        self.home_j: FloatArray = np.full(0, math.nan)
+
+    def slots(
+        self, tasks: tuple[TaskView, ...], stations: FloatArray, airspeed: float, cfg: RoutingConfig,
+        we: float, wn: float, c: SpecCosts,
+    ) -> IntArray | None:  # fmt: skip
+        """Each task's row, the cache grown to hold them (None: the ids repeat, no cache)."""
+        setting = (c, airspeed, cfg.time_margin, cfg.energy_margin, we, wn, stations.tobytes())
+        if setting != self._setting or len(self._slot_of) + len(tasks) > self.MAX_TASKS:
+            self._clear()
+            self._setting = setting
+        slot_of = self._slot_of
+        slots = [slot_of.setdefault(t.id, len(slot_of)) for t in tasks]
+        if len(set(slots)) < len(slots):
+            return None
+        if len(slot_of) > len(self.home_j):
+            self._grow(max(2 * len(self.home_j), len(slot_of), 64))
+        return np.array(slots, dtype=np.int64)
+
+    def _grow(self, size: int) -> None:
+        n = len(self.home_j)
+        known, pair_s = np.full((size, 4), math.nan), np.full((size, size), math.nan)
+        home_j = np.full(size, math.nan)
+        known[:n], pair_s[:n, :n], home_j[:n] = self.known, self.pair_s, self.home_j
+        self.known, self.pair_s, self.home_j = known, pair_s, home_j
 
 
 _COSTS: dict[int, tuple[SpecCosts, Costs]] = {}

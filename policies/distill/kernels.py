@@ -354,6 +354,86 @@ def leg_blocks(
             home_j[i - nv] = (hover_j + way_home) * energy_margin
 
 
+@compiled
+def _task_home_j(e: float, n: float, landed: bool, hover_j: float, stations: FloatArray, energy_margin: float,
+                 we: float, wn: float, c: Costs) -> float:  # fmt: skip
+    """`leg_blocks`' way home of one task: its service, the leg to the nearest station at
+    cruise, the landing, and a take-off first if the task is served landed."""
+    home_s = math.inf
+    for s in range(stations.shape[0]):
+        to_s = leg_s(e, n, stations[s, 0], stations[s, 1], c.cruise_airspeed_m_s, we, wn, c)
+        home_s = min(home_s, to_s)
+    way_home = home_s * c.cruise_w + c.landing_j + (c.takeoff_j if landed else 0.0)
+    return (hover_j + way_home) * energy_margin
+
+
+@compiled
+def task_blocks_cached(
+    tasks: FloatArray, slots: IntArray, stations: FloatArray, airspeed: float, time_margin: float,
+    energy_margin: float, we: float, wn: float, c: Costs, known: FloatArray, pair_s: FloatArray,
+    home_of: FloatArray, travel: FloatArray, home_j: FloatArray,
+) -> None:  # fmt: skip
+    """`leg_blocks`' task rows — `travel[nv + i, j]` between tasks i and j, and `home_j[i]` —
+    through a cache of every pair seen: task i sits in row `slots[i]` of `pair_s` (tasks
+    seen, tasks seen; NaN: not computed), `home_of` (NaN: not computed) and `known` (the
+    (east, north, service, landed) it was computed for). A slot whose task no longer
+    matches `known` is computed afresh. The same arithmetic as `leg_blocks`, so the same
+    numbers: each pair's leg depends only on the two tasks and the costs, wind and margins
+    (the caller keeps one cache per such setting)."""
+    nv, nt = travel.shape[0] - tasks.shape[0], tasks.shape[0]
+    climb_full = c.cruise_alt_m / c.climb_rate_m_s
+    for i in range(nt):
+        si = slots[i]
+        same = True
+        for q in range(4):
+            same = same and known[si, q] == tasks[i, q]
+        if not same:
+            for q in range(4):
+                known[si, q] = tasks[i, q]
+            pair_s[si, :] = math.nan
+            pair_s[:, si] = math.nan
+            home_of[si] = math.nan
+    for i in range(nt):
+        si = slots[i]
+        e, n = tasks[i, 0], tasks[i, 1]
+        landed = tasks[i, 3] > 0.5
+        climb = climb_full if landed else 0.0
+        hover_j = c.landing_j if landed else tasks[i, 2] * c.hover_w
+        for j in range(nt):
+            if i == j:
+                travel[nv + i, j] = 0.0
+                continue
+            sj = slots[j]
+            t = pair_s[si, sj]
+            if math.isnan(t):
+                leg = leg_s(e, n, tasks[j, 0], tasks[j, 1], airspeed, we, wn, c)
+                up = climb if leg > 0.0 else 0.0
+                t = leg * time_margin + up
+                pair_s[si, sj] = t
+            travel[nv + i, j] = t
+        h = home_of[si]
+        if math.isnan(h):
+            h = _task_home_j(e, n, landed, hover_j, stations, energy_margin, we, wn, c)
+            home_of[si] = h
+        home_j[i] = h
+
+
+@compiled
+def start_blocks(
+    start: FloatArray, tasks: FloatArray, airspeed: float, power_w: float, time_margin: float,
+    energy_margin: float, we: float, wn: float, c: Costs, travel: FloatArray, energy: FloatArray,
+) -> None:  # fmt: skip
+    """`leg_blocks`' start rows: `travel[k]` and `energy[k]` from each start to each task."""
+    for i in range(start.shape[0]):
+        e, n = start[i, 0], start[i, 1]
+        climb = max(0.0, c.cruise_alt_m - start[i, 2]) / c.climb_rate_m_s
+        for j in range(tasks.shape[0]):
+            leg = leg_s(e, n, tasks[j, 0], tasks[j, 1], airspeed, we, wn, c)
+            up = climb if leg > 0.0 else 0.0
+            travel[i, j] = leg * time_margin + up
+            energy[i, j] = (0.0 + up * c.climb_w + leg * power_w) * energy_margin
+
+
 # ---------------------------------------------------------------- the pick rule
 
 
@@ -644,6 +724,11 @@ def warm_up() -> None:
     pick_order(np.zeros(2), np.zeros(2, dtype=np.int64), np.array([0, -1], dtype=np.int64), 0.0,
                np.zeros(2, dtype=np.int64))  # fmt: skip
     flat_candidates(feats, mask, 2, 8)
+    tasks, slots = np.ones((1, 6)), np.zeros(1, dtype=np.int64)
+    start_blocks(np.zeros((1, 3)), tasks, 10.0, 100.0, 1.0, 1.0, 0.0, 0.0, costs, np.zeros((2, 1)),
+                 grid.copy())  # fmt: skip
+    task_blocks_cached(tasks, slots, np.ones((1, 2)), 10.0, 1.0, 1.0, 0.0, 0.0, costs, np.zeros((1, 4)),
+                       np.zeros((1, 1)), one_f.copy(), np.zeros((2, 1)), one_f.copy())  # fmt: skip
     energy_limited_rows(one_i, one_f, grid, grid, one_f, one_f, one_f, one_b.copy())
     slack, on_charge = np.zeros((1, 1)), np.ones((1, 1), dtype=np.bool_)
     busy_reach(one_i, one_f, grid, grid, one_f, one_f, one_f, one_f, slack, on_charge)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from policies.distill.candidates import Candidates, FlatCandidates, candidates, flatten
-from policies.distill.epoch import Epoch, epoch_of, lean_epoch
+from policies.distill.epoch import Epoch, TaskLegs, epoch_of, lean_epoch
 from policies.distill.kernels import (
     busy_reach,
     covered_tasks,
@@ -38,7 +38,7 @@ from policies.estimates import spec_costs
 from policies.interface import BoolArray, Charge, FleetSnapshot, Hold, MacroAction, Serve, SpeedLevel
 from policies.micro import MicroHook, with_micro_speed
 from policies.options import check_known, get_choice, get_float
-from policies.planning.idle import idle_action
+from policies.planning.idle import holds_at_station, idle_action
 from policies.planning.legs import leg_time_s
 from policies.planning.margins import RoutingConfig
 from policies.planning.routing import RoutingInstance, build_instance
@@ -114,6 +114,7 @@ class DistilledPolicy:
 
     def reset(self, seed: int) -> None:
         self.commitments: dict[str, Commitment] = {}
+        self.task_legs = TaskLegs()  # the legs between tasks, kept from epoch to epoch
 
     def instance(self, snapshot: FleetSnapshot) -> RoutingInstance:
         """The teacher's whole instance of this epoch (the policy itself reads `epoch`)."""
@@ -123,7 +124,7 @@ class DistilledPolicy:
         """What the allocator reads of the instance, computed directly (`lean_epoch`)."""
         if not self.lean:
             return epoch_of(self.instance(snapshot))
-        return lean_epoch(snapshot, self.routing_config, self.commitments)
+        return lean_epoch(snapshot, self.routing_config, self.commitments, self.task_legs)
 
     def logits(self, flat: FlatCandidates) -> tuple[np.ndarray, np.ndarray]:
         """(score, fast) logits of every entry of the flat candidate list."""
@@ -217,7 +218,10 @@ class DistilledPolicy:
         picks.update({row: (col, True) for row, col in calls.items()})
         actions: dict[str, MacroAction] = {}
         claims: dict[str, int] = {}
-        limited = self._energy_limited(epoch, cands)
+        limited = self._energy_limited(epoch, cands).tolist()
+        fleet = snapshot.fleet
+        index = {vid: i for i, vid in enumerate(fleet.ids)}
+        station_ids = {st.id for st in snapshot.stations}
         for row, k in enumerate(cands.starts):
             vid = epoch.vehicle_ids[k]
             action: MacroAction
@@ -229,8 +233,11 @@ class DistilledPolicy:
                     action = with_micro_speed(self.micro, snapshot, vid, action)
                 self.commitments[vid] = epoch.commitment(k, col, action)
             else:
-                view = snapshot.vehicle(vid)
-                action = idle_action(snapshot, view, bool(limited[row]), claims, self.idle_config)
+                i = index[vid]
+                if holds_at_station(fleet, i, limited[row], station_ids, self.idle_config):
+                    action = Hold()  # what `idle_action` gives it, without building its view
+                else:
+                    action = idle_action(snapshot, fleet.view(i), limited[row], claims, self.idle_config)
                 if isinstance(action, Hold) and wake_s is not None:
                     action = Hold(until_s=wake_s)
                 if isinstance(action, Charge):

@@ -11,12 +11,23 @@ same whichever of them decides the tasks.
 
 from __future__ import annotations
 
+from collections.abc import Set
+
 import numpy as np
 
 from mock_vehicle.physics.charging import charge_time_s
 from mock_vehicle.physics.leg import J_PER_WH
 from policies.estimates import SpecCosts, leg_durations_s, spec_costs
-from policies.interface import Charge, FleetSnapshot, Hold, MacroAction, StationView, VehicleView
+from policies.interface import (
+    Charge,
+    FleetArrays,
+    FleetSnapshot,
+    Hold,
+    MacroAction,
+    StationView,
+    VehicleStatus,
+    VehicleView,
+)
 from policies.planning.margins import GreedyConfig
 
 
@@ -45,6 +56,23 @@ def idle_action(
         return Hold()  # nothing to do, or energy-limited with a full pack: charging won't help
     station = best_station(snap, v, c, claims, config)
     return Charge(station.id, charge_target(station, config))
+
+
+def holds_at_station(
+    fleet: FleetArrays, i: int, energy_limited: bool, station_ids: Set[str], config: GreedyConfig
+) -> bool:
+    """True when `idle_action` surely gives free vehicle `i` of `fleet` a plain Hold because
+    it sits on the ground at a station (one of `station_ids`), energy does not limit it and
+    its pack is above the top-up level or the target: the common case of an idle vehicle,
+    answered from the fleet arrays without building its `VehicleView`. False: ask
+    `idle_action` (it may still hold)."""
+    station_id = fleet.station_id[i]
+    if energy_limited or station_id is None or station_id not in station_ids:
+        return False
+    if fleet.alt_m[i] > 0.0 and fleet.status[i] is not VehicleStatus.LOST:  # airborne
+        return False
+    soc = float(fleet.soc[i])
+    return not (soc < config.charge_target_soc - 0.01 and soc < config.top_up_below_soc)
 
 
 def charge_target(station: StationView, config: GreedyConfig) -> float:
