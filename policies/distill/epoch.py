@@ -15,6 +15,7 @@ millisecond. A test holds the two equal on recorded episodes of every scenario.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -142,12 +143,8 @@ def lean_epoch(
     tasks = tuple(t for t in snap.tasks if t.assigned_to is None)
     nv, nt = len(starts.vehicle_ids), len(tasks)
     budget = np.maximum(0.0, starts.soc - cfg.reserve_soc) * starts.capacity_wh * J_PER_WH
-    rows = np.array(
-        [(t.east_m, t.north_m, t.service_s, t.service_landed, t.release_s, t.deadline_s) for t in tasks],
-        dtype=np.float64,
-    ).reshape(nt, 6)
-    service = rows[:, 2] + np.where(rows[:, 3] > 0.5, c.landing_s, 0.0)
-    rows[:, 2] = service
+    rows = task_legs.rows_of(tasks, c.landing_s) if task_legs is not None else task_rows(tasks, c.landing_s)
+    service = rows[:, 2].copy()
     fast = cfg.speed is SpeedLevel.FAST
     airspeed, power_w = (c.max_airspeed_m_s, c.max_w) if fast else (c.cruise_airspeed_m_s, c.cruise_w)
     we, wn = snap.wind_east_m_s, snap.wind_north_m_s
@@ -197,7 +194,19 @@ class TaskLegs:
 
     def __init__(self) -> None:
         self._setting: tuple[object, ...] | None = None
+        self._rows: tuple[tuple[TaskView, ...], float, FloatArray] | None = None
         self._clear()
+
+    def rows_of(self, tasks: tuple[TaskView, ...], landing_s: float) -> FloatArray:
+        """`task_rows(tasks, landing_s)`, kept while the same task records come back (the
+        simulators keep a task's record until its assignment changes). Read-only."""
+        memo = self._rows
+        if (memo is not None and memo[1] == landing_s and len(memo[0]) == len(tasks)
+                and all(map(operator.is_, memo[0], tasks))):  # fmt: skip
+            return memo[2]
+        rows = task_rows(tasks, landing_s)
+        self._rows = (tasks, landing_s, rows)
+        return rows
 
     def _clear(self) -> None:
         self._slot_of: dict[str, int] = {}
@@ -228,6 +237,17 @@ class TaskLegs:
         home_j = np.full(size, math.nan)
         known[:n], pair_s[:n, :n], home_j[:n] = self.known, self.pair_s, self.home_j
         self.known, self.pair_s, self.home_j = known, pair_s, home_j
+
+
+def task_rows(tasks: tuple[TaskView, ...], landing_s: float) -> FloatArray:
+    """Per task (east, north, service with a landing if served landed, landed, release,
+    deadline): what the leg kernels read of the open tasks."""
+    rows = np.array(
+        [(t.east_m, t.north_m, t.service_s, t.service_landed, t.release_s, t.deadline_s) for t in tasks],
+        dtype=np.float64,
+    ).reshape(len(tasks), 6)
+    rows[:, 2] = rows[:, 2] + np.where(rows[:, 3] > 0.5, landing_s, 0.0)
+    return rows
 
 
 _COSTS: dict[int, tuple[SpecCosts, Costs]] = {}
@@ -271,9 +291,10 @@ class _Gathered:
     ours on that task expects the service to end (nan: none), the station it is bound for
     or on (−1), a Charge of ours' target (nan: none), whether it is landing, charging."""
 
-    def __init__(self, keep: list[int], rows: list[tuple[float, ...]]) -> None:
+    def __init__(self, keep: list[int], rows: list[tuple[float, ...]], others: list[int]) -> None:
         self.keep = keep
         self.table = np.array(rows, dtype=np.float64).reshape(len(rows), len(_FREE_ROW))
+        self.others = others  # the rows of kind OTHER, in order
 
 
 def lean_starts(snap: FleetSnapshot, cfg: RoutingConfig, hints: Mapping[str, Commitment]) -> StartArrays:
@@ -284,26 +305,27 @@ def lean_starts(snap: FleetSnapshot, cfg: RoutingConfig, hints: Mapping[str, Com
     `expected_start` itself: finding the station it heads for is the rare case."""
     g = _gather(snap, hints)
     f = snap.fleet
-    keep = np.array(g.keep, dtype=np.int64)
+    everyone = len(g.keep) == len(f)  # none lost: the fleet arrays as they are
     kind = g.table[:, 0].astype(np.int64)
     columns = (f.east_m, f.north_m, f.alt_m, f.soc, f.usable_capacity_wh, f.vel_east_m_s, f.vel_north_m_s)
-    fleet = np.stack([a[keep] for a in columns])  # (7, vehicles): each row contiguous
+    fleet = np.stack(columns)  # (7, vehicles): each row contiguous
+    if not everyone:
+        fleet = fleet[:, np.array(g.keep, dtype=np.int64)]
     stations = np.array(
         [(st.east_m, st.north_m, pad_free_at_s(st), -1.0 if st.swap_time_s is None else st.swap_time_s,
           st.charge_power_w, st.cv_knee_soc) for st in snap.stations],
         dtype=np.float64,
     ).reshape(-1, 6)  # fmt: skip
-    out = np.empty((5, len(keep)))
+    out = np.empty((5, len(g.keep)))
     costs = kernel_costs(spec_costs(snap.spec))
     expected_starts(snap.time_s, kind, g.table, fleet, stations, cfg.charge_target_soc,
                     snap.wind_east_m_s, snap.wind_north_m_s, costs, out)  # fmt: skip
-    for r in np.flatnonzero(kind == OTHER):
+    for r in g.others:
         found = expected_start(snap, g.keep[r], cfg, hints.get(f.ids[g.keep[r]]))
         if found is not None:  # not lost (those were left out)
             out[:, r] = (found.time_s, found.east_m, found.north_m, found.alt_m, found.soc)
-    return StartArrays(
-        tuple(f.ids[i] for i in g.keep), kind == FREE, out[0], out[1], out[2], out[3], out[4], fleet[4],
-    )  # fmt: skip
+    ids = f.ids if everyone else tuple(f.ids[i] for i in g.keep)
+    return StartArrays(ids, kind == FREE, out[0], out[1], out[2], out[3], out[4], fleet[4])
 
 
 _LOST, _SERVING, _LANDING, _CHARGING = (
@@ -320,6 +342,7 @@ def _gather(snap: FleetSnapshot, hints: Mapping[str, Commitment]) -> _Gathered:
     station_index = {st.id: k for k, st in enumerate(stations)}
     keep: list[int] = []
     rows: list[tuple[float, ...]] = []
+    others: list[int] = []
     fleet = zip(f.ids, f.status, f.free.tolist(), f.task_id, f.station_id, strict=True)
     for i, (vid, status, free, tid, sid) in enumerate(fleet):
         if status is _LOST:
@@ -346,10 +369,11 @@ def _gather(snap: FleetSnapshot, hints: Mapping[str, Commitment]) -> _Gathered:
         name = sid if sid is not None else charge.station_id if charge is not None else None
         k = station_index[name] if name is not None else -1
         if k < 0:
+            others.append(len(rows))
             rows.append((OTHER, fast, 0.0, 0.0, 0.0, False, math.nan, -1, math.nan, False, False))
             continue
         place = stations[k]
         rows.append((STATION, fast, place.east_m, place.north_m, 0.0, False, math.nan, k,
                      charge.target_soc if charge is not None else math.nan,
                      status is _LANDING, status is _CHARGING))  # fmt: skip
-    return _Gathered(keep, rows)
+    return _Gathered(keep, rows, others)

@@ -73,6 +73,19 @@ def _column_least(values: FloatArray, among: BoolArray) -> FloatArray:
 
 
 @compiled
+def _count_below(sorted_values: FloatArray, n: int, x: float) -> int:
+    """How many of the first `n` (ascending, finite) values are below `x` (none if x is NaN)."""
+    lo, hi = 0, n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if sorted_values[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@compiled
 def candidate_features(
     rows: IntArray,
     free: BoolArray,
@@ -136,6 +149,15 @@ def candidate_features(
     # vehicles, each with its runner-up: "the best other than me" is then a lookup.
     arrive_all, arrive_free = _column_least(arrive_ok, everyone), _column_least(arrive_ok, free)
     leg_all, leg_free = _column_least(leg_ok, everyone), _column_least(leg_ok, free)
+    # Per task, the arrivals of the vehicles that can serve it, sorted: how many arrive
+    # before a given time is then a binary search, not a pass over the fleet.
+    arrivals, n_ok = np.empty((nt, nv)), np.zeros(nt, dtype=np.int64)
+    for j in range(nt):
+        for k in range(nv):
+            if ok[k, j]:
+                arrivals[j, n_ok[j]] = arrive_ok[k, j]
+                n_ok[j] += 1
+        arrivals[j, : n_ok[j]].sort()
     far = clip * time_scale_s
     ts, c0 = time_scale_s, 1 + n_task_features  # first context column
     for r in range(nf):
@@ -148,10 +170,7 @@ def candidate_features(
             other_free = _excluding(arrive_free, j, k)
             shorter = _excluding(leg_all, j, k)
             shorter_free = _excluding(leg_free, j, k)
-            earlier = 0
-            for k2 in range(nv):
-                if arrive_ok[k2, j] < a:
-                    earlier += 1
+            earlier = _count_below(arrivals[j], n_ok[j], a)
             f = feats[r, j]
             f[1] = _scaled(window_close_s[j] - begin[k, j], ts, clip)
             f[2] = _scaled(leg, ts, clip)
@@ -703,6 +722,35 @@ def last_call_picks(slack_s: FloatArray, covered: BoolArray, due_by_s: float, ca
     return later
 
 
+@compiled
+def last_call_rule(
+    idle: IntArray, starts: IntArray, picked: IntArray, mask: BoolArray, start_time_s: FloatArray,
+    leg_s: FloatArray, window_open_s: FloatArray, window_close_s: FloatArray, busy: IntArray,
+    busy_slack_s: FloatArray, busy_on_charge: BoolArray, last_call_s: float, due_by_s: float,
+    calls: IntArray,
+) -> float:  # fmt: skip
+    """`DistilledPolicy.last_calls` in one call: the idle free rows `idle` (starts
+    `starts[idle]`) are offered what `mask` offers them but the tasks `picked`; their slack
+    (`idle_slack`), the tasks a busy vehicle covers (`covered_tasks`, over the tasks some
+    idle row is offered) and the picks (`last_call_picks`, into `calls`; the return value)."""
+    ni, nt = idle.shape[0], mask.shape[1] - 1
+    offered = np.empty((ni, nt), dtype=np.bool_)
+    wanted = np.zeros(nt, dtype=np.bool_)
+    for i in range(ni):
+        for j in range(nt):
+            offered[i, j] = mask[idle[i], j]
+        for col in picked:
+            offered[i, col] = False
+        for j in range(nt):
+            wanted[j] = wanted[j] or offered[i, j]
+    slack_s = np.empty((ni, nt))
+    idle_slack(starts[idle], offered, start_time_s, leg_s, window_open_s, window_close_s, slack_s)
+    covered = np.zeros(nt, dtype=np.bool_)
+    if busy.shape[0] > 0:
+        covered_tasks(busy, leg_s, busy_slack_s, busy_on_charge, wanted, last_call_s, covered)
+    return last_call_picks(slack_s, covered, due_by_s, calls)
+
+
 def warm_up() -> None:
     """Compile (or load from the on-disk cache) every kernel, on a tiny epoch with the
     argument types real calls use (C-contiguous float64, int64 and bool arrays), so that no
@@ -736,3 +784,5 @@ def warm_up() -> None:
     covered_tasks(one_i, grid, slack, on_charge, one_b, 0.0, one_b.copy())
     idle_slack(one_i, np.ones((1, 1), dtype=np.bool_), one_f, grid, one_f, one_f, slack.copy())
     last_call_picks(slack, one_b, 0.0, one_i.copy())
+    last_call_rule(one_i, one_i, one_i[:0], mask, one_f, grid, one_f, one_f, one_i, slack, on_charge, 0.0,
+                   0.0, one_i.copy())  # fmt: skip

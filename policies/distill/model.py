@@ -37,9 +37,10 @@ class Mlp:
         h = x
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = h @ w + b
+            h = h @ w
+            h += b  # in place: the same sums as `h @ w + b`, one array fewer
             if i < last:
-                h = np.maximum(h, 0.0)
+                np.maximum(h, 0.0, out=h)
         return h[..., 0]
 
 

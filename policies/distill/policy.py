@@ -25,11 +25,9 @@ from policies.distill.candidates import Candidates, FlatCandidates, candidates, 
 from policies.distill.epoch import Epoch, TaskLegs, epoch_of, lean_epoch
 from policies.distill.kernels import (
     busy_reach,
-    covered_tasks,
     deferral_mask,
     energy_limited_rows,
-    idle_slack,
-    last_call_picks,
+    last_call_rule,
     pick_order,
     warm_up,
 )
@@ -115,6 +113,7 @@ class DistilledPolicy:
     def reset(self, seed: int) -> None:
         self.commitments: dict[str, Commitment] = {}
         self.task_legs = TaskLegs()  # the legs between tasks, kept from epoch to epoch
+        self._reach: tuple[Epoch, np.ndarray, np.ndarray, BoolArray] | None = None
 
     def instance(self, snapshot: FleetSnapshot) -> RoutingInstance:
         """The teacher's whole instance of this epoch (the policy itself reads `epoch`)."""
@@ -160,10 +159,11 @@ class DistilledPolicy:
         window's close for any busy vehicle and any number of tasks; with `defer_task_s`,
         also one task per vehicle on a task, down to `defer_task_s` before the close
         (`kernels.deferral_mask`)."""
-        busy = np.flatnonzero(~epoch.free)
-        if self.defer_s is None or busy.size == 0 or not epoch.tasks:
+        if self.defer_s is None or not epoch.tasks:
             return cands
-        slack_s, on_charge = _busy_reach(epoch, busy)
+        busy, slack_s, on_charge = self._busy_reach(epoch)
+        if busy.size == 0:
+            return cands
         on_task = self._on_task(snapshot, epoch, busy) if self.defer_task_s is not None else busy < 0
         mask = cands.mask.copy()
         starts = np.asarray(cands.starts, dtype=np.int64)
@@ -176,40 +176,46 @@ class DistilledPolicy:
         self, epoch: Epoch, cands: Candidates, picks: Mapping[int, tuple[int, bool]]
     ) -> tuple[dict[int, int], float | None]:
         """With `last_call_s`: the idle rows (free vehicles not picked) sent now to open tasks
-        not picked, not covered by a busy vehicle (`_covered`), that the best placed of them
-        still reaches with under `last_call_s` to spare (tightest task first, each to the idle
-        vehicle that arrives first); and when the next such task comes to that point, for the
-        idle vehicles' hold (None: none does). The rule runs compiled (`kernels.last_call_picks`)."""
+        not picked, not covered by a busy vehicle (its expected free place and time reach the
+        task `last_call_s` before the close on its charge, each busy vehicle counted for one
+        task), that the best placed of them still reaches with under `last_call_s` to spare
+        (tightest task first, each to the idle vehicle that arrives first); and when the next
+        such task comes to that point, for the idle vehicles' hold (None: none does). A
+        covered task is not called now, but still sets the wake-up: the busy vehicle's
+        estimate may slide past it without any event to say so. Compiled:
+        `kernels.last_call_rule`."""
         if self.last_call_s is None or not epoch.tasks:
             return {}, None
-        idle = np.array([r for r in range(len(cands.starts)) if r not in picks], dtype=np.int64)
-        if idle.size == 0:
+        rows = [r for r in range(len(cands.starts)) if r not in picks]
+        if not rows:
             return {}, None
-        starts = np.asarray(cands.starts, dtype=np.int64)[idle]
-        offered = cands.mask[idle, :-1]  # a copy (indexed by an array)
-        offered[:, [col for col, _ in picks.values()]] = False
-        slack_s = np.empty(offered.shape)
-        idle_slack(starts, offered, epoch.start_time_s, epoch.leg_s, epoch.window_open_s,
-                   epoch.window_close_s, slack_s)  # fmt: skip
-        # A covered task is not called now, but still sets the wake-up: the busy vehicle's
-        # estimate may slide past it without any event to say so.
-        covered = self._covered(epoch, np.asarray(offered.any(axis=0), dtype=np.bool_))
+        idle = np.array(rows, dtype=np.int64)
+        picked = np.array([col for col, _ in picks.values()], dtype=np.int64)
+        busy, slack_s, on_charge = self._busy_reach(epoch)
         calls_at = np.full(idle.size, -1, dtype=np.int64)
-        later = last_call_picks(slack_s, covered, self.last_call_s + LAST_CALL_TOLERANCE_S, calls_at)
-        calls = {int(idle[i]): int(calls_at[i]) for i in np.flatnonzero(calls_at >= 0)}
+        later = last_call_rule(idle, np.asarray(cands.starts, dtype=np.int64), picked, cands.mask,
+                               epoch.start_time_s, epoch.leg_s, epoch.window_open_s, epoch.window_close_s,
+                               busy, slack_s, on_charge, self.last_call_s,
+                               self.last_call_s + LAST_CALL_TOLERANCE_S, calls_at)  # fmt: skip
+        calls = {rows[i]: int(calls_at[i]) for i in np.flatnonzero(calls_at >= 0).tolist()}
         wake_s = epoch.time_s + later - self.last_call_s if math.isfinite(later) else None
         return calls, wake_s
 
-    def _covered(self, epoch: Epoch, wanted: BoolArray) -> BoolArray:
-        """Which `wanted` tasks a busy vehicle reaches, from its expected free place and time,
-        `last_call_s` before the close on its charge, each busy vehicle counted for one task."""
+    def _busy_reach(self, epoch: Epoch) -> tuple[np.ndarray, np.ndarray, BoolArray]:
+        """The busy starts of the epoch and, for each and every task (busy, tasks), the time
+        to spare at the close when flown from the expected free time and place, and whether
+        the leg, the service and the way home fit the charge (`kernels.busy_reach`). The
+        deferrals and the last calls both read them: computed once per epoch."""
+        memo = self._reach
+        if memo is not None and memo[0] is epoch:
+            return memo[1], memo[2], memo[3]
         busy = np.flatnonzero(~epoch.free)
-        covered: BoolArray = np.zeros(len(epoch.tasks), dtype=bool)
-        if busy.size == 0 or self.last_call_s is None:
-            return covered
-        slack_s, on_charge = _busy_reach(epoch, busy)
-        covered_tasks(busy, epoch.leg_s, slack_s, on_charge, wanted, self.last_call_s, covered)
-        return covered
+        shape = (busy.size, len(epoch.tasks))
+        slack_s, on_charge = np.empty(shape), np.empty(shape, dtype=np.bool_)
+        busy_reach(busy, epoch.start_time_s, epoch.leg_s, epoch.leg_j, epoch.home_j, epoch.energy_budget_j,
+                   epoch.window_open_s, epoch.window_close_s, slack_s, on_charge)  # fmt: skip
+        self._reach = (epoch, busy, slack_s, on_charge)
+        return busy, slack_s, on_charge
 
     def act(self, snapshot: FleetSnapshot, epoch: Epoch, cands: Candidates) -> dict[str, MacroAction]:
         offered = self.deferred(epoch, cands, snapshot)
@@ -278,17 +284,6 @@ class DistilledPolicy:
 
 
 SPEED_RULES = ("learned", "slack", "both")
-
-
-def _busy_reach(epoch: Epoch, busy: np.ndarray) -> tuple[np.ndarray, BoolArray]:
-    """For the busy vehicles `busy` and every task (busy, tasks): the time to spare at the
-    close when flown from the expected free time and place, and whether the leg, the
-    service and the way home fit the charge (`kernels.busy_reach`)."""
-    shape = (busy.size, len(epoch.tasks))
-    slack_s, on_charge = np.empty(shape), np.empty(shape, dtype=np.bool_)
-    busy_reach(busy, epoch.start_time_s, epoch.leg_s, epoch.leg_j, epoch.home_j, epoch.energy_budget_j,
-               epoch.window_open_s, epoch.window_close_s, slack_s, on_charge)  # fmt: skip
-    return slack_s, on_charge
 
 
 def expert_label(inst: RoutingInstance, k: int, action: MacroAction | None) -> tuple[int, int] | None:
