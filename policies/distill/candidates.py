@@ -94,7 +94,7 @@ def flatten(cands: Candidates, per_vehicle: int) -> FlatCandidates:
 def candidates(epoch: Epoch) -> Candidates:
     """The candidate features of every free vehicle of the epoch (`kernels.candidate_features`
     computes them)."""
-    free = tuple(int(k) for k in np.flatnonzero(epoch.free))
+    free = tuple(np.flatnonzero(epoch.free).tolist())
     nt = len(epoch.tasks)
     feats = np.zeros((len(free), nt + 1, N_FEATURES))
     mask = np.zeros((len(free), nt + 1), dtype=np.bool_)

@@ -39,20 +39,25 @@ def _scaled(x: float, time_scale_s: float, clip: float) -> float:
 
 
 @compiled
-def _two_least(values: FloatArray, among: BoolArray, j: int) -> tuple[float, int, float]:
-    """Over the vehicles k in `among`: the least of values[k, j], the first k holding it
-    (−1: none) and the least over the others (inf: none). The least of values[k, j] over
-    `among` without one vehicle k_self is then the second if k_self is that first k, else
-    the first: what the pair-by-pair loop this replaced computed, at a fraction of the cost."""
-    best, at = math.inf, -1
-    for k in range(values.shape[0]):
-        if among[k] and values[k, j] < best:
-            best, at = values[k, j], k
-    second = math.inf
-    for k in range(values.shape[0]):
-        if among[k] and k != at and values[k, j] < second:
-            second = values[k, j]
-    return best, at, second
+def _keep_two_least(least: FloatArray, j: int, k: int, v: float) -> None:
+    """Fold vehicle k's value v into `least[j]` = (the least so far, the first vehicle
+    holding it, the least over the other vehicles): one pass over a column then gives the
+    least of the column without any one vehicle k_self — the second if k_self is that
+    first vehicle, else the first — what the pair-by-pair loop this replaced computed."""
+    if v < least[j, 0]:
+        least[j, 2] = least[j, 0]
+        least[j, 0], least[j, 1] = v, float(k)
+    elif v < least[j, 2]:
+        least[j, 2] = v
+
+
+@compiled
+def _no_least(nt: int) -> FloatArray:
+    """`_keep_two_least`'s rows before any value: (inf, −1, inf) per task."""
+    least = np.empty((nt, 3))
+    for j in range(nt):
+        least[j, 0], least[j, 1], least[j, 2] = math.inf, -1.0, math.inf
+    return least
 
 
 @compiled
@@ -60,29 +65,6 @@ def _excluding(least: FloatArray, j: int, k_self: int) -> float:
     """The least of a column over its vehicles but `k_self`, from `_two_least`'s row
     `least[j]` = (least, its first vehicle, the least over the others)."""
     return float(least[j, 2] if int(least[j, 1]) == k_self else least[j, 0])
-
-
-@compiled
-def _column_least(values: FloatArray, among: BoolArray) -> FloatArray:
-    """`_two_least` of every column of `values`, as rows (tasks, 3)."""
-    out = np.empty((values.shape[1], 3))
-    for j in range(values.shape[1]):
-        best, at, second = _two_least(values, among, j)
-        out[j, 0], out[j, 1], out[j, 2] = best, float(at), second
-    return out
-
-
-@compiled
-def _count_below(sorted_values: FloatArray, n: int, x: float) -> int:
-    """How many of the first `n` (ascending, finite) values are below `x` (none if x is NaN)."""
-    lo, hi = 0, n
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if sorted_values[mid] < x:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
 
 
 @compiled
@@ -144,20 +126,17 @@ def candidate_features(
                 if end + task_leg_s[j, j2] <= window_close_s[j2]:
                     follow[j] += 1.0
                 nearest[j] = min(nearest[j], task_leg_s[j, j2])
-    everyone = np.ones(nv, dtype=np.bool_)
     # Per task, the best arrival and the shortest leg over everyone and over the free
     # vehicles, each with its runner-up: "the best other than me" is then a lookup.
-    arrive_all, arrive_free = _column_least(arrive_ok, everyone), _column_least(arrive_ok, free)
-    leg_all, leg_free = _column_least(leg_ok, everyone), _column_least(leg_ok, free)
-    # Per task, the arrivals of the vehicles that can serve it, sorted: how many arrive
-    # before a given time is then a binary search, not a pass over the fleet.
-    arrivals, n_ok = np.empty((nt, nv)), np.zeros(nt, dtype=np.int64)
-    for j in range(nt):
-        for k in range(nv):
-            if ok[k, j]:
-                arrivals[j, n_ok[j]] = arrive_ok[k, j]
-                n_ok[j] += 1
-        arrivals[j, : n_ok[j]].sort()
+    arrive_all, arrive_free = _no_least(nt), _no_least(nt)
+    leg_all, leg_free = _no_least(nt), _no_least(nt)
+    for k in range(nv):
+        for j in range(nt):
+            _keep_two_least(arrive_all, j, k, arrive_ok[k, j])
+            _keep_two_least(leg_all, j, k, leg_ok[k, j])
+            if free[k]:
+                _keep_two_least(arrive_free, j, k, arrive_ok[k, j])
+                _keep_two_least(leg_free, j, k, leg_ok[k, j])
     far = clip * time_scale_s
     ts, c0 = time_scale_s, 1 + n_task_features  # first context column
     for r in range(nf):
@@ -170,7 +149,10 @@ def candidate_features(
             other_free = _excluding(arrive_free, j, k)
             shorter = _excluding(leg_all, j, k)
             shorter_free = _excluding(leg_free, j, k)
-            earlier = _count_below(arrivals[j], n_ok[j], a)
+            earlier = 0
+            for k2 in range(nv):
+                if arrive_ok[k2, j] < a:
+                    earlier += 1
             f = feats[r, j]
             f[1] = _scaled(window_close_s[j] - begin[k, j], ts, clip)
             f[2] = _scaled(leg, ts, clip)
