@@ -250,19 +250,20 @@ def task_rows(tasks: tuple[TaskView, ...], landing_s: float) -> FloatArray:
     return rows
 
 
-_COSTS: dict[int, tuple[SpecCosts, Costs]] = {}
+_COSTS: dict[int, tuple[SpecCosts, FloatArray]] = {}
 
 
-def kernel_costs(c: SpecCosts) -> Costs:
-    """The kernels' copy of a spec's costs (memoised per `SpecCosts` object)."""
+def kernel_costs(c: SpecCosts) -> FloatArray:
+    """The kernels' copy of a spec's costs, in `kernels.Costs` order as a float array (what
+    crosses into compiled code fastest; memoised per `SpecCosts` object)."""
     hit = _COSTS.get(id(c))
     if hit is not None and hit[0] is c:
         return hit[1]
-    costs = Costs(
+    costs = np.array(Costs(
         c.hover_w, c.climb_w, c.land_w, c.cruise_w, c.max_w, c.cruise_airspeed_m_s, c.max_airspeed_m_s,
         c.cruise_alt_m, c.climb_rate_m_s, c.descent_rate_m_s, c.landing_s, c.landing_j, c.takeoff_j,
         MIN_GROUND_SPEED_M_S, J_PER_WH,
-    )  # fmt: skip
+    ), dtype=np.float64)  # fmt: skip
     _COSTS[id(c)] = (c, costs)
     return costs
 

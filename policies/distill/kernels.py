@@ -249,13 +249,21 @@ def charge_time_s(soc_from: float, soc_to: float, capacity_wh: float, power_w: f
     return t
 
 
+@compiled
+def _costs(cv: FloatArray) -> Costs:
+    """The `Costs` of their array form (`Costs` order): an array crosses into compiled code
+    in a fraction of the time a tuple of 15 floats takes."""
+    return Costs(cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7], cv[8], cv[9], cv[10], cv[11],
+                 cv[12], cv[13], cv[14])  # fmt: skip
+
+
 FREE, SERVING, TO_TASK, STATION, OTHER = range(5)  # a vehicle's kind, for `expected_starts`
 
 
 @compiled
 def expected_starts(
     now: float, kind: IntArray, g: FloatArray, fleet: FloatArray, stations: FloatArray,
-    charge_target_soc: float, we: float, wn: float, c: Costs, out: FloatArray,
+    charge_target_soc: float, we: float, wn: float, cv: FloatArray, out: FloatArray,
 ) -> None:  # fmt: skip
     """`routing.expected_start` of each vehicle r, written into `out[:, r]` = (time, east,
     north, alt, soc). `g[r]` is `epoch._Gathered`'s row (kind, fast, target east, north,
@@ -263,6 +271,7 @@ def expected_starts(
     (east, north, alt, soc, capacity Wh, velocity east, north); `stations[k]` = (east,
     north, when a pad frees for a newcomer or −inf, swap time or −1, charge power, CV knee).
     OTHER rows are left to the caller."""
+    c = _costs(cv)
     for r in range(kind.shape[0]):
         e, n, alt, soc, cap = fleet[0, r], fleet[1, r], fleet[2, r], fleet[3, r], fleet[4, r]
         k = kind[r]
@@ -320,12 +329,13 @@ def expected_starts(
 @compiled
 def leg_blocks(
     start: FloatArray, tasks: FloatArray, stations: FloatArray, airspeed: float, power_w: float,
-    time_margin: float, energy_margin: float, we: float, wn: float, c: Costs,
+    time_margin: float, energy_margin: float, we: float, wn: float, cv: FloatArray,
     travel: FloatArray, energy: FloatArray, home_j: FloatArray,
 ) -> None:  # fmt: skip
     """The instance's blocks (`routing._assemble`) into `travel` (starts + tasks, tasks),
     `energy` (starts, tasks) and `home_j` (tasks). `start[k]` = (east, north, alt);
     `tasks[j]` = (east, north, service incl. a landing, landed); `stations[s]` = (east, north)."""
+    c = _costs(cv)
     nv, nt = start.shape[0], tasks.shape[0]
     climb_full = c.cruise_alt_m / c.climb_rate_m_s
     for i in range(nv + nt):
@@ -371,7 +381,7 @@ def _task_home_j(e: float, n: float, landed: bool, hover_j: float, stations: Flo
 @compiled
 def task_blocks_cached(
     tasks: FloatArray, slots: IntArray, stations: FloatArray, airspeed: float, time_margin: float,
-    energy_margin: float, we: float, wn: float, c: Costs, known: FloatArray, pair_s: FloatArray,
+    energy_margin: float, we: float, wn: float, cv: FloatArray, known: FloatArray, pair_s: FloatArray,
     home_of: FloatArray, travel: FloatArray, home_j: FloatArray,
 ) -> None:  # fmt: skip
     """`leg_blocks`' task rows — `travel[nv + i, j]` between tasks i and j, and `home_j[i]` —
@@ -381,6 +391,7 @@ def task_blocks_cached(
     matches `known` is computed afresh. The same arithmetic as `leg_blocks`, so the same
     numbers: each pair's leg depends only on the two tasks and the costs, wind and margins
     (the caller keeps one cache per such setting)."""
+    c = _costs(cv)
     nv, nt = travel.shape[0] - tasks.shape[0], tasks.shape[0]
     climb_full = c.cruise_alt_m / c.climb_rate_m_s
     for i in range(nt):
@@ -422,11 +433,24 @@ def task_blocks_cached(
 @compiled
 def start_blocks(
     start: FloatArray, tasks: FloatArray, airspeed: float, power_w: float, time_margin: float,
-    energy_margin: float, we: float, wn: float, c: Costs, travel: FloatArray, energy: FloatArray,
+    energy_margin: float, we: float, wn: float, cv: FloatArray, travel: FloatArray, energy: FloatArray,
 ) -> None:  # fmt: skip
-    """`leg_blocks`' start rows: `travel[k]` and `energy[k]` from each start to each task."""
+    """`leg_blocks`' start rows: `travel[k]` and `energy[k]` from each start to each task.
+    Vehicles often start from the same place (queued or charging at one station, waiting
+    on its ground): a start equal to an earlier one copies that one's rows, the same
+    numbers from the same inputs."""
+    c = _costs(cv)
     for i in range(start.shape[0]):
         e, n = start[i, 0], start[i, 1]
+        same = -1
+        for i2 in range(i):
+            if start[i2, 0] == e and start[i2, 1] == n and start[i2, 2] == start[i, 2]:
+                same = i2
+                break
+        if same >= 0:
+            travel[i, :] = travel[same, :]
+            energy[i, :] = energy[same, :]
+            continue
         climb = max(0.0, c.cruise_alt_m - start[i, 2]) / c.climb_rate_m_s
         for j in range(tasks.shape[0]):
             leg = leg_s(e, n, tasks[j, 0], tasks[j, 1], airspeed, we, wn, c)
@@ -737,7 +761,7 @@ def warm_up() -> None:
     """Compile (or load from the on-disk cache) every kernel, on a tiny epoch with the
     argument types real calls use (C-contiguous float64, int64 and bool arrays), so that no
     decision pays for it: a daemon's first decision is as fast as its hundredth."""
-    costs = Costs(*[1.0] * len(Costs._fields))
+    costs = np.ones(len(Costs._fields))
     one_f, one_b, one_i = np.zeros(1), np.ones(1, dtype=np.bool_), np.zeros(1, dtype=np.int64)
     grid = np.zeros((1, 1))
     # The real width: `candidate_features` writes its 16 task columns and 8 context columns
