@@ -153,6 +153,8 @@ def candidate_features(
             for k2 in range(nv):
                 if arrive_ok[k2, j] < a:
                     earlier += 1
+                    if earlier >= clip:  # the feature is clipped there: counting on changes nothing
+                        break
             f = feats[r, j]
             f[1] = _scaled(window_close_s[j] - begin[k, j], ts, clip)
             f[2] = _scaled(leg, ts, clip)
