@@ -183,8 +183,9 @@ def lean_epoch(
 
 
 class TaskLegs:
-    """The legs between tasks (`Epoch.task_leg_s`) and each task's way home (`home_j`) of
-    every task met so far, kept from epoch to epoch: they depend only on the two tasks, the
+    """What a policy carries from epoch to epoch for `lean_epoch`: the legs between tasks
+    (`Epoch.task_leg_s`) and each task's way home (`home_j`) of every task met so far, and
+    the last open tasks' rows (`rows_of`). The legs depend only on the two tasks, the
     costs, the airspeed, the wind, the margins and the stations (`slots` starts afresh when
     any of those changes), and recomputing them was half of each epoch's legs. A task keeps
     its row (`slots`); `kernels.task_blocks_cached` fills what is missing and recomputes a

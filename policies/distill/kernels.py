@@ -1,5 +1,9 @@
-"""The distilled allocator's arithmetic as compiled loops (numba): the candidate features of an
-epoch (`candidate_features`).
+"""The distilled allocator's arithmetic as compiled loops (numba): the vehicles' expected
+starts (`expected_starts`), the legs (`leg_blocks`, or `start_blocks` and
+`task_blocks_cached` with the legs between tasks kept from epoch to epoch), the candidate
+features of an epoch (`candidate_features`), the flat candidate list (`flat_candidates`),
+the pick rule (`pick_order`), the deferrals (`busy_reach`, `deferral_mask`, `one_each`) and
+the last calls (`last_call_rule`).
 
 Why compiled: the same arithmetic in numpy is about a thousand calls on arrays of a few
 dozen numbers per decision, and numpy's per-call cost (≈ 1.7 µs each on the 2-core CI
@@ -503,38 +507,59 @@ def pick_order(score: FloatArray, rows: IntArray, cols: IntArray, stop_margin: f
 
 
 @compiled
+def _before(a: float, b: float) -> bool:
+    """a sorts before b in numpy's ascending order (NaN last)."""
+    return a == a and (b != b or a < b)
+
+
+@compiled
 def flat_candidates(
     features: FloatArray, mask: BoolArray, travel_col: int, per_vehicle: int
 ) -> tuple[FloatArray, IntArray, IntArray]:
     """`candidates.flatten`: (features, rows, cols) of the entries — per free row, its
     offered tasks, at most `per_vehicle` of them, those of the least `features[..., travel_col]`
     (ties to the lower column, as a stable sort leaves them), in column order — then one
-    "no task" entry per row (column −1, the features' last column)."""
+    "no task" entry per row (column −1, the features' last column). The least are found by
+    repeated scans, not a sort: a few of a few dozen (and numba compiles a sort slowly)."""
     nf, nt = mask.shape[0], mask.shape[1] - 1
-    chosen = np.empty((nf, max(min(per_vehicle, nt), 0)), dtype=np.int64)
+    chosen = np.zeros((nf, nt), dtype=np.bool_)
     counts = np.zeros(nf, dtype=np.int64)
     for r in range(nf):
-        offered = np.flatnonzero(mask[r, :nt])
-        if offered.size > per_vehicle:
-            travel = np.empty(offered.size)
-            for i in range(offered.size):
-                travel[i] = features[r, offered[i], travel_col]
-            offered = np.sort(offered[np.argsort(travel, kind="mergesort")[:per_vehicle]])
-        counts[r] = offered.size
-        chosen[r, : offered.size] = offered
+        offered = 0
+        for j in range(nt):
+            if mask[r, j]:
+                chosen[r, j] = True
+                offered += 1
+        if offered > per_vehicle:
+            taken = np.zeros(nt, dtype=np.bool_)
+            for _ in range(per_vehicle):
+                best = -1
+                for j in range(nt):
+                    if not chosen[r, j] or taken[j]:
+                        continue
+                    if best < 0 or _before(features[r, j, travel_col], features[r, best, travel_col]):
+                        best = j
+                taken[best] = True
+            for j in range(nt):
+                chosen[r, j] = taken[j]
+            offered = per_vehicle
+        counts[r] = offered
     n = int(counts.sum()) + nf
     feats = np.empty((n, features.shape[2]))
     rows, cols = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
     e = 0
     for r in range(nf):
-        for i in range(counts[r]):
-            rows[e], cols[e] = r, chosen[r, i]
-            feats[e] = features[r, chosen[r, i]]
-            e += 1
+        for j in range(nt):
+            if chosen[r, j]:
+                rows[e], cols[e] = r, j
+                e += 1
     for r in range(nf):
         rows[e], cols[e] = r, -1
-        feats[e] = features[r, nt]
         e += 1
+    for e in range(n):
+        j = cols[e] if cols[e] >= 0 else nt
+        for q in range(features.shape[2]):
+            feats[e, q] = features[rows[e], j, q]
     return feats, rows, cols
 
 
