@@ -140,8 +140,10 @@ class DistilledPolicy:
         """Which busy vehicles are bound for or over a task (the rest: for or on a pad)."""
         if snapshot is None:
             return np.zeros(busy.size, dtype=bool)
-        task_of = dict(zip(snapshot.fleet.ids, snapshot.fleet.task_id, strict=True))
-        ids = epoch.vehicle_ids
+        fleet, ids = snapshot.fleet, epoch.vehicle_ids
+        if ids is fleet.ids:  # the lean epoch of a fleet with none lost: rows are fleet rows
+            return np.array([fleet.task_id[k] is not None for k in busy.tolist()], dtype=bool)
+        task_of = dict(zip(fleet.ids, fleet.task_id, strict=True))
         return np.array([task_of.get(ids[k]) is not None for k in busy.tolist()], dtype=bool)
 
     def choose(self, flat: FlatCandidates) -> list[tuple[int, int, bool]]:
@@ -226,7 +228,8 @@ class DistilledPolicy:
         claims: dict[str, int] = {}
         limited = self._energy_limited(epoch, cands).tolist()
         fleet = snapshot.fleet
-        index = {vid: i for i, vid in enumerate(fleet.ids)}
+        same_rows = epoch.vehicle_ids is fleet.ids  # none lost: the epoch's rows are the fleet's
+        index = {} if same_rows else {vid: i for i, vid in enumerate(fleet.ids)}
         station_ids = {st.id for st in snapshot.stations}
         for row, k in enumerate(cands.starts):
             vid = epoch.vehicle_ids[k]
@@ -239,7 +242,7 @@ class DistilledPolicy:
                     action = with_micro_speed(self.micro, snapshot, vid, action)
                 self.commitments[vid] = epoch.commitment(k, col, action)
             else:
-                i = index[vid]
+                i = k if same_rows else index[vid]
                 if holds_at_station(fleet, i, limited[row], station_ids, self.idle_config):
                     action = Hold()  # what `idle_action` gives it, without building its view
                 else:
