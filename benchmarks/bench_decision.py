@@ -174,26 +174,17 @@ class Stats:
         }
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    clock = time.perf_counter if args.clock == "wall" else time.thread_time
-    started = time.perf_counter()
-    snapshots = collect_snapshots(args.scenario, args.n, args.seed)
-    collect_s = time.perf_counter() - started
-    with tempfile.TemporaryDirectory() as tmp:
-        policy, weights = load_ahsmdp(args.scenario, args.n, args.seed, Path(tmp))
-    greedy = GreedyPolicy()
-    fcfg = policy.features
-    agent = policy.agent
-    reference = load_reference() if args.reference else None
-    free_counts = [int(s.fleet.free.sum()) for s in snapshots]
-    print(f"scenario={args.scenario} N={args.n} seed={args.seed} clock={args.clock}")
-    print(f"AH-SMDP weights: {weights}")
-    print(
-        f"snapshots: {len(snapshots)} from one greedy episode ({collect_s:.1f} s), free vehicles per "
-        f"snapshot: median {statistics.median(free_counts):g}, max {max(free_counts)}; "
-        f"repeats {args.repeats} -> {len(snapshots) * args.repeats} decisions each"
-    )
-
+def _time_pipeline(
+    args: argparse.Namespace,
+    snapshots: list[FleetSnapshot],
+    policy: AhSmdpPolicy,
+    greedy: GreedyPolicy,
+    reference: Any,
+    clock: Callable[[], float],
+) -> Stats:
+    """Each stage of the AH-SMDP decision, its `decide()`, greedy's, and (with `reference`) the
+    frozen pre-optimisation stages, timed on the same snapshots in episode order."""
+    fcfg, agent = policy.features, policy.agent
     # Warm up (caches, first-call costs), then time.
     for snap in snapshots[: min(20, len(snapshots))]:
         policy.decide(snap)
@@ -237,7 +228,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 stats.add("ref_forward", r2 - r1)
                 stats.add("ref_decode", r3 - r2)
                 stats.add("ref_pipeline", r3 - r0)
+    return stats
 
+
+def _report_pipeline(
+    stats: Stats, with_reference: bool
+) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
+    """Print the per-stage table and the ratios to greedy; return both."""
     rows = [
         ("featurize", "AH-SMDP  featurize"),
         ("forward", "AH-SMDP  forward"),
@@ -246,7 +243,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         ("decide", "AH-SMDP  policy.decide()"),
         ("greedy", "greedy   policy.decide()"),
     ]
-    if reference is not None:
+    if with_reference:
         rows += [
             ("ref_featurize", "before   featurize"),
             ("ref_forward", "before   forward"),
@@ -271,9 +268,31 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     )
     pipe = table["pipeline"]["median_ms"]
     print(f"  pipeline median {pipe:.3f} ms vs paper ~0.48 ms, target <= 0.2 ms")
-    if reference is not None:
+    if with_reference:
         speedup = table["ref_featurize"]["median_ms"] / table["featurize"]["median_ms"]
         print(f"  featurize speed-up over the frozen reference (median): {speedup:.2f}x")
+    return table, ratios
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    clock = time.perf_counter if args.clock == "wall" else time.thread_time
+    started = time.perf_counter()
+    snapshots = collect_snapshots(args.scenario, args.n, args.seed)
+    collect_s = time.perf_counter() - started
+    with tempfile.TemporaryDirectory() as tmp:
+        policy, weights = load_ahsmdp(args.scenario, args.n, args.seed, Path(tmp))
+    greedy = GreedyPolicy()
+    reference = load_reference() if args.reference else None
+    free_counts = [int(s.fleet.free.sum()) for s in snapshots]
+    print(f"scenario={args.scenario} N={args.n} seed={args.seed} clock={args.clock}")
+    print(f"AH-SMDP weights: {weights}")
+    print(
+        f"snapshots: {len(snapshots)} from one greedy episode ({collect_s:.1f} s), free vehicles per "
+        f"snapshot: median {statistics.median(free_counts):g}, max {max(free_counts)}; "
+        f"repeats {args.repeats} -> {len(snapshots) * args.repeats} decisions each"
+    )
+    stats = _time_pipeline(args, snapshots, policy, greedy, reference, clock)
+    table, ratios = _report_pipeline(stats, reference is not None)
     specs = getattr(args, "baselines", None) or []
     baselines = time_baselines(args, snapshots, specs, clock) if specs else {}
     blas = time_blas_threads(args, snapshots, clock) if getattr(args, "blas_threads", False) else {}

@@ -60,76 +60,46 @@ def take_off_all(sock: socket.socket, addresses: dict[int, tuple[str, int]], cou
     time.sleep(0.5)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--count", type=int, default=50)
-    parser.add_argument("--speedup", type=float, default=10.0)
-    parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--warmup", type=float, default=3.0)
-    parser.add_argument(
-        "--on-ground", action="store_true", help="leave the vehicles landed (default: all fly)"
-    )
-    args = parser.parse_args()
+def _start_mock(args: argparse.Namespace, port: int) -> subprocess.Popen[bytes]:
+    command = [sys.executable, "-m", "scheduler.cli", "mock", "--count", str(args.count)]
+    command += ["--gcs", f"udp://127.0.0.1:{port}", "--scenario", "multi_constraint"]
+    command += ["--n", str(min(args.count, 100)), "--speedup", str(args.speedup)]
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    child = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "scheduler.cli",
-            "mock",
-            "--count",
-            str(args.count),
-            "--gcs",
-            f"udp://127.0.0.1:{port}",
-            "--scenario",
-            "multi_constraint",
-            "--n",
-            str(min(args.count, 100)),
-            "--speedup",
-            str(args.speedup),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    try:
-        sock.settimeout(0.2)
-        deadline = time.monotonic() + args.warmup
-        addresses: dict[int, tuple[str, int]] = {}
-        while time.monotonic() < deadline:  # drain while the fleet starts; learn where each vehicle is
-            try:
-                frame, addr = sock.recvfrom(4096)
-            except TimeoutError:
-                continue
-            h = header(frame)
-            if h is not None:
-                addresses[h[0]] = addr
-        if not args.on_ground:
-            take_off_all(sock, addresses, args.count)
-        counts: dict[tuple[int, int], int] = defaultdict(int)
-        cpu0, t0 = cpu_seconds(child.pid), time.monotonic()
-        end = t0 + args.seconds
-        while time.monotonic() < end:
-            try:
-                frame = sock.recv(4096)
-            except TimeoutError:
-                continue
-            h = header(frame)
-            if h is not None:
-                counts[h] += 1
-        wall = time.monotonic() - t0
-        cpu = cpu_seconds(child.pid) - cpu0
-    finally:
-        child.send_signal(signal.SIGINT)
+
+def _listen(
+    sock: socket.socket, child: subprocess.Popen[bytes], args: argparse.Namespace
+) -> tuple[dict[tuple[int, int], int], float, float]:
+    """Frames heard per (system id, message id) in the window, the window's wall seconds and
+    the mock process's CPU seconds in it."""
+    sock.settimeout(0.2)
+    deadline = time.monotonic() + args.warmup
+    addresses: dict[int, tuple[str, int]] = {}
+    while time.monotonic() < deadline:  # drain while the fleet starts; learn where each vehicle is
         try:
-            child.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            child.kill()
+            frame, addr = sock.recvfrom(4096)
+        except TimeoutError:
+            continue
+        h = header(frame)
+        if h is not None:
+            addresses[h[0]] = addr
+    if not args.on_ground:
+        take_off_all(sock, addresses, args.count)
+    counts: dict[tuple[int, int], int] = defaultdict(int)
+    cpu0, t0 = cpu_seconds(child.pid), time.monotonic()
+    end = t0 + args.seconds
+    while time.monotonic() < end:
+        try:
+            frame = sock.recv(4096)
+        except TimeoutError:
+            continue
+        h = header(frame)
+        if h is not None:
+            counts[h] += 1
+    return counts, time.monotonic() - t0, cpu_seconds(child.pid) - cpu0
+
+
+def _report(counts: dict[tuple[int, int], int], wall: float, cpu: float, args: argparse.Namespace) -> None:
     sysids = sorted({s for s, _ in counts})
     state = "on the ground" if args.on_ground else "flying (armed, took off)"
     print(
@@ -154,6 +124,34 @@ def main() -> None:
     print(
         f"all streams, all vehicles: median {statistics.median(ratios_all):.1%}, worst {min(ratios_all):.1%}"
     )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--count", type=int, default=50)
+    parser.add_argument("--speedup", type=float, default=10.0)
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--warmup", type=float, default=3.0)
+    parser.add_argument(
+        "--on-ground", action="store_true", help="leave the vehicles landed (default: all fly)"
+    )
+    args = parser.parse_args()
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    sock.bind(("127.0.0.1", 0))
+    child = _start_mock(args, sock.getsockname()[1])
+    try:
+        counts, wall, cpu = _listen(sock, child, args)
+    finally:
+        child.send_signal(signal.SIGINT)
+        try:
+            child.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+    _report(counts, wall, cpu, args)
 
 
 if __name__ == "__main__":
