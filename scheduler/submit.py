@@ -64,6 +64,8 @@ async def submit_task(
     `TimeoutError` and a `BusError`) after `timeout_s` without an answer; `BusAuthError` at
     once for refused credentials.
     """
+    # One function on purpose (~90 lines, a third of them signature and docstring): its three
+    # nested callbacks share the bus, the answer's future and the count of submits sent.
     if timeout_s <= 0 or retry_every_s <= 0 or connect_timeout_s <= 0:
         raise ValueError("timeout_s, retry_every_s and connect_timeout_s must be > 0")
     topics = Topics(fleet_id)
