@@ -120,6 +120,52 @@ VARIANTS = (
         "",
     ),
 )
+# The rule ablation after the fine-tuning by the SMDP objective (issue #25): the base is the
+# fine-tuned checkpoints as their manifests give them (learned stop margin, the three rules);
+# each variant turns one rule off alone, and "start" is what the fine-tuning started from.
+FINETUNED = "experiments/results/finetune"
+FINETUNE = "python -m experiments.train_finetune (docs/training.md, 'Fine-tuning the allocator')"
+FINETUNED_VARIANTS = (
+    Variant(
+        "fine-tuned",
+        "each training seed's DAgger checkpoint fine-tuned by the SMDP objective (branch estimator, "
+        "55 min), flown with its learned stop margin and the three rules",
+        f"distilled:checkpoint={FINETUNED}/seed-{{seed}},micro=pretrained",
+        FINETUNE,
+    ),
+    Variant(
+        "start",
+        "the DAgger checkpoint it started from, with its re-tuned margin and the rules (the shipped "
+        "configuration's base)",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,{{margin}}{RULES}",
+        "",
+    ),
+    Variant(
+        "stop margin 0",
+        "the fine-tuned checkpoints with the stop margin 0",
+        f"distilled:checkpoint={FINETUNED}/seed-{{seed}},micro=pretrained,stop_margin=0",
+        "",
+    ),
+    Variant(
+        "defer off",
+        "no deferral to busy vehicles (`defer=off`, which takes `defer_task` with it: it adds to " "`defer`)",
+        f"distilled:checkpoint={FINETUNED}/seed-{{seed}},micro=pretrained,defer=off",
+        "",
+    ),
+    Variant(
+        "defer_task off",
+        "the tighter deferral for vehicles on a task off (`defer_task=off`), `defer` 600 s stays",
+        f"distilled:checkpoint={FINETUNED}/seed-{{seed}},micro=pretrained,defer_task=off",
+        "",
+    ),
+    Variant(
+        "no last call",
+        "no idle vehicle sent at the last moment to a task nobody took (`last_call=off`)",
+        f"distilled:checkpoint={FINETUNED}/seed-{{seed}},micro=pretrained,last_call=off",
+        "",
+    ),
+)
+FAMILIES = {"shipped": VARIANTS, "finetuned": FINETUNED_VARIANTS}
 DEFAULT_SETTINGS = ("multi_constraint:10", "temporal:10", "baseline:10", "multi_constraint:20", "temporal:20")
 
 
@@ -142,9 +188,15 @@ def _over_training(runs: list[list[float]]) -> list[float]:
 
 
 def setting_rows(
-    scenario: str, n: int, seeds: list[int], training_seeds: list[int], cache: EpisodeCache
+    scenario: str,
+    n: int,
+    seeds: list[int],
+    training_seeds: list[int],
+    cache: EpisodeCache,
+    variants: tuple[Variant, ...] = VARIANTS,
 ) -> list[dict[str, Any]]:
-    """One row per variant of one setting (None where episodes are missing)."""
+    """One row per variant of one setting (None where episodes are missing); the first
+    variant is the base the others are compared with."""
 
     def per_test_seed(v: Variant, key: str) -> list[list[float]] | None:
         out = []
@@ -155,10 +207,10 @@ def setting_rows(
             out.append([float(getattr(m, key)) for m in ms if m is not None])
         return out
 
-    full_c = per_test_seed(VARIANTS[0], "completion_rate")
-    full_e = per_test_seed(VARIANTS[0], "energy_wh")
+    full_c = per_test_seed(variants[0], "completion_rate")
+    full_e = per_test_seed(variants[0], "energy_wh")
     rows: list[dict[str, Any]] = []
-    for v in VARIANTS:
+    for v in variants:
         comp, energy = per_test_seed(v, "completion_rate"), per_test_seed(v, "energy_wh")
         lost = per_test_seed(v, "vehicles_lost")
         if comp is None or energy is None or lost is None:
@@ -176,7 +228,7 @@ def setting_rows(
             "energy_std": statistics.stdev(energy_by_training) if len(energy_by_training) > 1 else 0.0,
             "vehicles_lost": int(sum(sum(x) for x in lost)),
         }
-        if v is not VARIANTS[0] and full_c is not None and full_e is not None:
+        if v is not variants[0] and full_c is not None and full_e is not None:
             diffs = [a - b for a, b in zip(_over_training(comp), _over_training(full_c), strict=True)]
             ci = mean_interval(diffs)
             full_mean = statistics.fmean(_over_training(full_c))
@@ -221,6 +273,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS), help="SCENARIO:N ...")
     ap.add_argument("--seeds", default="2000-2029", help="test seeds")
     ap.add_argument("--training-seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument(
+        "--family",
+        choices=sorted(FAMILIES),
+        default="shipped",
+        help="which variant set: the shipped configuration's (default) or the fine-tuned one's rule ablation",
+    )
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--cache", type=Path, default=ROOT / "experiments" / "results" / "baselines" / "episodes")
     ap.add_argument("--allow-stale", action="store_true", help="use episodes of another code version")
@@ -229,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     seeds = parse_seeds(a.seeds)
     settings = parse_settings(a.settings)
-    specs = [spec for v in VARIANTS for spec in specs_of(v, a.training_seeds)]
+    family = FAMILIES[a.family]
+    specs = [spec for v in family for spec in specs_of(v, a.training_seeds)]
     missing = sorted(
         {str(checkpoint_of(spec)) for spec in specs if not (checkpoint_of(spec) / "manifest.json").is_file()}
     )
@@ -247,13 +306,17 @@ def main(argv: list[str] | None = None) -> int:
     played, failed = (0, {}) if a.table_only else run_missing(specs, settings, seeds, cache, a.jobs)
     if failed:
         print("failed: " + "; ".join(f"{k}: {why}" for k, why in failed.items()), file=sys.stderr)
-    rows = [r for scenario, n in settings for r in setting_rows(scenario, n, seeds, a.training_seeds, cache)]
+    rows = [
+        r
+        for scenario, n in settings
+        for r in setting_rows(scenario, n, seeds, a.training_seeds, cache, family)
+    ]
     command = "python -m experiments.distilled_ablations " + " ".join(
         shlex.quote(x) for x in (argv or sys.argv[1:])
     )
     variants = "\n".join(
         f"- **{v.name}**: {v.change}." + (f" Trained by `{v.trained_by}`." if v.trained_by else "")
-        for v in VARIANTS
+        for v in family
     )
     footer = (
         f"\n\nTest seeds {a.seeds}, training seeds {a.training_seeds}; played {played} episodes in "
