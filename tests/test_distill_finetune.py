@@ -197,3 +197,29 @@ def test_a_branch_shares_the_greedy_runs_past_and_deviates_once() -> None:
     assert [e for e in branch.events if e[0] <= t_k] == [e for e in ref.events if e[0] <= t_k]
     assert branch.events != ref.events  # what followed the deviation differs
     assert math.isfinite(branch_advantage(ref, branch, 0.999))
+
+
+def test_an_update_moves_the_policy_towards_better_draws_and_stays_finite() -> None:
+    """One PPO step on a draw with a positive advantage and one with a negative: the first
+    becomes likelier, the second less likely, the parameters stay finite, KL ≥ 0."""
+    import torch
+
+    net = small_net(4)
+    flat = flat_list(5, vehicles=2, tasks=3)
+    policy = SampledPolicy(net, rng=np.random.default_rng(3), stop_margin=0.0)
+    seen: dict[tuple[int, ...], EpochRecord] = {}
+    while len(seen) < 2:
+        policy.choose(flat)
+        seen.setdefault(tuple(policy.records[-1].drawn), policy.records[-1])
+    good, bad = list(seen.values())[:2]
+    model = _Torch(net, 0.0, FinetuneConfig(lr=1e-2, kl_coef=0.01))
+    before = np.exp(_log_probs(model.score, model.margin, model, _batch([good, bad])).detach().numpy())
+    rollouts = [Rollout([good], advantages=np.array([1.0])), Rollout([bad], advantages=np.array([-1.0]))]
+    from policies.distill.finetune import update
+
+    stats = update(model, rollouts, FinetuneConfig(lr=1e-2, kl_coef=0.01))
+    after = np.exp(_log_probs(model.score, model.margin, model, _batch([good, bad])).detach().numpy())
+    assert after[0] > before[0]
+    assert after[1] < before[1]
+    assert stats["kl_start"] >= 0.0
+    assert all(bool(torch.isfinite(p).all()) for p in model.score.parameters())

@@ -266,19 +266,37 @@ def _batch(records: Sequence[EpochRecord]) -> dict[str, Any]:
     }
 
 
-def _log_probs(module: Any, margin: Any, model: _Torch, b: dict[str, Any]) -> Any:
-    """log π(joint action) of each record of the batch: the sum over its steps."""
+def _step_dists(module: Any, margin: Any, model: _Torch, b: dict[str, Any]) -> tuple[Any, Any]:
+    """Each step's distribution: log P(stop) (steps,) and log P(pair e) (steps, width), −1e9
+    off the alive pairs (`sampled.SampledPolicy`: stop with σ(z), else a pair by softmax)."""
     torch = model.torch
     logits = module((b["x"] - model.mean) / model.std).squeeze(-1)[b["index"]]
     neg = torch.tensor(-1e9)
-    log_p = torch.logsumexp(torch.where(b["pair"], logits, neg), dim=1)
+    pair_logits = torch.where(b["pair"], logits, neg)
+    log_p = torch.logsumexp(pair_logits, dim=1)
     log_s = torch.logsumexp(torch.where(b["stop"], logits, neg), dim=1)
     z = log_s + margin - log_p
-    picked = logits.gather(1, b["chosen"][:, None]).squeeze(1) - log_p
-    step = torch.where(
-        b["stopped"], torch.nn.functional.logsigmoid(z), torch.nn.functional.logsigmoid(-z) + picked
-    )
+    log_stop = torch.nn.functional.logsigmoid(z)
+    log_pairs = torch.nn.functional.logsigmoid(-z)[:, None] + pair_logits - log_p[:, None]
+    return log_stop, torch.where(b["pair"], log_pairs, neg)  # finite: no NaN in the gradients
+
+
+def _log_probs(module: Any, margin: Any, model: _Torch, b: dict[str, Any]) -> Any:
+    """log π(joint action) of each record of the batch: the sum over its steps."""
+    torch = model.torch
+    log_stop, log_pairs = _step_dists(module, margin, model, b)
+    picked = log_pairs.gather(1, b["chosen"][:, None]).squeeze(1)
+    step = torch.where(b["stopped"], log_stop, picked)
     return torch.zeros(b["epochs"]).index_add(0, b["owner"], step)
+
+
+def _kl(new: tuple[Any, Any], ref: tuple[Any, Any], pair: Any, torch: Any) -> Any:
+    """KL(π_θ ‖ π_start) of each step's distribution, exact (not estimated from the draws,
+    which the branch estimator picks off the mode), averaged over the steps."""
+    (ns, npairs), (rs, rpairs) = new, ref
+    zero = torch.zeros(())
+    pairs = torch.where(pair, npairs.exp() * (npairs - rpairs), zero).sum(dim=1)
+    return (ns.exp() * (ns - rs) + pairs).mean()
 
 
 def update(model: _Torch, rollouts: Sequence[Rollout], config: FinetuneConfig) -> dict[str, float]:
@@ -292,14 +310,13 @@ def update(model: _Torch, rollouts: Sequence[Rollout], config: FinetuneConfig) -
     b = _batch(records)
     with torch.no_grad():
         old = _log_probs(model.score, model.margin, model, b)
-        ref = _log_probs(model.start, torch.tensor(model.start_margin), model, b)
+        ref = _step_dists(model.start, torch.tensor(model.start_margin), model, b)
     stats: dict[str, float] = {}
     for _ in range(config.ppo_epochs):
         new = _log_probs(model.score, model.margin, model, b)
         ratio = torch.exp(new - old)
         surrogate = torch.minimum(ratio * adv, torch.clamp(ratio, 1 - config.clip, 1 + config.clip) * adv)
-        log_r = ref - new  # k3 estimator of KL(π_θ || π_start) on the drawn actions
-        kl = (torch.exp(log_r) - 1.0 - log_r).mean()
+        kl = _kl(_step_dists(model.score, model.margin, model, b), ref, b["pair"], torch)
         loss = -surrogate.mean() + config.kl_coef * kl
         model.opt.zero_grad()
         loss.backward()
