@@ -19,7 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from policies.distill.finetune import FinetuneConfig, train
+from policies.distill.finetune import ESTIMATORS, FinetuneConfig, train
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
@@ -36,7 +36,10 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--minutes", type=float, default=FinetuneConfig.wall_limit_s / 60.0,
                     help="stop after this much wall time and keep the best validated iteration")  # fmt: skip
     ap.add_argument("--scenarios-per-iteration", type=int, default=FinetuneConfig.scenarios_per_iteration)
+    ap.add_argument("--estimator", choices=ESTIMATORS, default=FinetuneConfig.estimator,
+                    help="rollout: policy improvement by rollouts; branch, paired: PPO")  # fmt: skip
     ap.add_argument("--rollouts", type=int, default=FinetuneConfig.rollouts)
+    ap.add_argument("--improve-by", type=float, default=FinetuneConfig.improve_by)
     ap.add_argument("--lr", type=float, default=FinetuneConfig.lr)
     ap.add_argument("--kl-coef", type=float, default=FinetuneConfig.kl_coef)
     ap.add_argument("--validate-every", type=int, default=FinetuneConfig.validate_every)
@@ -56,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
             iterations=args.iterations,
             scenarios_per_iteration=args.scenarios_per_iteration,
             rollouts=args.rollouts,
+            estimator=args.estimator,
+            improve_by=args.improve_by,
             lr=args.lr,
             kl_coef=args.kl_coef,
             validate_every=args.validate_every,
@@ -64,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.quick:
             config = replace(
                 config, iterations=2, scenarios_per_iteration=1, rollouts=2, sizes=(3,), validate_every=1,
+                states=2, deviations=2,
                 val_settings=(("multi_constraint", 3),), val_seeds=(1000,),
             )  # fmt: skip
     except ValueError as err:

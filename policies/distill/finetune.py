@@ -40,6 +40,7 @@ import logging
 import math
 import random
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -57,7 +58,7 @@ from policies.sim.metrics import EpisodeMetrics
 log = logging.getLogger(__name__)
 
 FINETUNE_SEED_BASE = 30_000_000
-ESTIMATORS = ("branch", "paired")
+ESTIMATORS = ("rollout", "branch", "paired")
 
 
 @dataclass(frozen=True)
@@ -75,8 +76,16 @@ class FinetuneConfig:
     scenarios_per_iteration: int = 4
     # "branch": per scenario seed, the greedy run and `branches` runs that deviate from it at
     # one epoch each; "paired": `rollouts` runs drawing at every epoch (module docstring).
-    estimator: str = "branch"
+    estimator: str = "rollout"
     branches: int = 8
+    # "rollout" (policy improvement by rollouts): per scenario seed, `states` epochs of the
+    # greedy run, `deviations` drawn joint actions at each, each flown out greedily; a state's
+    # label is the best deviation when it beats the greedy action's return by `improve_by`.
+    states: int = 4
+    deviations: int = 3
+    improve_by: float = 0.1
+    fit_steps: int = 8
+    fit_batch: int = 256
     rollouts: int = 4  # K draws per scenario seed (the paired baseline)
     gamma_per_s: float = 0.999
     lr: float = 1e-4
@@ -207,6 +216,8 @@ class _Torch:
              {"params": [self.margin], "lr": config.margin_lr}]
         )  # fmt: skip
         self.start_margin = float(margin)
+        self.labels: list[EpochRecord] = []  # the rollout estimator's improving labels, all kept
+        self.visited: deque[EpochRecord] = deque(maxlen=4096)  # its recent states, for the KL
 
     def _module(self, mlp: Mlp) -> Any:
         from policies.distill.model import torch_mlp
@@ -469,35 +480,116 @@ def _paired(config: FinetuneConfig, net: AllocatorNet, margin: float, it: int, p
     return played
 
 
+def _rollout_labels(
+    config: FinetuneConfig, net: AllocatorNet, margin: float, it: int, pool: Any
+) -> tuple[list[Rollout], list[EpochRecord], list[EpochRecord], list[float]]:
+    """Policy improvement by rollouts: the greedy runs, every deviation's record (the states
+    visited), the improving ones (a state's best deviation, when it beats the greedy action
+    by `improve_by`), and every deviation's advantage."""
+    settings = iteration_settings(config, it)
+    refs = _starmap(pool, [(config, net, margin, sc, n, seed, None) for sc, n, seed in settings])
+    args, owners = [], []
+    for g, ((sc, n, seed), ref) in enumerate(zip(settings, refs, strict=True)):
+        count = len(ref.choice_times_s)
+        if not count:
+            continue
+        rng = np.random.default_rng(seed)
+        for k in rng.choice(count, size=min(config.states, count), replace=False).tolist():
+            for d in range(config.deviations):
+                args.append((config, net, margin, sc, n, seed, seed * 64 + k * 8 + d, int(k)))
+                owners.append((g, int(k)))
+    branches = _starmap(pool, args)
+    best: dict[tuple[int, int], tuple[float, EpochRecord]] = {}
+    visited: list[EpochRecord] = []
+    advantages: list[float] = []
+    for owner, br in zip(owners, branches, strict=True):
+        if not br.records:
+            continue
+        adv = branch_advantage(refs[owner[0]], br, config.gamma_per_s)
+        visited.append(br.records[0])
+        advantages.append(adv)
+        if adv > config.improve_by and (owner not in best or adv > best[owner][0]):
+            best[owner] = (adv, br.records[0])
+    return refs, visited, [rec for _, rec in best.values()], advantages
+
+
+def improve(
+    model: _Torch,
+    labels: Sequence[EpochRecord],
+    visited: Sequence[EpochRecord],
+    config: FinetuneConfig,
+    rng: np.random.Generator,
+) -> dict[str, float]:
+    """A few steps on the likelihood of the improving labels gathered so far, with the exact KL
+    to the start on the states visited (the imitation start as the regulariser)."""
+    torch = model.torch
+    if not visited:
+        return {"loss": math.nan, "kl_start": math.nan, "nll_labels": math.nan}
+    stats: dict[str, float] = {}
+    for _ in range(config.fit_steps):
+        pick = rng.choice(len(visited), size=min(config.fit_batch, len(visited)), replace=False)
+        states = _batch([visited[i] for i in pick.tolist()])
+        with torch.no_grad():
+            ref = _step_dists(model.start, torch.tensor(model.start_margin), model, states)
+        kl = _kl(_step_dists(model.score, model.margin, model, states), ref, states["pair"], torch)
+        loss = config.kl_coef * kl
+        nll = torch.zeros(())
+        if labels:
+            chosen = rng.choice(len(labels), size=min(config.fit_batch, len(labels)), replace=False)
+            batch = _batch([labels[i] for i in chosen.tolist()])
+            nll = -_log_probs(model.score, model.margin, model, batch).mean()
+            loss = loss + nll
+        model.opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_([*model.score.parameters(), model.margin], config.max_grad_norm)
+        model.opt.step()
+        stats = {
+            "loss": float(loss.detach()),
+            "kl_start": float(kl.detach()),
+            "nll_labels": float(nll.detach()),
+        }
+    return stats
+
+
+def _training_row(it: int, refs: Sequence[Rollout], advantages: Sequence[float]) -> dict[str, Any]:
+    """What an iteration's own episodes say: completion, energy and return of the runs that
+    fly the current policy (`refs`), and the advantages it measured."""
+    done = [ro for ro in refs if ro.metrics is not None]
+    return {
+        "iteration": it,
+        "advantage_mean": float(np.mean(advantages)) if len(advantages) else math.nan,
+        "advantage_pos_frac": float(np.mean(np.asarray(advantages) > 0)) if len(advantages) else math.nan,
+        "train_completion": float(np.mean([ro.metrics.completion_rate for ro in done if ro.metrics])),
+        "train_energy_wh": float(np.mean([ro.metrics.energy_wh for ro in done if ro.metrics])),
+        "train_return_per_task": float(
+            np.mean(
+                [sum(r for _, r in ro.events) / max(ro.metrics.tasks_total, 1) for ro in done if ro.metrics]
+            )
+        ),
+    }
+
+
 def _iteration(
     config: FinetuneConfig, model: _Torch, base: AllocatorNet, it: int, pool: Any
 ) -> dict[str, Any]:
     net, margin = model.net(base), float(model.margin.detach())
-    collect = _branches if config.estimator == "branch" else _paired
-    played = collect(config, net, margin, it, pool)
-    stats = update(model, played, config)
-    ms = [ro.metrics for ro in played if ro.metrics is not None]
+    if config.estimator == "rollout":
+        refs, visited, labels, advantages = _rollout_labels(config, net, margin, it, pool)
+        model.labels.extend(labels)
+        model.visited.extend(visited)
+        rng = np.random.default_rng(config.seed * 100_003 + it)
+        stats = improve(model, model.labels, model.visited, config, rng)
+        extra = {"episodes": len(refs) + len(visited), "epochs_sampled": len(visited),
+                 "labels_new": len(labels), "labels_total": len(model.labels)}  # fmt: skip
+    else:
+        collect = _branches if config.estimator == "branch" else _paired
+        refs = collect(config, net, margin, it, pool)
+        stats = update(model, refs, config)
+        advantages = [float(a) for ro in refs for a in ro.advantages]
+        extra = {"episodes": len(refs), "epochs_sampled": sum(len(ro.records) for ro in refs)}
     return {
-        "iteration": it,
-        "episodes": len(played),
-        "advantage_mean": float(np.mean(np.concatenate([ro.advantages for ro in played])))
-        if any(ro.advantages.size for ro in played)
-        else math.nan,
-        "advantage_pos_frac": float(np.mean(np.concatenate([ro.advantages for ro in played]) > 0))
-        if any(ro.advantages.size for ro in played)
-        else math.nan,
-        "epochs_sampled": sum(len(ro.records) for ro in played),
-        "train_completion": float(np.mean([m.completion_rate for m in ms])),
-        "train_energy_wh": float(np.mean([m.energy_wh for m in ms])),
-        "train_return_per_task": float(
-            np.mean(
-                [
-                    sum(r for _, r in ro.events) / max(ro.metrics.tasks_total, 1)
-                    for ro in played
-                    if ro.metrics is not None
-                ]
-            )
-        ),  # fmt: skip
+        **_training_row(it, refs, advantages),
+        **extra,
         "stop_margin": float(model.margin.detach()),
         **stats,
     }
