@@ -223,3 +223,31 @@ def test_an_update_moves_the_policy_towards_better_draws_and_stays_finite() -> N
     assert after[1] < before[1]
     assert stats["kl_start"] >= 0.0
     assert all(bool(torch.isfinite(p).all()) for p in model.score.parameters())
+
+
+def test_rollout_labels_are_the_deviations_that_beat_the_greedy_return() -> None:
+    """Policy improvement by rollouts labels a state with its best deviation only when that
+    deviation's return beats the greedy action's by `improve_by`; every deviation's state is
+    kept for the KL."""
+    from dataclasses import replace
+
+    from policies.distill.finetune import _rollout_labels, improve
+
+    config = replace(
+        FinetuneConfig(start=str(SHIPPED)), scenarios_per_iteration=1, sizes=(5,), states=3, deviations=2
+    )
+    net, manifest = load(SHIPPED)
+    margin = float(manifest["stop_margin"])
+    strict = replace(config, improve_by=1e9)
+    refs, visited, labels, advantages = _rollout_labels(strict, net, margin, 1, None)
+    assert len(refs) == 1
+    assert len(visited) == len(advantages) > 0
+    assert labels == []  # nothing beats greedy by 10⁹
+    lax = replace(config, improve_by=-1e9)
+    _, visited2, labels2, advantages2 = _rollout_labels(lax, net, margin, 1, None)
+    assert advantages2 == advantages  # the same draws: the seeds are the iteration's
+    assert 0 < len(labels2) <= 3  # one per state at most: its best deviation
+    model = _Torch(net, margin, config)
+    stats = improve(model, labels2, visited2, config, np.random.default_rng(0))
+    assert math.isfinite(stats["nll_labels"])
+    assert stats["kl_start"] >= 0.0
