@@ -227,8 +227,8 @@ def test_an_update_moves_the_policy_towards_better_draws_and_stays_finite() -> N
 
 def test_rollout_labels_are_the_deviations_that_beat_the_greedy_return() -> None:
     """Policy improvement by rollouts labels a state with its best deviation only when that
-    deviation's return beats the greedy action's by `improve_by`; every deviation's state is
-    kept for the KL."""
+    deviation's return beats the greedy action's by `improve_by`, else with the greedy action;
+    every deviation's state is kept for the KL."""
     from dataclasses import replace
 
     from policies.distill.finetune import _rollout_labels, improve
@@ -242,12 +242,15 @@ def test_rollout_labels_are_the_deviations_that_beat_the_greedy_return() -> None
     refs, visited, labels, advantages = _rollout_labels(strict, net, margin, 1, None)
     assert len(refs) == 1
     assert len(visited) == len(advantages) > 0
-    assert labels == []  # nothing beats greedy by 10⁹
+    assert all(adv == 1e9 for adv, _ in labels)  # nothing beats greedy by 10⁹: its own action
+    assert labels
+    assert not any(rec is v for _, rec in labels for v in visited)  # the rule's records, not a draw
     lax = replace(config, improve_by=-1e9)
     _, visited2, labels2, advantages2 = _rollout_labels(lax, net, margin, 1, None)
     assert advantages2 == advantages  # the same draws: the seeds are the iteration's
-    assert 0 < len(labels2) <= 3  # one per state at most: its best deviation
+    assert 0 < len(labels2) <= 3  # one per state: its best deviation
+    assert all(adv > -1e9 for adv, _ in labels2)
     model = _Torch(net, margin, config)
-    stats = improve(model, labels2, visited2, config, np.random.default_rng(0))
+    stats = improve(model, [rec for _, rec in labels2], visited2, config, np.random.default_rng(0))
     assert math.isfinite(stats["nll_labels"])
     assert stats["kl_start"] >= 0.0

@@ -128,6 +128,7 @@ class Rollout:
     events: list[tuple[float, float]] = field(default_factory=list)
     metrics: EpisodeMetrics | None = None
     choice_times_s: list[float] = field(default_factory=list)
+    rule_record: EpochRecord | None = None  # a branch's: the pick rule's action where it deviated
 
 
 _MICRO: dict[str, MicroHook] = {}
@@ -172,7 +173,7 @@ def play(config: FinetuneConfig, net: AllocatorNet, margin: float, scenario: str
     metrics = sim.run()
     policy.clock.read(sim, metrics.end_time_s)  # what accrued after the last epoch
     return Rollout(policy.records, events=policy.clock.events, metrics=metrics,
-                   choice_times_s=policy.choice_times_s)  # fmt: skip
+                   choice_times_s=policy.choice_times_s, rule_record=policy.rule_record)  # fmt: skip
 
 
 def iteration_settings(config: FinetuneConfig, iteration: int) -> list[tuple[str, int, int]]:
@@ -482,10 +483,12 @@ def _paired(config: FinetuneConfig, net: AllocatorNet, margin: float, it: int, p
 
 def _rollout_labels(
     config: FinetuneConfig, net: AllocatorNet, margin: float, it: int, pool: Any
-) -> tuple[list[Rollout], list[EpochRecord], list[EpochRecord], list[float]]:
+) -> tuple[list[Rollout], list[EpochRecord], list[tuple[float, EpochRecord]], list[float]]:
     """Policy improvement by rollouts: the greedy runs, every deviation's record (the states
-    visited), the improving ones (a state's best deviation, when it beats the greedy action
-    by `improve_by`), and every deviation's advantage."""
+    visited), each state's label — its best deviation when that beats the greedy action by
+    `improve_by`, else the greedy action (a state where nothing did better says so too) —
+    and every deviation's advantage. A label comes with the advantage that made it
+    (`improve_by` for the greedy action's)."""
     settings = iteration_settings(config, it)
     refs = _starmap(pool, [(config, net, margin, sc, n, seed, None) for sc, n, seed in settings])
     args, owners = [], []
@@ -503,14 +506,16 @@ def _rollout_labels(
     visited: list[EpochRecord] = []
     advantages: list[float] = []
     for owner, br in zip(owners, branches, strict=True):
-        if not br.records:
+        if not br.records or br.rule_record is None:
             continue
         adv = branch_advantage(refs[owner[0]], br, config.gamma_per_s)
         visited.append(br.records[0])
         advantages.append(adv)
-        if adv > config.improve_by and (owner not in best or adv > best[owner][0]):
+        if owner not in best:
+            best[owner] = (config.improve_by, br.rule_record)
+        if adv > best[owner][0]:
             best[owner] = (adv, br.records[0])
-    return refs, visited, [rec for _, rec in best.values()], advantages
+    return refs, visited, list(best.values()), advantages
 
 
 def improve(
@@ -574,13 +579,20 @@ def _iteration(
 ) -> dict[str, Any]:
     net, margin = model.net(base), float(model.margin.detach())
     if config.estimator == "rollout":
-        refs, visited, labels, advantages = _rollout_labels(config, net, margin, it, pool)
+        refs, visited, labelled, advantages = _rollout_labels(config, net, margin, it, pool)
+        labels = [rec for _, rec in labelled]
+        improving = sum(1 for adv, _ in labelled if adv > config.improve_by)
         model.labels.extend(labels)
         model.visited.extend(visited)
         rng = np.random.default_rng(config.seed * 100_003 + it)
         stats = improve(model, model.labels, model.visited, config, rng)
-        extra = {"episodes": len(refs) + len(visited), "epochs_sampled": len(visited),
-                 "labels_new": len(labels), "labels_total": len(model.labels)}  # fmt: skip
+        extra = {
+            "episodes": len(refs) + len(visited),
+            "epochs_sampled": len(visited),
+            "labels_new": len(labels),
+            "labels_improving": improving,
+            "labels_total": len(model.labels),
+        }
     else:
         collect = _branches if config.estimator == "branch" else _paired
         refs = collect(config, net, margin, it, pool)

@@ -154,6 +154,7 @@ class SampledPolicy(DistilledPolicy):
         self.clock = RewardClock()
         self.choice_times_s: list[float] = []
         self.deviated = False
+        self.rule_record: EpochRecord | None = None  # with `deviate_at`: the rule's action there
         self._time_s = 0.0
         super().__init__(*args, **kwargs)
 
@@ -186,6 +187,7 @@ class SampledPolicy(DistilledPolicy):
     def _deviate(self, flat: FlatCandidates) -> list[tuple[int, int, bool]]:
         rule = super().choose(flat)
         chosen = {(r, c) for r, c, _ in rule}
+        self.rule_record = self._rule_record(flat, rule)
         for attempt in range(2 * self.DEVIATION_TRIES):
             temperature = 1.0 if attempt < self.DEVIATION_TRIES else self.DEVIATION_TEMPERATURE
             picks, record = self._draw(flat, temperature)
@@ -194,6 +196,25 @@ class SampledPolicy(DistilledPolicy):
                 self.deviated = True
                 return picks
         return rule
+
+    def _rule_record(self, flat: FlatCandidates, rule: list[tuple[int, int, bool]]) -> EpochRecord:
+        """The pick rule's own joint action at this epoch as a record: its picks in order, then
+        stop while a pair is left (the label of a state where no deviation did better)."""
+        rows, cols = flat.rows, flat.cols
+        alive = np.ones(len(rows), dtype=np.bool_)
+        alive_steps: list[NDArray[np.bool_]] = []
+        drawn: list[int] = []
+        for row, col, _ in rule:
+            alive_steps.append(alive.copy())
+            drawn.append(int(np.flatnonzero((rows == row) & (cols == col))[0]))
+            alive &= (rows != row) & (cols != col)
+        if (alive & (cols >= 0)).any():
+            alive_steps.append(alive.copy())
+            drawn.append(-1)
+        return EpochRecord(
+            self._time_s, flat.features.astype(np.float32), rows.astype(np.int16), cols.astype(np.int16),
+            alive_steps, drawn,
+        )  # fmt: skip
 
     def _draw(
         self, flat: FlatCandidates, temperature: float = 1.0
