@@ -113,6 +113,14 @@ VARIANTS = (
         "",
     ),
     Variant(
+        "defer_task off",
+        "the tighter deferral for vehicles on a task off (`defer_task=off`); `defer` 600 s and the "
+        "last call stay",
+        f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,{{margin}}defer=600,"
+        "defer_task=off,last_call=30",
+        "",
+    ),
+    Variant(
         "no last call",
         "no idle vehicle is sent at the last moment to a task nobody took (`last_call=off`)",
         f"distilled:checkpoint={CHECKPOINTS}/seed-{{seed}},micro=pretrained,{{margin}}defer=600,"
@@ -279,6 +287,13 @@ def main(argv: list[str] | None = None) -> int:
         default="shipped",
         help="which variant set: the shipped configuration's (default) or the fine-tuned one's rule ablation",
     )
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="play and tabulate only these variants of the family (its base always comes first)",
+    )
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--cache", type=Path, default=ROOT / "experiments" / "results" / "baselines" / "episodes")
     ap.add_argument("--allow-stale", action="store_true", help="use episodes of another code version")
@@ -288,6 +303,12 @@ def main(argv: list[str] | None = None) -> int:
     seeds = parse_seeds(a.seeds)
     settings = parse_settings(a.settings)
     family = FAMILIES[a.family]
+    if a.variants is not None:
+        names = [v.name for v in family]
+        unknown = sorted(set(a.variants) - set(names))
+        if unknown:
+            ap.error(f"--variants: unknown {unknown}; the {a.family} family has {names}")
+        family = (family[0], *(v for v in family[1:] if v.name in a.variants))
     specs = [spec for v in family for spec in specs_of(v, a.training_seeds)]
     missing = sorted(
         {str(checkpoint_of(spec)) for spec in specs if not (checkpoint_of(spec) / "manifest.json").is_file()}
