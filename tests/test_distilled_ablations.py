@@ -62,3 +62,25 @@ def test_it_refuses_to_run_before_the_checkpoints_are_trained(capsys: pytest.Cap
     with pytest.raises(SystemExit):
         main(["--training-seeds", "97", "--table-only"])
     assert "checkpoints not trained yet" in capsys.readouterr().err
+
+
+def test_variants_select_a_subset_and_unknown_names_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cache = EpisodeCache(tmp_path / "episodes")
+    base, defer_task_off = VARIANTS[0], next(v for v in VARIANTS if v.name == "defer_task off")
+    for v, c in ((base, 1.0), (defer_task_off, 0.9)):
+        for spec in specs_of(v, [2]):
+            write_cached(cache, spec, "temporal", 10, 2000, metrics(c, 100.0))
+    cache.flush()
+    out = tmp_path / "table.md"
+    args = ["--table-only", "--training-seeds", "2", "--seeds", "2000", "--settings", "temporal:10",
+            "--cache", str(tmp_path / "episodes"), "--out", str(out)]  # fmt: skip
+    assert main([*args, "--variants", "defer_task off"]) == 0
+    table = out.read_text()
+    assert "| temporal N=10 | base |" in table
+    assert "| temporal N=10 | defer_task off | 0.900" in table
+    assert "no last call" not in table.split("Variants:")[0]
+    with pytest.raises(SystemExit):
+        main([*args, "--variants", "no such variant"])
+    assert "unknown ['no such variant']" in capsys.readouterr().err
