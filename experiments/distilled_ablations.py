@@ -7,6 +7,10 @@ with three training seeds on the test seeds.
     python -m experiments.distilled_ablations --jobs 2 \
         --out experiments/results/distilled/ablations/table.md
 
+`--family finetuned` is issue #25's comparison: the allocator fine-tuned by the SMDP
+objective (experiments/train_finetune.py) against its start, and each rule turned off alone
+on it; `--variants NAME …` plays only those variants (the base always comes first).
+
 Episodes are cached with `experiments/baselines_table.py`'s cache (one compressed file,
 `experiments.episode_cache`), so the base configuration's and the solver's episodes are shared with
 the tables of docs/experiments.md and a rerun plays only what is missing. The variants'
@@ -136,8 +140,8 @@ FINETUNE = "python -m experiments.train_finetune (docs/training.md, 'Fine-tuning
 FINETUNED_VARIANTS = (
     Variant(
         "fine-tuned",
-        "each training seed's DAgger checkpoint fine-tuned by the SMDP objective (branch estimator, "
-        "55 min), flown with its learned stop margin and the three rules",
+        "each training seed's DAgger checkpoint fine-tuned by the SMDP objective (policy improvement "
+        "by rollouts, 40 min per seed), flown with its learned stop margin and the three rules",
         f"distilled:checkpoint={FINETUNED}/seed-{{seed}},micro=pretrained",
         FINETUNE,
     ),
