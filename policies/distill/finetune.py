@@ -311,6 +311,14 @@ def _kl(new: tuple[Any, Any], ref: tuple[Any, Any], pair: Any, torch: Any) -> An
     return (ns.exp() * (ns - rs) + pairs).mean()
 
 
+def _step(model: _Torch, loss: Any, config: FinetuneConfig) -> None:
+    """One optimiser step on `loss`, the gradient's norm clipped."""
+    model.opt.zero_grad()
+    loss.backward()
+    model.torch.nn.utils.clip_grad_norm_([*model.score.parameters(), model.margin], config.max_grad_norm)
+    model.opt.step()
+
+
 def update(model: _Torch, rollouts: Sequence[Rollout], config: FinetuneConfig) -> dict[str, float]:
     """PPO's clipped surrogate on the joint actions, with a KL term to the start."""
     torch = model.torch
@@ -330,15 +338,9 @@ def update(model: _Torch, rollouts: Sequence[Rollout], config: FinetuneConfig) -
         surrogate = torch.minimum(ratio * adv, torch.clamp(ratio, 1 - config.clip, 1 + config.clip) * adv)
         kl = _kl(_step_dists(model.score, model.margin, model, b), ref, b["pair"], torch)
         loss = -surrogate.mean() + config.kl_coef * kl
-        model.opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_([*model.score.parameters(), model.margin], config.max_grad_norm)
-        model.opt.step()
-        stats = {
-            "loss": float(loss.detach()),
-            "kl_start": float(kl.detach()),
-            "clip_frac": float(((ratio - 1.0).abs() > config.clip).float().mean()),
-        }
+        _step(model, loss, config)
+        clipped = float(((ratio - 1.0).abs() > config.clip).float().mean())
+        stats = {"loss": float(loss.detach()), "kl_start": float(kl.detach()), "clip_frac": clipped}
     return stats
 
 
@@ -544,10 +546,7 @@ def improve(
             batch = _batch([labels[i] for i in chosen.tolist()])
             nll = -_log_probs(model.score, model.margin, model, batch).mean()
             loss = loss + nll
-        model.opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_([*model.score.parameters(), model.margin], config.max_grad_norm)
-        model.opt.step()
+        _step(model, loss, config)
         stats = {
             "loss": float(loss.detach()),
             "kl_start": float(kl.detach()),
