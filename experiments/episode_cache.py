@@ -229,14 +229,24 @@ class EpisodeCache:
     def __init__(self, cache: Path) -> None:
         self.path = cache_file(cache)
         self.journal = self.path.with_name(self.path.name.removesuffix(SUFFIX) + JOURNAL_SUFFIX)
-        self.records: dict[str, dict[str, Any]] = {}
+        self.records: dict[str, dict[str, Any]] = self._on_disk()
+        # What this process wrote and dropped: `flush` lays them over what another process
+        # sharing the cache may have written since (the file and the journal as they are then).
+        self._touched: set[str] = set()
+        self._dropped: set[str] = set()
+        if self.journal.is_file():  # a sweep killed before it flushed
+            self.flush()
+
+    def _on_disk(self) -> dict[str, dict[str, Any]]:
+        """The records of the file and its journal as they are now."""
+        records: dict[str, dict[str, Any]] = {}
         if self.path.is_file():
             with gzip.open(self.path, "rt", encoding="utf-8") as f:
-                self.records.update((r["name"], r) for r in _read_lines(f, self.path))
-        if self.journal.is_file():  # a sweep killed before it flushed
+                records.update((r["name"], r) for r in _read_lines(f, self.path))
+        if self.journal.is_file():
             text = self.journal.read_text(encoding="utf-8").splitlines()
-            self.records.update((r["name"], r) for r in _read_lines(text, self.journal))
-            self.flush()
+            records.update((r["name"], r) for r in _read_lines(text, self.journal))
+        return records
 
     def __len__(self) -> int:
         return len(self.records)
@@ -255,6 +265,8 @@ class EpisodeCache:
     def put(self, record: dict[str, Any]) -> None:
         """Add (or replace) a record; it is in the journal at once, in the file at `flush`."""
         self.records[record["name"]] = record
+        self._touched.add(record["name"])
+        self._dropped.discard(record["name"])
         self.journal.parent.mkdir(parents=True, exist_ok=True)
         with self.journal.open("a", encoding="utf-8") as f:
             f.write(_line(record) + "\n")
@@ -262,11 +274,21 @@ class EpisodeCache:
 
     def drop(self, names: Iterable[str]) -> int:
         gone = [n for n in names if self.records.pop(n, None) is not None]
+        self._dropped.update(gone)
+        self._touched.difference_update(gone)
         if gone:
             self.flush()
         return len(gone)
 
     def flush(self) -> None:
+        """Write the records and remove the journal. What another process sharing the cache
+        wrote since this one opened it (the file, its journal lines) is kept, under what this
+        one wrote or dropped: two sweeps on one cache lose nothing of each other's."""
+        merged = {**self.records, **self._on_disk()}
+        merged.update((name, self.records[name]) for name in self._touched)
+        for name in self._dropped:
+            merged.pop(name, None)
+        self.records = merged
         if self.records or self.path.is_file():
             write_records(self.path, self.records.values())
         self.journal.unlink(missing_ok=True)

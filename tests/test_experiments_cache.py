@@ -83,6 +83,26 @@ def test_episodes_a_killed_sweep_journalled_are_kept(tmp_path: Path) -> None:
     assert cache_file(tmp_path / "episodes").is_file()
 
 
+def test_two_sweeps_sharing_a_cache_lose_none_of_each_others_episodes(tmp_path: Path) -> None:
+    """Each opens the cache, plays, flushes; the second to open folds the first's journal and
+    the first flushes last: every episode either played is in the file."""
+    first, ours, theirs = (Job("greedy", "temporal", 3, s) for s in (100, 101, 102))
+    a = EpisodeCache(tmp_path / "episodes")
+    a.put(_record(first, 0.5))
+    b = EpisodeCache(tmp_path / "episodes")  # folds a's journal into the file, removes it
+    a.put(_record(ours, 0.6))  # a new journal, which b's flush removes
+    b.put(_record(theirs, 0.7))
+    b.flush()
+    a.flush()
+    reread = EpisodeCache(tmp_path / "episodes")
+    assert len(reread) == 3
+    assert reread.metrics(ours) is not None
+    assert reread.metrics(theirs) is not None
+    assert reread.metrics(ours).completion_rate == 0.6  # type: ignore[union-attr]
+    a.drop([theirs.key])  # what a drops stays dropped, though b wrote it
+    assert EpisodeCache(tmp_path / "episodes").find(theirs) is None
+
+
 def test_the_key_is_the_resolved_policy_and_changes_with_its_manifest(tmp_path: Path) -> None:
     checkpoint = tmp_path / "distilled"
     shutil.copytree(PRETRAINED_DIR / "distilled", checkpoint)
