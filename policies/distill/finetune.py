@@ -130,6 +130,11 @@ class Rollout:
     choice_times_s: list[float] = field(default_factory=list)
     rule_record: EpochRecord | None = None  # a branch's: the pick rule's action where it deviated
 
+    def return_per_task(self) -> float:
+        """The episode's undiscounted return over its number of tasks (what validation scores)."""
+        tasks = self.metrics.tasks_total if self.metrics is not None else 0
+        return float(sum(r for _, r in self.events)) / max(tasks, 1)
+
 
 _MICRO: dict[str, MicroHook] = {}
 
@@ -247,7 +252,6 @@ def _batch(records: Sequence[EpochRecord]) -> dict[str, Any]:
 
     feats = np.concatenate([r.features for r in records])
     offsets = np.cumsum([0] + [len(r.rows) for r in records])
-    cols = np.concatenate([r.cols for r in records]).astype(np.int64)
     width = max(len(r.rows) for r in records)
     steps = [(i, a, d) for i, r in enumerate(records) for a, d in zip(r.alive, r.drawn, strict=True)]
     index = np.zeros((len(steps), width), dtype=np.int64)
@@ -265,7 +269,6 @@ def _batch(records: Sequence[EpochRecord]) -> dict[str, Any]:
         stopped[s] = drawn < 0
         chosen[s] = max(drawn, 0)
         owner[s] = i
-    del cols
     return {
         "x": torch.from_numpy(feats),
         "index": torch.from_numpy(index),
@@ -352,7 +355,7 @@ def validate(config: FinetuneConfig, net: AllocatorNet, margin: float, pool: Any
     return (undiscounted, per task); `score`: the mean per-task return over the settings."""
     jobs = [(sc, n, s) for sc, n in config.val_settings for s in config.val_seeds]
     args = [(config, net, margin, sc, n, s, None) for sc, n, s in jobs]
-    results = list(pool.starmap(play, args)) if pool is not None else [play(*a) for a in args]
+    results = _starmap(pool, args)
     out: dict[str, float] = {}
     per_task = []
     for sc, n in config.val_settings:
@@ -361,8 +364,7 @@ def validate(config: FinetuneConfig, net: AllocatorNet, margin: float, pool: Any
         key = f"{sc}{n}"
         out[f"{key}.completion"] = float(np.mean([m.completion_rate for m in ms]))
         out[f"{key}.energy_wh"] = float(np.mean([m.energy_wh for m in ms]))
-        ret = float(np.mean([sum(r for _, r in ro.events) / max(ro.metrics.tasks_total, 1) for ro in runs
-                             if ro.metrics is not None]))  # fmt: skip
+        ret = float(np.mean([ro.return_per_task() for ro in runs]))
         out[f"{key}.return_per_task"] = ret
         per_task.append(ret)
     out["score"] = float(np.mean(per_task))
@@ -565,11 +567,7 @@ def _training_row(it: int, refs: Sequence[Rollout], advantages: Sequence[float])
         "advantage_pos_frac": float(np.mean(np.asarray(advantages) > 0)) if len(advantages) else math.nan,
         "train_completion": float(np.mean([ro.metrics.completion_rate for ro in done if ro.metrics])),
         "train_energy_wh": float(np.mean([ro.metrics.energy_wh for ro in done if ro.metrics])),
-        "train_return_per_task": float(
-            np.mean(
-                [sum(r for _, r in ro.events) / max(ro.metrics.tasks_total, 1) for ro in done if ro.metrics]
-            )
-        ),
+        "train_return_per_task": float(np.mean([ro.return_per_task() for ro in done])),
     }
 
 

@@ -92,9 +92,6 @@ class RewardClock:
         if reward != 0.0:
             self.events.append((time_s, reward))
 
-    def total(self) -> float:
-        return float(sum(r for _, r in self.events))
-
 
 def returns_to_go(
     events: list[tuple[float, float]], times_s: NDArray[np.float64], gamma_per_s: float
@@ -132,8 +129,8 @@ class SampledPolicy(DistilledPolicy):
     and the reference run of the branch estimator); `deviate_at=k` picks as the rule does
     except at the k-th epoch with a choice, where it draws a joint action other than the
     rule's (redrawn up to `DEVIATION_TRIES` times, then as often at `DEVIATION_TEMPERATURE`:
-    a policy imitation made sure of itself rarely strays; `deviated` says whether one was
-    found) — a branch off the greedy trajectory (`finetune.py`)."""
+    a policy imitation made sure of itself rarely strays; none found: the rule's, no record)
+    — a branch off the greedy trajectory (`finetune.py`)."""
 
     DEVIATION_TRIES = 64
     DEVIATION_TEMPERATURE = 3.0
@@ -153,7 +150,6 @@ class SampledPolicy(DistilledPolicy):
         self.records: list[EpochRecord] = []
         self.clock = RewardClock()
         self.choice_times_s: list[float] = []
-        self.deviated = False
         self.rule_record: EpochRecord | None = None  # with `deviate_at`: the rule's action there
         self._time_s = 0.0
         super().__init__(*args, **kwargs)
@@ -163,7 +159,7 @@ class SampledPolicy(DistilledPolicy):
         self.records = []
         self.clock = RewardClock()
         self.choice_times_s = []
-        self.deviated = False
+        self.rule_record = None
 
     def decide(self, snapshot: FleetSnapshot) -> dict[str, MacroAction]:
         self._time_s = float(snapshot.time_s)
@@ -193,7 +189,6 @@ class SampledPolicy(DistilledPolicy):
             picks, record = self._draw(flat, temperature)
             if {(r, c) for r, c, _ in picks} != chosen:
                 self.records.append(record)
-                self.deviated = True
                 return picks
         return rule
 
