@@ -25,6 +25,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iterations", type=int, default=DaggerConfig.iterations)
     ap.add_argument("--episodes", type=int, default=DaggerConfig.episodes_per_iteration)
     ap.add_argument("--sizes", type=int, nargs="+", default=list(DaggerConfig.sizes))
+    ap.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=list(DaggerConfig.scenarios),
+        help="training scenarios, drawn uniformly per episode (a name twice: twice as often); "
+        "built-in names or evrptw_like (random E-VRPTW-like instances at their own fleet)",
+    )
+    ap.add_argument(
+        "--val-scenarios",
+        nargs="+",
+        default=list(DaggerConfig.val_scenarios),
+        help="scenarios the stop margin and the kept iteration are chosen on (validation seeds)",
+    )
     ap.add_argument("--jobs", type=int, default=DaggerConfig.jobs)
     ap.add_argument("--teacher", default=DaggerConfig.teacher)
     ap.add_argument(
@@ -51,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
                 iterations=args.iterations,
                 episodes_per_iteration=args.episodes,
                 sizes=tuple(args.sizes),
+                scenarios=tuple(args.scenarios),
+                val_scenarios=tuple(args.val_scenarios),
                 jobs=args.jobs,
                 beta_decay=args.beta_decay,
                 masked_features=tuple(args.mask_features),

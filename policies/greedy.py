@@ -31,7 +31,7 @@ from mock_vehicle.physics.leg import J_PER_WH
 from policies.estimates import exit_energy_j, leg_durations_s, spec_costs
 from policies.interface import BoolArray, Charge, FleetSnapshot, MacroAction, Serve
 from policies.planning.idle import idle_action
-from policies.planning.margins import GreedyConfig
+from policies.planning.margins import GreedyConfig, landed_floor_j
 
 __all__ = ["GreedyConfig", "GreedyPolicy"]  # GreedyConfig lives with the planning pieces it configures
 
@@ -89,9 +89,17 @@ class GreedyPolicy:
             )
             arrival = now + climb_s[:, None] + leg_s * cfg.time_margin
             on_time = arrival + stay_s[None, :] <= deadline[None, :]
-            need_j = (
-                climb_s[:, None] * c.climb_w + leg_s * c.cruise_w + stay_j[None, :] + exit_j[None, :]
-            ) * cfg.energy_margin
+            approach_j = climb_s[:, None] * c.climb_w + leg_s * c.cruise_w
+            need_j = (approach_j + stay_j[None, :] + exit_j[None, :]) * cfg.energy_margin
+            if landed.any():
+                # Landed: still above the arming floor on the ground (margins.landed_floor_j).
+                margin, reserve, floor = cfg.energy_margin, cfg.reserve_soc, cfg.arm_floor_soc
+                floor_j = np.array([
+                    landed_floor_j(c.landing_j, margin, reserve, floor, float(cap))
+                    for cap in fleet.usable_capacity_wh[free_idx]
+                ])  # fmt: skip
+                floored = approach_j * cfg.energy_margin + floor_j[:, None]
+                need_j = np.where(landed[None, :], np.maximum(need_j, floored), need_j)
             reachable = need_j <= avail_j[:, None]
             feasible = on_time & reachable & np.isfinite(leg_s)
             energy_limited: BoolArray = np.asarray((on_time & ~reachable).any(axis=1))

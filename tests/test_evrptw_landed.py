@@ -38,6 +38,7 @@ from mock_vehicle.scenarios.evrptw_routes import check_route
 from mock_vehicle.scenarios.model import Scenario, ServiceMode, Task
 from policies.greedy import GreedyPolicy
 from policies.interface import Charge, FleetSnapshot, MacroAction, Serve
+from policies.planning.margins import RoutingConfig, landed_floor_j
 from policies.sim.event_sim import EventSimulator
 from policies.sim.world import TaskState
 from scheduler.cli import app
@@ -405,8 +406,10 @@ def test_the_solver_instance_costs_a_landed_service() -> None:
     from policies.estimates import spec_costs
     from policies.planning.routing import build_instance
 
-    landed = build_instance(scenario_snapshot(_one_task("landed", 120.0)), tasks=None)
-    hover = build_instance(scenario_snapshot(_one_task("hover", 120.0)), tasks=None)
+    # The raw costs, without the arming floor (the next test holds the floor).
+    raw = RoutingConfig(arm_floor_soc=0.0)
+    landed = build_instance(scenario_snapshot(_one_task("landed", 120.0)), raw, tasks=None)
+    hover = build_instance(scenario_snapshot(_one_task("hover", 120.0)), raw, tasks=None)
     c = spec_costs(VehicleSpec())
     t, s, end = landed.task_nodes.start, landed.station_nodes.start, landed.end_node
     assert landed.service_s[t] == pytest.approx(120.0 + c.landing_s)
@@ -421,3 +424,65 @@ def test_the_solver_instance_costs_a_landed_service() -> None:
     assert landed.energy_j[t, end] == pytest.approx(
         hover.energy_j[t, end] + (c.takeoff_j + c.landing_j - 120.0 * c.hover_w) * margin
     )
+
+
+def test_every_arc_out_of_a_landed_task_keeps_the_arming_floor() -> None:
+    """PX4 refuses to arm below BAT_LOW_THR, so a plan must leave a landed vehicle above it:
+    every arc out of a landed task carries at least the landing and the charge from the
+    reserve to the floor; a hovering task's arcs are untouched by the floor."""
+    from policies.baselines.oracle import scenario_snapshot
+    from policies.estimates import spec_costs
+    from policies.planning.routing import build_instance
+
+    c = spec_costs(VehicleSpec())
+    on, off = RoutingConfig(), RoutingConfig(arm_floor_soc=0.0)
+    floor_j = landed_floor_j(c.landing_j, on.energy_margin, on.reserve_soc, on.arm_floor_soc, 80.0)
+    assert floor_j == pytest.approx(c.landing_j * on.energy_margin + (0.15 - 0.08) * 80.0 * 3600.0)
+    landed = _one_task("landed", 120.0)
+    floored = build_instance(scenario_snapshot(landed), on, tasks=None)
+    raw = build_instance(scenario_snapshot(landed), off, tasks=None)
+    t = floored.task_nodes.start
+    out_of_t = [j for j in range(floored.energy_j.shape[1]) if j != t]
+    assert all(floored.energy_j[t, j] == max(raw.energy_j[t, j], floor_j) for j in out_of_t)
+    assert floored.energy_j[t, floored.end_node] > raw.energy_j[t, floored.end_node]  # it binds here
+    hover = _one_task("hover", 120.0)
+    assert np.array_equal(
+        build_instance(scenario_snapshot(hover), on, tasks=None).energy_j,
+        build_instance(scenario_snapshot(hover), off, tasks=None).energy_j,
+    )
+
+
+def _floor_scenario() -> Scenario:
+    """One vehicle on the ground in the field at 20 % charge, a landed task 1 km away and 50 m
+    from the only station: enough charge to serve it and reach the station by the reserve
+    alone, but it would land at about 14 %, below the arming floor."""
+    task = Task(id="t", east_m=1100.0, north_m=100.0, release_s=0.0, deadline_s=20000.0,
+                service_s=60.0, service_mode="landed")  # fmt: skip
+    return Scenario.model_validate(
+        {
+            "name": "arming-floor",
+            "area": {"width_m": 2000.0, "height_m": 1000.0},
+            "fleet": {
+                "spec": VehicleSpec().model_dump(),
+                "vehicles": [{"id": "uav0", "east_m": 100.0, "north_m": 100.0, "soc": 0.2}],
+            },
+            "stations": [{"id": "home", "east_m": 1150.0, "north_m": 100.0}],
+            "tasks": [task.model_dump()],
+            "horizon_s": 30000.0,
+        }
+    )
+
+
+@pytest.mark.parametrize(
+    "policy", ["greedy", "ortools", "distilled:micro=pretrained", "distilled:path=instance"]
+)
+def test_no_planner_lands_a_vehicle_for_a_service_below_the_arming_floor(policy: str) -> None:
+    """Without the floor every planner sent the vehicle straight to the task, served it and
+    left it stranded on the ground (the simulator's PX4 failsafe would not let it take off);
+    with it, the vehicle charges first and then serves."""
+    from policies.registry import load
+
+    metrics = EventSimulator(_floor_scenario(), load(policy), 0).run()
+    assert metrics.vehicles_stranded == 0
+    assert metrics.tasks_completed == 1
+    assert metrics.charges == 1

@@ -10,10 +10,13 @@ every episode, so its own warm start is kept; when the student acts, the teacher
 what was sent (its record of commitments), as the daemon would tell it.
 
 Episodes mix fleet sizes and scenarios (`DaggerConfig.sizes`, `.scenarios`): the features
-are relative, so one network serves N = 3 … 50. Seeds are explicit: episode e of
-iteration i of training seed s plays scenario seed `10_000_000 + s * 100_000 + i * 1000 + e`,
-which never meets the validation seeds (`val_seeds`, 1000-1009) or the test seeds
-(2000-2029).
+are relative, so one network serves N = 3 … 50. Besides the built-in scenarios, `scenarios`
+may name `evrptw_like` (`mock_vehicle.scenarios.evrptw_like`: random E-VRPTW-like
+instances, never the benchmark's own), whose episodes fly the family's own fleet draw
+(1–20 vehicles) instead of `sizes`; a name given twice is drawn twice as often.
+Seeds are explicit: episode e of iteration i of training seed s plays scenario seed
+`10_000_000 + s * 100_000 + i * 1000 + e`, which never meets the validation seeds
+(`val_seeds`, 1000-1009) or the test seeds (2000-2029).
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mock_vehicle.scenarios import generate
+from mock_vehicle.scenarios import Scenario, builtin_scenario_names, generate
+from mock_vehicle.scenarios.evrptw_like import FAMILY_NAME, family_fleet, generate_evrptw_like
 from policies.distill.candidates import N_FEATURES, Candidates, candidates, flatten
 from policies.distill.epoch import epoch_of
 from policies.distill.model import AllocatorNet, feature_names, from_torch, mask_inputs, save, torch_mlp
@@ -79,6 +83,10 @@ class DaggerConfig:
             raise ValueError("beta_start and beta_decay must lie in [0, 1]")
         if not self.sizes or min(self.sizes) < 1 or not self.scenarios:
             raise ValueError("sizes must be >= 1 and scenarios non-empty")
+        known = {*builtin_scenario_names(), FAMILY_NAME}
+        bad = sorted({*self.scenarios, *self.val_scenarios} - known)
+        if bad:
+            raise ValueError(f"scenarios: unknown {bad}; known: {sorted(known)}")
         unknown = sorted(set(self.masked_features) - set(feature_names()))
         if unknown:
             raise ValueError(f"masked_features: unknown feature(s) {unknown}; known: {feature_names()}")
@@ -206,10 +214,23 @@ def episode_seed(config: DaggerConfig, iteration: int, episode: int) -> int:
     return TRAIN_SEED_BASE + config.seed * 100_000 + iteration * 1000 + episode
 
 
+def training_scenario(name: str, n_vehicles: int, seed: int) -> Scenario:
+    """A built-in scenario, or the E-VRPTW-like family's (`FAMILY_NAME`) for that seed."""
+    if name == FAMILY_NAME:
+        return generate_evrptw_like(n_vehicles, seed)
+    return generate(name, n_vehicles, seed)
+
+
+def _fleet(config: DaggerConfig, name: str, seed: int, size: int) -> int:
+    """The fleet an episode flies: `size`, or the family's own draw for `evrptw_like`."""
+    return family_fleet(seed) if name == FAMILY_NAME else size
+
+
 def _episode_setting(config: DaggerConfig, iteration: int, episode: int) -> tuple[str, int, int]:
     seed = episode_seed(config, iteration, episode)
     rng = random.Random(seed)
-    return rng.choice(config.scenarios), rng.choice(config.sizes), seed
+    name, size = rng.choice(config.scenarios), rng.choice(config.sizes)
+    return name, _fleet(config, name, seed, size), seed
 
 
 def collect_episode(
@@ -221,7 +242,7 @@ def collect_episode(
     scenario, n, seed = _episode_setting(config, iteration, episode)
     student = DistilledPolicy(net, stop_margin=stop_margin) if net is not None else None
     mixture = _Mixture(load(config.teacher), student, config.beta(iteration), random.Random(seed + 7))
-    metrics = EventSimulator(generate(scenario, n, seed), mixture, seed).run()
+    metrics = EventSimulator(training_scenario(scenario, n, seed), mixture, seed).run()
     return mixture.samples, mixture.dropped, metrics, scenario, n
 
 
@@ -292,12 +313,15 @@ def fit(samples: Sequence[Sample], config: DaggerConfig, seed: int) -> tuple[All
 
 def validate(net: AllocatorNet, config: DaggerConfig, stop_margin: float = 0.0) -> dict[str, float]:
     """Mean completion and energy of the student on the validation seeds, per scenario, and
-    `completion`: their mean over the scenarios."""
+    `completion`: their mean over the scenarios (`evrptw_like` at the family's fleet for
+    each seed, the others at `val_n`)."""
     out: dict[str, float] = {}
     for scenario in config.val_scenarios:
         runs = [
             EventSimulator(
-                generate(scenario, config.val_n, s), DistilledPolicy(net, stop_margin=stop_margin), s
+                training_scenario(scenario, _fleet(config, scenario, s, config.val_n), s),
+                DistilledPolicy(net, stop_margin=stop_margin),
+                s,
             ).run()
             for s in config.val_seeds
         ]

@@ -47,7 +47,7 @@ from policies.interface import (
     TaskView,
     VehicleStatus,
 )
-from policies.planning.margins import RoutingConfig
+from policies.planning.margins import RoutingConfig, landed_floor_j
 from policies.planning.routing import RoutingInstance
 from policies.planning.starts import Commitment, expected_start, pad_free_at_s
 
@@ -160,6 +160,13 @@ def lean_epoch(
                      travel, energy)  # fmt: skip
         task_blocks_cached(rows, slots, stations, airspeed, cfg.time_margin, cfg.energy_margin, we, wn, costs,
                            task_legs.known, task_legs.pair_s, task_legs.home_j, travel, home)  # fmt: skip
+    if nt and nv:
+        # The landed tasks' arming floor, as `routing._assemble` puts it on their arcs out.
+        cap_ref = float(starts.capacity_wh.max())
+        floor_j = landed_floor_j(c.landing_j, cfg.energy_margin, cfg.reserve_soc, cfg.arm_floor_soc, cap_ref)
+        landed = rows[:, 3] > 0.5
+        if floor_j > 0.0 and landed.any():
+            home = np.where(landed, np.maximum(home, floor_j), home)
     return Epoch(
         time_s=snap.time_s,
         vehicle_ids=starts.vehicle_ids,

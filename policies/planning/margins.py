@@ -10,7 +10,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from mock_vehicle.physics.leg import J_PER_WH
 from policies.interface import SpeedLevel
+
+# PX4's BAT_LOW_THR default (the mock's too): on the ground below it a vehicle refuses to
+# arm. A vehicle that lands for a task's service below it cannot take off again, and is
+# stranded away from every station, however much charge its way home needed.
+ARM_FLOOR_SOC = 0.15
 
 
 @dataclass(frozen=True)
@@ -22,6 +28,8 @@ class GreedyConfig:
     # far longer than the charge it adds is worth when pads are scarce.
     charge_target_soc: float = 0.85
     top_up_below_soc: float = 0.75
+    # A landed service must leave at least this charge on the ground (`ARM_FLOOR_SOC`).
+    arm_floor_soc: float = ARM_FLOOR_SOC
 
 
 _GREEDY = GreedyConfig()
@@ -35,6 +43,7 @@ class RoutingConfig:
     energy_margin: float = _GREEDY.energy_margin
     time_margin: float = _GREEDY.time_margin
     charge_target_soc: float = _GREEDY.charge_target_soc
+    arm_floor_soc: float = _GREEDY.arm_floor_soc
     speed: SpeedLevel = SpeedLevel.CRUISE
 
     def __post_init__(self) -> None:
@@ -46,6 +55,8 @@ class RoutingConfig:
             raise ValueError("RoutingConfig margins must be ≥ 1")
         if not self.reserve_soc < self.charge_target_soc <= 1.0:
             raise ValueError("RoutingConfig.charge_target_soc must be in (reserve_soc, 1]")
+        if not 0.0 <= self.arm_floor_soc < 1.0:
+            raise ValueError(f"RoutingConfig.arm_floor_soc must be in [0, 1), got {self.arm_floor_soc}")
 
     def greedy_config(self) -> GreedyConfig:
         """Greedy's rule with these margins: the charging and idle fallback every solver uses."""
@@ -54,4 +65,18 @@ class RoutingConfig:
             energy_margin=self.energy_margin,
             time_margin=self.time_margin,
             charge_target_soc=self.charge_target_soc,
+            arm_floor_soc=self.arm_floor_soc,
         )
+
+
+def landed_floor_j(landing_j: float, energy_margin: float, reserve_soc: float, arm_floor_soc: float,
+                   capacity_wh: float) -> float:  # fmt: skip
+    """The least energy (J, above the reserve) a plan must keep for what follows a landed
+    service: the landing, with the margin, and the charge from the reserve up to the arming
+    floor, so the vehicle is still above the floor on the ground. 0 when the floor is not
+    above the reserve. Every planner's energy test of a landed task takes the larger of this
+    and the way home it already needs."""
+    gap = max(0.0, arm_floor_soc - reserve_soc)
+    if gap == 0.0:
+        return 0.0
+    return landing_j * energy_margin + gap * capacity_wh * J_PER_WH

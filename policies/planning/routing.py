@@ -66,7 +66,7 @@ from policies.interface import (
     TaskView,
 )
 from policies.planning.legs import airspeed_power
-from policies.planning.margins import RoutingConfig
+from policies.planning.margins import RoutingConfig, landed_floor_j
 from policies.planning.starts import Commitment, VehicleStart, expected_start
 
 
@@ -209,6 +209,13 @@ def _assemble(
         home = exit_energy_j(pe[nv : nv + nt], pn[nv : nv + nt], st_e, st_n, c, we, wn)
         home = home + np.where(landed, c.takeoff_j, 0.0)
         energy[nv : nv + nt, n_real] = (hover_j[nv : nv + nt] + home) * cfg.energy_margin
+        # Every arc out of a landed task keeps the landing and the charge up to the arming
+        # floor (`margins.landed_floor_j`): energy only grows along a route between charges,
+        # so no route reaches a landed task below the floor, where it could not take off.
+        floor_j = landed_floor_j(c.landing_j, cfg.energy_margin, cfg.reserve_soc, cfg.arm_floor_soc, cap_ref)
+        if floor_j > 0.0 and landed.any():
+            rows = nv + np.flatnonzero(landed)
+            energy[rows, :] = np.maximum(energy[rows, :], floor_j)
     np.fill_diagonal(travel, 0.0)
     np.fill_diagonal(energy, 0.0)
 
