@@ -33,6 +33,7 @@ from experiments.slugs import slug
 from mock_vehicle.scenarios import evrptw_scaling, import_evrptw, read_evrptw
 from mock_vehicle.scenarios.evrptw import EvrptwInstance
 from mock_vehicle.scenarios.model import VehicleSpec
+from policies.planning.margins import ARM_FLOOR_SOC
 from policies.registry import load
 from policies.sim.event_sim import EventSimulator
 from policies.sim.metrics import EpisodeMetrics
@@ -150,6 +151,11 @@ class EvrptwJob:
             "release": self.release,
             "n": self.n,
             "seed": self.seed,
+            # The planners keep PX4's arming floor at a landed service (margins.ARM_FLOOR_SOC,
+            # 2026-12-25): that changed every landed episode and no hovering one, so it is
+            # part of these episodes' identity instead of a RESULTS_VERSION that would stale
+            # every cache.
+            "arm_floor_soc": ARM_FLOOR_SOC,
         }
 
     @property

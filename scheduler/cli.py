@@ -116,10 +116,12 @@ SeedOption = Annotated[int, typer.Option("--seed", help="Seed of the scenario ge
 @scenario_app.command("list")
 def scenario_list() -> None:
     """List the built-in scenarios."""
-    from mock_vehicle.scenarios import PROFILES
+    from mock_vehicle.scenarios import FAMILIES, PROFILES
 
     for name in builtin_scenario_names():
         out.print(f"{name}: {PROFILES[name].description}", highlight=False)
+    for name, description in FAMILIES.items():
+        out.print(f"{name}: {description}", highlight=False)
 
 
 @scenario_app.command("show")

@@ -32,7 +32,7 @@ from mock_vehicle.scenarios import (
     MAX_FLEET_SIZE,
     MIN_FLEET_SIZE,
     UnknownScenarioError,
-    builtin_scenario_names,
+    scenario_names,
 )
 from policies.envs.smdp import Alignment
 from policies.errors import PolicyLoadError
@@ -48,7 +48,7 @@ Fail = Callable[[str], typer.Exit]
 
 
 def _check_scenario(name: str, n: int, fail: Fail) -> None:
-    if name not in builtin_scenario_names():
+    if name not in scenario_names():
         raise fail(str(UnknownScenarioError(name)))
     if not MIN_FLEET_SIZE <= n <= MAX_FLEET_SIZE:
         raise fail(f"fleet size must be in [{MIN_FLEET_SIZE}, {MAX_FLEET_SIZE}], got {n}")

@@ -82,7 +82,7 @@ def _usage_error(args: Sequence[str]) -> str:
 def test_scenario_list_names_the_builtins() -> None:
     result = _ok(["scenario", "list"])
     names = [line.split(":", 1)[0] for line in result.stdout.splitlines()]
-    assert names == sorted(BUILTINS)
+    assert names == [*sorted(BUILTINS), "evrptw_like"]
     assert result.stderr == ""
 
 

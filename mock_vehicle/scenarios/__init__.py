@@ -13,12 +13,14 @@ from mock_vehicle.scenarios.evrptw import (
     sample_instance_path,
 )
 from mock_vehicle.scenarios.generators import (
+    FAMILIES,
     MAX_FLEET_SIZE,
     MIN_FLEET_SIZE,
     PROFILES,
     UnknownScenarioError,
     builtin_scenario_names,
     generate,
+    scenario_names,
 )
 from mock_vehicle.scenarios.io import (
     ScenarioError,
@@ -41,6 +43,7 @@ from mock_vehicle.scenarios.model import (
 )
 
 __all__ = [
+    "FAMILIES",
     "MAX_FLEET_SIZE",
     "MIN_FLEET_SIZE",
     "PROFILES",
@@ -71,5 +74,6 @@ __all__ = [
     "sample_instance_path",
     "save_scenario",
     "scenario_from_text",
+    "scenario_names",
     "scenario_to_text",
 ]

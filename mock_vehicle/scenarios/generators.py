@@ -122,7 +122,15 @@ class UnknownScenarioError(KeyError):
         self.name = name
 
     def __str__(self) -> str:
-        return f"unknown scenario {self.name!r}; built-in scenarios: {', '.join(sorted(PROFILES))}"
+        return f"unknown scenario {self.name!r}; built-in scenarios: {', '.join(scenario_names())}"
+
+
+# Generated families beside the paper's profiles, by name: what they are. Their generators
+# live in their own modules (imported when first played).
+FAMILIES: Final[dict[str, str]] = {
+    "evrptw_like": "random E-VRPTW-like instances (landed service, planted routes, calm wind): "
+    "the distilled allocator's out-of-distribution training family",
+}
 
 
 def _station_positions(n_extra: int, side_m: float, rng: np.random.Generator) -> list[tuple[float, float]]:
@@ -157,11 +165,16 @@ def _spread_pads(total: int, n_stations: int) -> list[int]:
 
 
 def generate(name: str, n_vehicles: int, seed: int) -> Scenario:
-    """Build the built-in scenario `name` for a fleet of `n_vehicles`, deterministically from `seed`."""
-    if name not in PROFILES:
+    """Build the built-in scenario `name` (a profile or a family, `scenario_names()`) for a
+    fleet of `n_vehicles`, deterministically from `seed`."""
+    if name not in PROFILES and name not in FAMILIES:
         raise UnknownScenarioError(name)
     if not MIN_FLEET_SIZE <= n_vehicles <= MAX_FLEET_SIZE:
         raise ValueError(f"fleet size must be in [{MIN_FLEET_SIZE}, {MAX_FLEET_SIZE}], got {n_vehicles}")
+    if name in FAMILIES:
+        from mock_vehicle.scenarios.evrptw_like import generate_evrptw_like
+
+        return generate_evrptw_like(n_vehicles, seed)
     prof = PROFILES[name]
     rng = np.random.default_rng([seed, n_vehicles, sorted(PROFILES).index(name)])
     spec = VehicleSpec(battery_capacity_wh=prof.battery_capacity_wh)
@@ -283,4 +296,10 @@ def _tasks(
 
 
 def builtin_scenario_names() -> list[str]:
+    """The paper's profiles (baseline, temporal, multi_constraint)."""
     return sorted(PROFILES)
+
+
+def scenario_names() -> list[str]:
+    """Every name `generate` builds: the paper's profiles, then the generated families."""
+    return [*sorted(PROFILES), *sorted(FAMILIES)]

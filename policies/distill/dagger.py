@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mock_vehicle.scenarios import Scenario, builtin_scenario_names, generate
+from mock_vehicle.scenarios import Scenario, generate, scenario_names
 from mock_vehicle.scenarios.evrptw_like import FAMILY_NAME, family_fleet, generate_evrptw_like
 from policies.distill.candidates import N_FEATURES, Candidates, candidates, flatten
 from policies.distill.epoch import epoch_of
@@ -83,7 +83,7 @@ class DaggerConfig:
             raise ValueError("beta_start and beta_decay must lie in [0, 1]")
         if not self.sizes or min(self.sizes) < 1 or not self.scenarios:
             raise ValueError("sizes must be >= 1 and scenarios non-empty")
-        known = {*builtin_scenario_names(), FAMILY_NAME}
+        known = set(scenario_names())
         bad = sorted({*self.scenarios, *self.val_scenarios} - known)
         if bad:
             raise ValueError(f"scenarios: unknown {bad}; known: {sorted(known)}")
