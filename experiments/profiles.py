@@ -264,6 +264,15 @@ EVRPTW_LARGE = (
     "rc101_21",
     "rc201_21",
 )
+# The distilled allocator trained with the E-VRPTW-like family (`evrptw_like`, never the
+# benchmark's instances), three training seeds, each with the shipped rules and its stop
+# margin re-tuned on the validation seeds (experiments/results/distilled-family/README.md).
+_RULES = "defer=600,defer_task=30,last_call=30"
+FAMILY_TRAINED = tuple(
+    f"distilled:checkpoint=experiments/results/distilled-family/checkpoints/seed-{seed},micro=pretrained,"
+    f"stop_margin={margin},{_RULES}"
+    for seed, margin in ((0, -5), (1, -2), (2, -5))
+)
 # The clairvoyant runs as the rolling horizon shown every task to come (`method=rolling`),
 # not its default trip-by-trip plan: on these instances the trips (at most 900 s each) serve
 # less (rc108C15 dynamic 9 of 15 against 15, c101_21 static 92 of 100 against 100); a 20 s
@@ -274,6 +283,7 @@ EVRPTW_POLICIES = (
     "oracle:method=rolling,limit=20",
     "pretrained",
     "distilled:micro=pretrained",
+    *FAMILY_TRAINED,
 )
 
 

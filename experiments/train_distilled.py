@@ -38,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         default=list(DaggerConfig.val_scenarios),
         help="scenarios the stop margin and the kept iteration are chosen on (validation seeds)",
     )
+    ap.add_argument("--hidden", type=int, default=DaggerConfig.hidden, help="the scorer's hidden width")
     ap.add_argument("--jobs", type=int, default=DaggerConfig.jobs)
     ap.add_argument("--teacher", default=DaggerConfig.teacher)
     ap.add_argument(
@@ -66,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                 sizes=tuple(args.sizes),
                 scenarios=tuple(args.scenarios),
                 val_scenarios=tuple(args.val_scenarios),
+                hidden=args.hidden,
                 jobs=args.jobs,
                 beta_decay=args.beta_decay,
                 masked_features=tuple(args.mask_features),
