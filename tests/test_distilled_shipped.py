@@ -63,12 +63,20 @@ def test_the_training_script_smoke_run_writes_a_loadable_checkpoint(tmp_path: Pa
         "--out",
         str(tmp_path),
         "--quick",
+        "--scenarios",
+        "baseline",
+        "evrptw_like",
+        "--val-scenarios",
+        "temporal",
+        "evrptw_like",
     ]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     manifest = json.loads((tmp_path / "seed-4" / "manifest.json").read_text())
     assert manifest["config"]["seed"] == 4
+    assert manifest["config"]["scenarios"] == ["baseline", "evrptw_like"]
     assert len(manifest["history"]) == 1
+    assert "evrptw_like.completion" in manifest["history"][0]["validation"]
     policy = load(f"distilled:checkpoint={tmp_path / 'seed-4'}")
     metrics = EventSimulator(generate("baseline", 3, 7), policy, 7).run()
     assert metrics.invalid_actions == 0
