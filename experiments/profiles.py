@@ -129,9 +129,28 @@ class Profile:
 TEST_SEEDS = tuple(range(2000, 2005))
 TRAIN_SEEDS = (0, 1, 2)
 SCENARIOS = ("baseline", "temporal", "multi_constraint")
+_RULES = "defer=600,defer_task=30,last_call=30"
+# The distilled allocator trained three ways, each with three training seeds (docs/distilled.md):
+# DAgger on the paper's scenarios (each with its re-tuned stop margin and the shipped rules),
+# those fine-tuned by the SMDP objective (issue #25; their manifests carry margin and rules),
+# and DAgger with the E-VRPTW-like family added (experiments/results/distilled-family).
+DAGGER_TRAINED = tuple(
+    f"distilled:checkpoint=experiments/results/distilled/checkpoints/seed-{seed},micro=pretrained,"
+    f"stop_margin={margin},{_RULES}"
+    for seed, margin in ((0, -3), (1, -3), (2, -2))
+)
+FINETUNED = tuple(
+    f"distilled:checkpoint=experiments/results/finetune/seed-{seed},micro=pretrained" for seed in TRAIN_SEEDS
+)
+FAMILY_TRAINED = tuple(
+    f"distilled:checkpoint=experiments/results/distilled-family/checkpoints/seed-{seed},micro=pretrained,"
+    f"stop_margin={margin},{_RULES}"
+    for seed, margin in ((0, -5), (1, -2), (2, -5))
+)
 ALGORITHMS = (
     "pretrained",  # AH-SMDP, the paper's method as trained here
     "distilled:micro=pretrained",  # the shipped default (docs/distilled.md)
+    FINETUNED[2],  # the shipped checkpoint's start, fine-tuned by the SMDP objective
     "mappo",
     "ippo",
     "smdp",
@@ -202,6 +221,16 @@ def _paper() -> Profile:
                 (train,),
                 "ablation",
             ),
+            Table(
+                "allocator",
+                "Table 2, the allocator's side: AH-SMDP from scratch (QMIX), the distilled allocator "
+                "by DAgger, fine-tuned by the SMDP objective, and trained with the E-VRPTW-like family "
+                "(three training seeds each), N = 10",
+                ("pretrained", *DAGGER_TRAINED, *FINETUNED, *FAMILY_TRAINED, "ortools"),
+                (("multi_constraint", 10), ("temporal", 10)),
+                TEST_SEEDS,
+                "pretrained",
+            ),
             _trained(
                 "kappa_e",
                 "Fig. 10a: sensitivity to κ_e (energy penalty decay), N = 10 and 50",
@@ -263,15 +292,6 @@ EVRPTW_LARGE = (
     "r201_21",
     "rc101_21",
     "rc201_21",
-)
-# The distilled allocator trained with the E-VRPTW-like family (`evrptw_like`, never the
-# benchmark's instances), three training seeds, each with the shipped rules and its stop
-# margin re-tuned on the validation seeds (experiments/results/distilled-family/README.md).
-_RULES = "defer=600,defer_task=30,last_call=30"
-FAMILY_TRAINED = tuple(
-    f"distilled:checkpoint=experiments/results/distilled-family/checkpoints/seed-{seed},micro=pretrained,"
-    f"stop_margin={margin},{_RULES}"
-    for seed, margin in ((0, -5), (1, -2), (2, -5))
 )
 # The clairvoyant runs as the rolling horizon shown every task to come (`method=rolling`),
 # not its default trip-by-trip plan: on these instances the trips (at most 900 s each) serve

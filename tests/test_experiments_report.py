@@ -78,7 +78,7 @@ def test_the_paper_profile_covers_the_papers_section_4() -> None:
     paper = PROFILES["paper"]
     out = Path("reports/paper")
     names = [t.name for t in paper.tables]
-    assert names == ["scenarios", "scale", "ablations", "kappa_e", "rho_threshold"]
+    assert names == ["scenarios", "scale", "ablations", "allocator", "kappa_e", "rho_threshold"]
     scenarios, scale = paper.tables[0], paper.tables[1]
     assert isinstance(scenarios, Table)
     assert isinstance(scale, Table)
@@ -89,6 +89,13 @@ def test_the_paper_profile_covers_the_papers_section_4() -> None:
     ablations = paper.tables[2]
     assert isinstance(ablations, TrainedTable)
     assert len(ablations.train_seeds) >= 3
+    allocator = paper.tables[3]
+    assert isinstance(allocator, Table)
+    # Table 2's other side: AH-SMDP from scratch beside the allocator trained three ways, 3 seeds each
+    assert allocator.policies[0] == "pretrained"
+    assert sum("experiments/results/finetune/seed-" in p for p in allocator.policies) == 3
+    assert sum("distilled-family/checkpoints/seed-" in p for p in allocator.policies) == 3
+    assert sum("distilled/checkpoints/seed-" in p for p in allocator.policies) == 3
     jobs = paper.jobs(out)
     trains = [j for j in jobs if isinstance(j, TrainJob)]
     # 6 ablations + κ_e at 2, 8, 11 + ρ_threshold at 0.4, 0.8 (the defaults are the ahsmdp run), 3 seeds each
@@ -213,7 +220,10 @@ def test_only_runs_the_named_tables(tmp_path: Path) -> None:
         app, ["experiments", "--profile", "paper", "--out", str(tmp_path), "--only", "nope", "--jobs", "1"]
     )
     assert result.exit_code == 2
-    assert "has no table nope (tables: scenarios, scale, ablations, kappa_e, rho_threshold)" in result.output
+    assert (
+        "has no table nope (tables: scenarios, scale, ablations, allocator, kappa_e, rho_threshold)"
+        in result.output
+    )
 
 
 def test_no_train_plays_only_what_is_trained(tmp_path: Path) -> None:
