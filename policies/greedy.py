@@ -93,11 +93,7 @@ class GreedyPolicy:
             need_j = (approach_j + stay_j[None, :] + exit_j[None, :]) * cfg.energy_margin
             if landed.any():
                 # Landed: still above the arming floor on the ground (margins.landed_floor_j).
-                margin, reserve, floor = cfg.energy_margin, cfg.reserve_soc, cfg.arm_floor_soc
-                floor_j = np.array([
-                    landed_floor_j(c.landing_j, margin, reserve, floor, float(cap))
-                    for cap in fleet.usable_capacity_wh[free_idx]
-                ])  # fmt: skip
+                floor_j = landed_floor_j(cfg, c.landing_j, fleet.usable_capacity_wh[free_idx])
                 floored = approach_j * cfg.energy_margin + floor_j[:, None]
                 need_j = np.where(landed[None, :], np.maximum(need_j, floored), need_j)
             reachable = need_j <= avail_j[:, None]

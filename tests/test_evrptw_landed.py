@@ -436,7 +436,7 @@ def test_every_arc_out_of_a_landed_task_keeps_the_arming_floor() -> None:
 
     c = spec_costs(VehicleSpec())
     on, off = RoutingConfig(), RoutingConfig(arm_floor_soc=0.0)
-    floor_j = landed_floor_j(c.landing_j, on.energy_margin, on.reserve_soc, on.arm_floor_soc, 80.0)
+    floor_j = landed_floor_j(on, c.landing_j, 80.0)
     assert floor_j == pytest.approx(c.landing_j * on.energy_margin + (0.15 - 0.08) * 80.0 * 3600.0)
     landed = _one_task("landed", 120.0)
     floored = build_instance(scenario_snapshot(landed), on, tasks=None)

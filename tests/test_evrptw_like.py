@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 
+from mock_vehicle.scenarios import generate
 from mock_vehicle.scenarios.evrptw_like import (
     FAMILY_NAME,
     FLEETS,
@@ -13,7 +14,7 @@ from mock_vehicle.scenarios.evrptw_like import (
     random_instance,
 )
 from mock_vehicle.scenarios.evrptw_routes import check_route
-from policies.distill.dagger import DaggerConfig, training_scenario
+from policies.distill.dagger import DaggerConfig
 
 SEEDS = range(40)
 
@@ -62,9 +63,9 @@ def test_the_scenario_is_the_instance_imported_landed_with_the_given_fleet(relea
     assert released_late is (release == "ready")
 
 
-def test_dagger_plays_the_family_at_its_own_fleet_and_refuses_unknown_scenarios() -> None:
-    assert training_scenario(FAMILY_NAME, 4, 5) == generate_evrptw_like(4, 5)
-    assert training_scenario("temporal", 4, 5).name == "temporal"
+def test_generate_plays_the_family_and_dagger_refuses_unknown_scenarios() -> None:
+    assert generate(FAMILY_NAME, 4, 5) == generate_evrptw_like(4, 5)
+    assert generate("temporal", 4, 5).name == "temporal"
     with pytest.raises(ValueError, match="unknown"):
         DaggerConfig(scenarios=("temporal", "evrptw_unlike"))
 

@@ -176,6 +176,10 @@ class _Planter:
         sx, sy, _ = self.nearest_station(route.x, route.y)
         return (self.station_id(sx, sy), "D0")
 
+    def recharge_time(self, energy_left: float) -> float:
+        """A full recharge from `energy_left`, at the instance's g per energy unit."""
+        return self.draw.full_recharge_units * (1.0 - energy_left / self.draw.range_units)
+
     def home_time(self, x: float, y: float, energy: float) -> float | None:
         """Time to the depot from (x, y) with `energy` left: straight, or by the nearest
         station and a full recharge; None when neither is in reach."""
@@ -185,8 +189,7 @@ class _Planter:
         sx, sy, to_station = self.nearest_station(x, y)
         if to_station > energy or _distance(sx, sy, *self.depot) > self.draw.range_units:
             return None
-        recharge = self.draw.full_recharge_units * (1.0 - (energy - to_station) / self.draw.range_units)
-        return to_station + recharge + _distance(sx, sy, *self.depot)
+        return to_station + self.recharge_time(energy - to_station) + _distance(sx, sy, *self.depot)
 
     def try_serve(self, route: _Route, x: float, y: float) -> tuple[_Route, float] | None:
         """The route after serving (x, y) next (recharging first when it must), and the
@@ -198,9 +201,9 @@ class _Planter:
             sx, sy, to_station = self.nearest_station(at.x, at.y)
             if to_station > at.energy:
                 return None
-            recharge = d.full_recharge_units * (1.0 - (at.energy - to_station) / d.range_units)
             visits = (*at.visits, self.station_id(sx, sy))
-            at = _Route(sx, sy, at.time + to_station + recharge, d.range_units, at.load, visits)
+            recharged_at = at.time + to_station + self.recharge_time(at.energy - to_station)
+            at = _Route(sx, sy, recharged_at, d.range_units, at.load, visits)
             if _distance(sx, sy, x, y) + after > at.energy:
                 return None
         leg = _distance(at.x, at.y, x, y)
@@ -272,7 +275,7 @@ def random_instance(
             misses, served = 0, served + 1
         loads.append(route.load)
         routes.append((*route.visits, *planter.way_home(route)))
-    nodes = _nodes(rng, draw, depot, stations, customers, planter)
+    nodes = _nodes(rng, draw, depot, stations, customers)
     instance = EvrptwInstance(
         nodes=tuple(nodes),
         tank_capacity=draw.range_units,
@@ -290,7 +293,6 @@ def _nodes(
     depot: tuple[float, float],
     stations: list[tuple[float, float]],
     customers: list[tuple[float, float, float, float]],
-    planter: _Planter,
 ) -> list[EvrptwNode]:
     h = draw.horizon_units
     nodes = [EvrptwNode("D0", "d", depot[0], depot[1], 0.0, 0.0, h, 0.0, 0)]

@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mock_vehicle.scenarios import Scenario, generate, scenario_names
-from mock_vehicle.scenarios.evrptw_like import FAMILY_NAME, family_fleet, generate_evrptw_like
+from mock_vehicle.scenarios import generate, scenario_names
+from mock_vehicle.scenarios.evrptw_like import FAMILY_NAME, family_fleet
 from policies.distill.candidates import N_FEATURES, Candidates, candidates, flatten
 from policies.distill.epoch import epoch_of
 from policies.distill.model import AllocatorNet, feature_names, from_torch, mask_inputs, save, torch_mlp
@@ -214,14 +214,7 @@ def episode_seed(config: DaggerConfig, iteration: int, episode: int) -> int:
     return TRAIN_SEED_BASE + config.seed * 100_000 + iteration * 1000 + episode
 
 
-def training_scenario(name: str, n_vehicles: int, seed: int) -> Scenario:
-    """A built-in scenario, or the E-VRPTW-like family's (`FAMILY_NAME`) for that seed."""
-    if name == FAMILY_NAME:
-        return generate_evrptw_like(n_vehicles, seed)
-    return generate(name, n_vehicles, seed)
-
-
-def _fleet(config: DaggerConfig, name: str, seed: int, size: int) -> int:
+def _fleet(name: str, seed: int, size: int) -> int:
     """The fleet an episode flies: `size`, or the family's own draw for `evrptw_like`."""
     return family_fleet(seed) if name == FAMILY_NAME else size
 
@@ -230,7 +223,7 @@ def _episode_setting(config: DaggerConfig, iteration: int, episode: int) -> tupl
     seed = episode_seed(config, iteration, episode)
     rng = random.Random(seed)
     name, size = rng.choice(config.scenarios), rng.choice(config.sizes)
-    return name, _fleet(config, name, seed, size), seed
+    return name, _fleet(name, seed, size), seed
 
 
 def collect_episode(
@@ -242,7 +235,7 @@ def collect_episode(
     scenario, n, seed = _episode_setting(config, iteration, episode)
     student = DistilledPolicy(net, stop_margin=stop_margin) if net is not None else None
     mixture = _Mixture(load(config.teacher), student, config.beta(iteration), random.Random(seed + 7))
-    metrics = EventSimulator(training_scenario(scenario, n, seed), mixture, seed).run()
+    metrics = EventSimulator(generate(scenario, n, seed), mixture, seed).run()
     return mixture.samples, mixture.dropped, metrics, scenario, n
 
 
@@ -319,7 +312,7 @@ def validate(net: AllocatorNet, config: DaggerConfig, stop_margin: float = 0.0) 
     for scenario in config.val_scenarios:
         runs = [
             EventSimulator(
-                training_scenario(scenario, _fleet(config, scenario, s, config.val_n), s),
+                generate(scenario, _fleet(scenario, s, config.val_n), s),
                 DistilledPolicy(net, stop_margin=stop_margin),
                 s,
             ).run()

@@ -162,8 +162,7 @@ def lean_epoch(
                            task_legs.known, task_legs.pair_s, task_legs.home_j, travel, home)  # fmt: skip
     if nt and nv:
         # The landed tasks' arming floor, as `routing._assemble` puts it on their arcs out.
-        cap_ref = float(starts.capacity_wh.max())
-        floor_j = landed_floor_j(c.landing_j, cfg.energy_margin, cfg.reserve_soc, cfg.arm_floor_soc, cap_ref)
+        floor_j = landed_floor_j(cfg, c.landing_j, float(starts.capacity_wh.max()))
         landed = rows[:, 3] > 0.5
         if floor_j > 0.0 and landed.any():
             home = np.where(landed, np.maximum(home, floor_j), home)

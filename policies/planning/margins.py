@@ -9,14 +9,17 @@ one charging rule (`policies.planning.idle`) whichever policy sent it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 from mock_vehicle.physics.leg import J_PER_WH
-from policies.interface import SpeedLevel
+from policies.interface import FloatArray, SpeedLevel
 
 # PX4's BAT_LOW_THR default (the mock's too): on the ground below it a vehicle refuses to
 # arm. A vehicle that lands for a task's service below it cannot take off again, and is
 # stranded away from every station, however much charge its way home needed.
 ARM_FLOOR_SOC = 0.15
+
+Capacity = TypeVar("Capacity", float, FloatArray)  # one battery, or one per vehicle
 
 
 @dataclass(frozen=True)
@@ -69,14 +72,14 @@ class RoutingConfig:
         )
 
 
-def landed_floor_j(landing_j: float, energy_margin: float, reserve_soc: float, arm_floor_soc: float,
-                   capacity_wh: float) -> float:  # fmt: skip
+def landed_floor_j(cfg: GreedyConfig | RoutingConfig, landing_j: float, capacity_wh: Capacity) -> Capacity:
     """The least energy (J, above the reserve) a plan must keep for what follows a landed
-    service: the landing, with the margin, and the charge from the reserve up to the arming
-    floor, so the vehicle is still above the floor on the ground. 0 when the floor is not
-    above the reserve. Every planner's energy test of a landed task takes the larger of this
-    and the way home it already needs."""
-    gap = max(0.0, arm_floor_soc - reserve_soc)
+    service, for a battery of `capacity_wh` (a number or one per vehicle): the landing, with
+    the margin, and the charge from the reserve up to the arming floor, so the vehicle is
+    still above the floor on the ground. 0 when the floor is not above the reserve. Every
+    planner's energy test of a landed task takes the larger of this and the way home it
+    already needs."""
+    gap = max(0.0, cfg.arm_floor_soc - cfg.reserve_soc)
     if gap == 0.0:
-        return 0.0
-    return landing_j * energy_margin + gap * capacity_wh * J_PER_WH
+        return 0.0 * capacity_wh
+    return landing_j * cfg.energy_margin + gap * capacity_wh * J_PER_WH

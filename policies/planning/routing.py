@@ -212,7 +212,7 @@ def _assemble(
         # Every arc out of a landed task keeps the landing and the charge up to the arming
         # floor (`margins.landed_floor_j`): energy only grows along a route between charges,
         # so no route reaches a landed task below the floor, where it could not take off.
-        floor_j = landed_floor_j(c.landing_j, cfg.energy_margin, cfg.reserve_soc, cfg.arm_floor_soc, cap_ref)
+        floor_j = landed_floor_j(cfg, c.landing_j, cap_ref)
         if floor_j > 0.0 and landed.any():
             rows = nv + np.flatnonzero(landed)
             energy[rows, :] = np.maximum(energy[rows, :], floor_j)
